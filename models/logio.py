@@ -1,0 +1,272 @@
+"""The logged-test format of CONTRACT.md section 1: reading with validation, and atomic writing.
+
+One test is ``<stem>.parquet`` (or ``.csv`` on input) plus ``<stem>.vehicle.toml``. Every refusal raises
+``LogError`` naming the file, the column or field, and the first bad row (1-based data row, header excluded).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import tomllib
+import warnings
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+import pandas as pd
+import tomli_w
+
+from .vehicle import SIDECAR_FIELDS, Vehicle, VehicleError
+
+SAMPLE_RATE_HZ = 40.0
+DT = 1.0 / SAMPLE_RATE_HZ
+WHEELS = ("fl", "fr", "rl", "rr")
+OMEGA_COLUMNS = tuple(f"omega_{w}" for w in WHEELS)
+ESTIMATION_COLUMNS = ("t", "swa", *OMEGA_COLUMNS, "ax", "ay", "yaw_rate")
+REGEN_COLUMNS = ("t", "swa", "vx")
+EVALUATION_COLUMNS = ("vx", "vy")
+LOG_COLUMNS = ("t", "swa", *OMEGA_COLUMNS, "ax", "ay", "yaw_rate", "vx", "vy")
+
+# Plausibility limits: values beyond these are how unit mistakes (degrees for radians, kph for m/s) show.
+LIMITS = {
+    "swa": 4 * math.pi,  # rad
+    "vx": 100.0,  # m/s
+    "vy": 100.0,
+    "ax": 50.0,  # m/s^2
+    "ay": 50.0,
+    "yaw_rate": 10.0,  # rad/s (573 deg/s)
+}
+WHEEL_SPEED_LIMIT_MPS = 100.0  # R_e * omega
+
+
+class LogError(ValueError):
+    """A logged test or its sidecar is refused; the message names file, column/field and row."""
+
+    def __init__(self, file: str | os.PathLike, message: str, column: str | None = None,
+                 row: int | None = None):
+        where = str(file)
+        if column is not None:
+            where += f": column '{column}'"
+        if row is not None:
+            where += f", row {row}"
+        super().__init__(f"{where}: {message}")
+        self.file, self.column, self.row = str(file), column, row
+
+
+@dataclass
+class LoggedTest:
+    """A logged test: the 40 Hz samples, the vehicle, and the sidecar's ``[test]`` table and other metadata."""
+
+    frame: pd.DataFrame
+    vehicle: Vehicle
+    test: dict[str, Any] = field(default_factory=dict)
+    metadata: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+    @property
+    def name(self) -> str:
+        return self.path.name.removesuffix(".parquet").removesuffix(".csv") if self.path else "test"
+
+    @property
+    def mu(self) -> float | None:
+        v = self.test.get("mu")
+        return float(v) if isinstance(v, (int, float)) else None
+
+
+def sidecar_path(log_path: str | os.PathLike) -> Path:
+    p = Path(log_path)
+    stem = p.name
+    for suffix in (".parquet", ".csv"):
+        stem = stem.removesuffix(suffix)
+    return p.with_name(stem + ".vehicle.toml")
+
+
+def read_sidecar(path: str | os.PathLike) -> tuple[Vehicle, dict[str, Any], dict[str, Any]]:
+    """Read ``<stem>.vehicle.toml``: the vehicle, its ``[test]`` table, and the other keys (metadata)."""
+    path = Path(path)
+    if not path.is_file():
+        raise LogError(path, "sidecar vehicle file is missing")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise LogError(path, f"sidecar is unreadable: {exc}") from None
+    for f in SIDECAR_FIELDS:
+        if f not in data:
+            raise LogError(path, "required vehicle field is missing", column=f)
+    mapping = {k: data[k] for k in ("name", *SIDECAR_FIELDS) if k in data}
+    sim = data.get("simulator", {})
+    if not isinstance(sim, dict):
+        raise LogError(path, "[simulator] must be a table", column="simulator")
+    try:
+        vehicle = Vehicle.from_mapping({**mapping, **sim})
+    except (VehicleError, TypeError) as exc:
+        raise LogError(path, str(exc), column=getattr(exc, "field", None)) from None
+    test = data.get("test", {})
+    if not isinstance(test, dict):
+        raise LogError(path, "[test] must be a table", column="test")
+    meta = {k: v for k, v in data.items() if k not in ("name", *SIDECAR_FIELDS, "test")}
+    return vehicle, dict(test), meta
+
+
+def _read_table(path: Path) -> pd.DataFrame:
+    if not path.is_file():
+        raise LogError(path, "file is missing")
+    try:
+        if path.suffix == ".csv":
+            return pd.read_csv(path)
+        return pd.read_parquet(path)
+    except Exception as exc:  # pyarrow and the csv parser raise many types
+        raise LogError(path, f"unreadable as {path.suffix.lstrip('.') or 'parquet'}: {exc}") from None
+
+
+def validate_frame(frame: pd.DataFrame, path: str | os.PathLike, vehicle: Vehicle | None,
+                   require: Iterable[str]) -> None:
+    """Refuse missing columns, non-finite or implausible values, and non-increasing time (LogError)."""
+    require = list(dict.fromkeys(["t", "swa", *require]))
+    for c in require:
+        if c not in frame.columns:
+            raise LogError(path, "required column is missing", column=c)
+    if len(frame) < 2:
+        raise LogError(path, f"needs at least 2 rows, has {len(frame)}")
+    check = [c for c in LOG_COLUMNS if c in frame.columns]
+    for c in check:
+        try:
+            x = frame[c].to_numpy(dtype=float)
+        except (TypeError, ValueError):
+            raise LogError(path, "values are not numbers", column=c) from None
+        bad = ~np.isfinite(x)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise LogError(path, f"non-finite value {frame[c].iloc[i]!r}", column=c, row=i + 1)
+        limit = LIMITS.get(c)
+        if limit is not None:
+            over = np.abs(x) > limit
+            if over.any():
+                i = int(np.argmax(over))
+                raise LogError(path, f"|{c}| = {abs(x[i]):.4g} exceeds {limit:.4g} SI units "
+                               "(degrees for radians or kph for m/s?)", column=c, row=i + 1)
+        if c.startswith("omega_") and vehicle is not None:
+            over = np.abs(x) * vehicle.wheel_radius_m > WHEEL_SPEED_LIMIT_MPS
+            if over.any():
+                i = int(np.argmax(over))
+                raise LogError(path, f"wheel speed R_e*omega = {abs(x[i]) * vehicle.wheel_radius_m:.4g} m/s "
+                               f"exceeds {WHEEL_SPEED_LIMIT_MPS} m/s (rpm or deg/s for rad/s?)",
+                               column=c, row=i + 1)
+    t = frame["t"].to_numpy(dtype=float)
+    dt = np.diff(t)
+    if (dt <= 0).any():
+        i = int(np.argmax(dt <= 0))
+        raise LogError(path, f"time is not strictly increasing ({t[i]} then {t[i + 1]})", column="t", row=i + 2)
+    med = float(np.median(dt))
+    irregular = np.abs(dt - med) > 1e-3 * med + 1e-9
+    if irregular.any():
+        i = int(np.argmax(irregular))
+        raise LogError(path, f"irregular time step {dt[i]:.6g} s (median {med:.6g} s): constant-rate logs only",
+                       column="t", row=i + 2)
+
+
+def resample_40hz(frame: pd.DataFrame) -> pd.DataFrame:
+    """Linear resampling of every numeric column onto t0 + k * 25 ms (the log's span, end excluded if short)."""
+    t = frame["t"].to_numpy(dtype=float)
+    n = int(math.floor((t[-1] - t[0]) / DT + 1e-9)) + 1
+    tn = t[0] + DT * np.arange(n)
+    out = {"t": tn}
+    for c in frame.columns:
+        if c == "t":
+            continue
+        if pd.api.types.is_numeric_dtype(frame[c]):
+            out[c] = np.interp(tn, t, frame[c].to_numpy(dtype=float))
+    return pd.DataFrame(out)
+
+
+def read_log(path: str | os.PathLike, require: Iterable[str] = ESTIMATION_COLUMNS) -> LoggedTest:
+    """Read and validate one logged test (Parquet or CSV + sidecar); resample to 40 Hz with a notice."""
+    path = Path(path)
+    if path.suffix not in (".parquet", ".csv"):
+        raise LogError(path, "a logged test is a .parquet or .csv file")
+    frame = _read_table(path)
+    vehicle, test, meta = read_sidecar(sidecar_path(path))
+    validate_frame(frame, path, vehicle, require)
+    frame = frame.reset_index(drop=True)
+    dt = float(np.median(np.diff(frame["t"].to_numpy(dtype=float))))
+    if abs(dt - DT) > 1e-6:
+        warnings.warn(f"{path}: sampled at {1 / dt:.4g} Hz, resampled to 40 Hz", stacklevel=2)
+        frame = resample_40hz(frame)
+    return LoggedTest(frame=frame, vehicle=vehicle, test=test, metadata=meta, path=path)
+
+
+def _atomic_write_bytes(path: Path, payload: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(payload)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def sidecar_text(vehicle: Vehicle, test: Mapping[str, Any] | None = None,
+                 extra: Mapping[str, Any] | None = None) -> str:
+    doc: dict[str, Any] = dict(vehicle.sidecar())
+    overrides = vehicle._overrides
+    if overrides:
+        doc["simulator"] = {k: v for k, v in overrides.items() if v is not None}
+    if extra:
+        doc.update({k: v for k, v in extra.items() if k not in doc})
+    if test:
+        doc["test"] = {k: v for k, v in test.items() if v is not None}
+    return tomli_w.dumps(doc)
+
+
+def write_log(path: str | os.PathLike, frame: pd.DataFrame, vehicle: Vehicle,
+              test: Mapping[str, Any] | None = None, extra: Mapping[str, Any] | None = None) -> Path:
+    """Write ``<stem>.parquet`` and its sidecar atomically (each via a temporary file and a rename).
+
+    The sidecar is written first, so a Parquet file that exists always has its sidecar.
+    """
+    import io
+
+    path = Path(path)
+    if path.suffix != ".parquet":
+        raise ValueError(f"{path}: logged tests are written as .parquet")
+    buf = io.BytesIO()
+    frame.reset_index(drop=True).to_parquet(buf, index=False)
+    _atomic_write_bytes(sidecar_path(path), sidecar_text(vehicle, test, extra).encode("utf-8"))
+    _atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+def data_root() -> Path:
+    """The shipped data folder (``data/`` in the repository, ``velheal_data`` once installed)."""
+    return Path(str(resources.files("velheal_data")))
+
+
+def preset_names() -> list[str]:
+    return sorted(p.name.removesuffix(".vehicle.toml") for p in (data_root() / "vehicles").glob("*.vehicle.toml"))
+
+
+def load_vehicle(name_or_path: str | os.PathLike) -> Vehicle:
+    """A preset by key (``chevrolet_equinox``) or display name (``Chevrolet Equinox``), or a sidecar path."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" and p.exists():
+        return read_sidecar(p)[0]
+    key = str(name_or_path).strip().lower().replace(" ", "_").replace("-", "_")
+    f = data_root() / "vehicles" / f"{key}.vehicle.toml"
+    if not f.is_file():
+        raise LogError(str(name_or_path), f"no such vehicle preset; presets: {', '.join(preset_names())}",
+                       column="vehicle")
+    return read_sidecar(f)[0]
+
+
+__all__ = [
+    "LogError", "LoggedTest", "read_log", "write_log", "read_sidecar", "sidecar_path", "validate_frame",
+    "resample_40hz", "load_vehicle", "preset_names", "data_root", "DT", "SAMPLE_RATE_HZ", "WHEELS",
+    "OMEGA_COLUMNS", "ESTIMATION_COLUMNS", "REGEN_COLUMNS", "LOG_COLUMNS",
+]

@@ -1,0 +1,48 @@
+"""``velheal regen``: read and validate a logged test, regenerate it at several frictions, write the logs."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Iterable
+
+from models.logio import REGEN_COLUMNS, read_log, write_log
+from sim.regen import regenerate as simulate_regen
+from sim.simulator import StopConditions
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def regen_name(stem: str, mu: float) -> str:
+    return f"{stem}_mu{mu:g}.parquet"
+
+
+def regenerate(log: Path, mus: Iterable[float], out_dir: Path, stops: bool = True,
+               progress: bool = True) -> list[Path]:
+    """Write ``<stem>_mu<mu>.parquet`` (+ sidecar) per friction into ``out_dir``; returns the paths."""
+    mus = list(dict.fromkeys(float(m) for m in mus))
+    test = read_log(log, require=REGEN_COLUMNS)  # every check before anything is written
+    if progress:
+        print(f"regen {log.name}: {len(test.frame)} samples, {test.vehicle.name}, mu {mus}", flush=True)
+    results = simulate_regen(test, mus, StopConditions() if stops else StopConditions.none())
+    digest = file_sha256(log)
+    paths = []
+    for mu, res in zip(mus, results):
+        path = out_dir / regen_name(test.name, mu)
+        meta = {"maneuver": f"regeneration of {test.name}", "mu": mu, "source": "regen",
+                "source_log": log.name, "source_sha256": digest, "status": res.status,
+                "stop_reason": res.stop_reason}
+        if res.stop_reason:
+            meta["stop_time_s"] = res.stop_time_s
+        write_log(path, res.frame, test.vehicle, test=meta)
+        paths.append(path)
+        if progress:
+            end = f"stopped at {res.stop_time_s:.2f} s ({res.stop_reason})" if res.stop_reason else "complete"
+            print(f"  mu {mu:g}: {len(res.frame)} samples, {end} -> {path}", flush=True)
+    return paths

@@ -1,0 +1,185 @@
+"""The MuJoCo vehicle, composed with dm_control's ``mjcf`` from parts and compiled once.
+
+One vehicle is a chassis (sprung mass at the CG frame; attached to the arena by a free joint, so it rolls,
+pitches and transfers load), four wheel carriers on vertical slide joints (springs and dampers of the
+suspension; the anti-roll bars act in the tire kernel), front carriers steered by a hinge with a position
+servo, and spinning wheels with inertia. There is no MuJoCo contact: the tire kernel computes the normal load
+from a radial tire spring against the ground plane z = 0 and the Fiala forces, and applies them at the
+contact patch. Many vehicles can share one model (they do not interact); ``VehicleLayout`` holds the indices
+the kernel needs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.vehicle import Vehicle
+
+CORNERS = ("fl", "fr", "rl", "rr")
+STEER_SERVO_HZ = 25.0  # bandwidth of the steering position servo
+STEER_INERTIA_KGM2 = 0.6  # knuckle + wheel about the kingpin (armature of the steer hinge)
+
+
+def _mjcf():
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    from dm_control import mjcf
+
+    return mjcf
+
+
+def unloaded_radius_m(vehicle: Vehicle) -> tuple[float, float]:
+    """Free tire radius front/rear so that the static loaded radius equals R_e."""
+    k = vehicle.tire_vertical_stiffness_n_per_m
+    fz_f, fz_r = vehicle.static_wheel_load_n
+    return vehicle.wheel_radius_m + fz_f / k, vehicle.wheel_radius_m + fz_r / k
+
+
+def vehicle_part(vehicle: Vehicle, model_name: str = "vehicle"):
+    """The MJCF part of one vehicle (root body ``chassis``; attach it with a free joint)."""
+    mjcf = _mjcf()
+    root = mjcf.RootElement(model=model_name)
+    v = vehicle
+    m_u = v.unsprung_mass_kg
+    m_carrier, m_wheel = 0.6 * m_u, 0.4 * m_u
+    h = v.cg_height_m
+    r_e = v.wheel_radius_m
+    # sprung-mass CoM placed so that the whole vehicle's CG is the chassis frame origin
+    corners = v.corner_positions_m
+    m_s = v.sprung_mass_kg
+    com_x = -sum(m_u * x for x, _ in corners) / m_s
+    com_z = -(4 * m_u * (r_e - h)) / m_s
+    chassis = root.worldbody.add("body", name="chassis")
+    chassis.add("inertial", pos=[com_x, 0, com_z], mass=m_s,
+                diaginertia=[v.roll_inertia_kgm2, v.pitch_inertia_kgm2, v.chassis_yaw_inertia_kgm2])
+    L = v.wheelbase_m
+    chassis.add("geom", type="box", size=[0.5 * L + 0.4, 0.5 * v.track_m - 0.1, 0.25],
+                pos=[0.5 * (v.cg_to_front_m - v.cg_to_rear_m), 0, 0.1], rgba=[0.2, 0.4, 0.8, 0.6])
+    k_f, k_r = v.suspension_stiffness_n_per_m
+    c_f, c_r = v.suspension_damping_ns_per_m
+    fz_f, fz_r = v.static_wheel_load_n
+    omega = 2 * math.pi * STEER_SERVO_HZ
+    kp = STEER_INERTIA_KGM2 * omega ** 2
+    kv = 2 * 0.9 * STEER_INERTIA_KGM2 * omega
+    i_w = v.wheel_inertia_kgm2
+    for name, (x, y) in zip(CORNERS, corners):
+        front = name[0] == "f"
+        k, c = (k_f, c_f) if front else (k_r, c_r)
+        spring_force = (fz_f if front else fz_r) - m_u * 9.81  # what the spring carries at rest
+        carrier = chassis.add("body", name=f"carrier_{name}", pos=[x, y, r_e - h])
+        carrier.add("inertial", pos=[0, 0, 0], mass=m_carrier, diaginertia=[0.5, 0.5, 0.5])
+        # q > 0: the carrier moves up relative to the chassis (compression); springref sets the preload
+        carrier.add("joint", name=f"susp_{name}", type="slide", axis=[0, 0, 1], stiffness=k,
+                    springref=-spring_force / k, damping=c)
+        if front:
+            carrier.add("joint", name=f"steer_{name}", type="hinge", axis=[0, 0, 1],
+                        armature=STEER_INERTIA_KGM2)
+            root.actuator.add("position", name=f"steer_{name}", joint=f"steer_{name}", kp=kp, kv=kv,
+                              ctrlrange=[-1.0, 1.0], ctrllimited=True)
+        wheel = carrier.add("body", name=f"wheel_{name}")
+        wheel.add("inertial", pos=[0, 0, 0], mass=m_wheel, diaginertia=[0.5 * i_w, i_w, 0.5 * i_w])
+        wheel.add("joint", name=f"spin_{name}", type="hinge", axis=[0, 1, 0])
+        wheel.add("geom", type="cylinder", size=[r_e, 0.1], euler=[90, 0, 0], rgba=[0.1, 0.1, 0.1, 1])
+    return root
+
+
+def arena(timestep_s: float, n_vehicles: int) -> object:
+    mjcf = _mjcf()
+    root = mjcf.RootElement(model="velheal_arena")
+    root.option.timestep = timestep_s
+    root.option.integrator = "Euler"  # joint damping (incl. the wheel-spin damping we set) is implicit
+    root.option.flag.contact = "disable"
+    root.option.flag.constraint = "disable"
+    root.compiler.inertiafromgeom = "false"
+    root.worldbody.add("geom", type="plane", size=[0, 0, 1], rgba=[0.5, 0.5, 0.5, 1])
+    return root
+
+
+@dataclass(frozen=True)
+class VehicleLayout:
+    """Indices of each vehicle's bodies and dofs in the compiled model (arrays over vehicles x corners)."""
+
+    chassis_body: np.ndarray  # (n_veh,)
+    carrier_body: np.ndarray  # (n_veh, 4)
+    wheel_body: np.ndarray  # (n_veh, 4)
+    free_qpos: np.ndarray  # (n_veh,) address of the chassis free joint in qpos
+    free_dof: np.ndarray  # (n_veh,)
+    susp_dof: np.ndarray  # (n_veh, 4)
+    susp_qpos: np.ndarray  # (n_veh, 4)
+    steer_qpos: np.ndarray  # (n_veh, 4), -1 for rear corners
+    spin_dof: np.ndarray  # (n_veh, 4)
+    steer_dof: np.ndarray  # (n_veh, 4), -1 for rear corners
+    steer_act: np.ndarray  # (n_veh, 4), -1 for rear corners
+    qpos_range: np.ndarray  # (n_veh, 2) [start, end) in qpos
+    dof_range: np.ndarray  # (n_veh, 2) [start, end) in qvel
+
+
+def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 50.0):
+    """Compile one MuJoCo model holding ``vehicles`` side by side; returns (MjModel, MjData, VehicleLayout).
+
+    The model is composed with ``mjcf`` (one part per vehicle, attached under a free joint) and compiled
+    once; the simulator steps it with the raw ``mujoco`` API.
+    """
+    import mujoco
+
+    mjcf = _mjcf()
+    world = arena(timestep_s, len(vehicles))
+    free_names = []
+    for i, v in enumerate(vehicles):
+        frame = world.attach(vehicle_part(v, model_name=f"v{i}"))
+        frame.pos = [0.0, i * spacing_m, v.cg_height_m]
+        free_names.append(frame.add("freejoint", name="free").full_identifier)
+    physics = mjcf.Physics.from_mjcf_model(world)
+    model = physics.model.ptr
+    data = mujoco.MjData(model)
+    n = len(vehicles)
+
+    def body(i, name):
+        return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"v{i}/{name}")
+
+    def joint(i, name):
+        return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"v{i}/{name}")
+
+    def act(i, name):
+        return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"v{i}/{name}")
+
+    free_j = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name) for name in free_names]
+    if min(free_j) < 0:
+        raise RuntimeError("free joint of an attached vehicle not found")
+    layout = VehicleLayout(
+        chassis_body=np.array([body(i, "chassis") for i in range(n)], dtype=np.int64),
+        carrier_body=np.array([[body(i, f"carrier_{c}") for c in CORNERS] for i in range(n)], dtype=np.int64),
+        wheel_body=np.array([[body(i, f"wheel_{c}") for c in CORNERS] for i in range(n)], dtype=np.int64),
+        free_qpos=np.array([model.jnt_qposadr[j] for j in free_j], dtype=np.int64),
+        free_dof=np.array([model.jnt_dofadr[j] for j in free_j], dtype=np.int64),
+        susp_dof=np.array([[model.jnt_dofadr[joint(i, f"susp_{c}")] for c in CORNERS] for i in range(n)],
+                          dtype=np.int64),
+        susp_qpos=np.array([[model.jnt_qposadr[joint(i, f"susp_{c}")] for c in CORNERS] for i in range(n)],
+                           dtype=np.int64),
+        steer_qpos=np.array([[model.jnt_qposadr[joint(i, f"steer_{c}")] if c[0] == "f" else -1
+                              for c in CORNERS] for i in range(n)], dtype=np.int64),
+        spin_dof=np.array([[model.jnt_dofadr[joint(i, f"spin_{c}")] for c in CORNERS] for i in range(n)],
+                          dtype=np.int64),
+        steer_dof=np.array([[model.jnt_dofadr[joint(i, f"steer_{c}")] if c[0] == "f" else -1
+                             for c in CORNERS] for i in range(n)], dtype=np.int64),
+        steer_act=np.array([[act(i, f"steer_{c}") if c[0] == "f" else -1 for c in CORNERS]
+                            for i in range(n)], dtype=np.int64),
+        qpos_range=np.zeros((n, 2), dtype=np.int64),
+        dof_range=np.zeros((n, 2), dtype=np.int64),
+    )
+    # each vehicle's joints are contiguous (depth-first body order): free joint first
+    for i in range(n):
+        q0, d0 = layout.free_qpos[i], layout.free_dof[i]
+        q1 = layout.free_qpos[i + 1] if i + 1 < n else model.nq
+        d1 = layout.free_dof[i + 1] if i + 1 < n else model.nv
+        layout.qpos_range[i] = (q0, q1)
+        layout.dof_range[i] = (d0, d1)
+    mujoco.mj_forward(model, data)
+    return model, data, layout
+
+
+__all__ = ["build", "vehicle_part", "VehicleLayout", "CORNERS", "unloaded_radius_m"]
