@@ -76,6 +76,7 @@ C_VXT, C_TD, C_TB = C["vx_target"], C["drive_torque"], C["brake_torque"]
 
 OMEGA_EPS = 0.5  # rad/s: brake and rolling-resistance torques are linear below this spin rate
 RHO_AIR = 1.2  # kg/m^3
+TC_CAPACITY = 0.95  # TC/ABS cap the wheel torque at this share of the longitudinal force the tire has left
 G = 9.81
 
 
@@ -230,10 +231,14 @@ def run(mp, dp, n_steps, k_sample, dt, dt_in, xpos, xmat, xipos, cvel, subtree_c
                 if t_brake > vp[v, P_TBRAKE]:
                     t_brake = vp[v, P_TBRAKE]
                     saturated = -1.0
-            # conditional integration (anti-windup): hold the integral while saturated in the error's sense
+            # conditional integration (anti-windup): hold the integral while the torque limit, or in the
+            # previous step traction control / ABS, kept the demanded torque from the wheels
+            if saturated == 0.0:
+                saturated = vs[v, S_SAT]
             if not (saturated > 0.0 and e > 0.0) and not (saturated < 0.0 and e < 0.0):
                 vs[v, S_INT] += e * dt
-            vs[v, S_SAT] = saturated
+            applied_d = 0.0
+            applied_b = 0.0
             # --- tires -------------------------------------------------------------------------
             sc_i = idx[v, I_ROOT]
             scx, scy, scz = subtree_com[sc_i, 0], subtree_com[sc_i, 1], subtree_com[sc_i, 2]
@@ -278,6 +283,7 @@ def run(mp, dp, n_steps, k_sample, dt, dt_in, xpos, xmat, xipos, cvel, subtree_c
                 c_k = vp[v, P_CK] * fz / fz0
                 mu = _interp(inp, v, IN_MU + c, t, dt_in)
                 fx, fy, slope = _fiala(kappa, tan_a, fz, mu, c_k, c_a)
+                cap_sq = (mu * fz) ** 2
                 fwx_w = fx * fwx + fy * ltx
                 fwy_w = fx * fwy + fy * lty
                 # force at the contact patch -> force and moment at the wheel body's CoM
@@ -294,12 +300,22 @@ def run(mp, dp, n_steps, k_sample, dt, dt_in, xpos, xmat, xipos, cvel, subtree_c
                 share_d = (vp[v, P_DSPLIT] if front else 1.0 - vp[v, P_DSPLIT]) * 0.5
                 share_b = (vp[v, P_BSPLIT] if front else 1.0 - vp[v, P_BSPLIT]) * 0.5
                 td = t_drive * share_d
-                on, band = vp[v, P_SLIP_ON], vp[v, P_SLIP_BAND]
-                if vp[v, P_TC] > 0.0 and kappa > on:
-                    td *= max(0.0, 1.0 - (kappa - on) / band)
+                # TC and ABS act on the slip ratio relative to the tire's peak slip 3 mu F_z / C_kappa
+                kappa_sl = 3.0 * mu * fz / c_k if c_k > 0.0 else 1.0
+                on, band = vp[v, P_SLIP_ON] * kappa_sl, vp[v, P_SLIP_BAND] * kappa_sl
+                # ... and never ask for more torque than the friction circle leaves for F_x
+                fx_cap = TC_CAPACITY * math.sqrt(max(cap_sq - fy * fy, 0.0)) * r_e
+                if vp[v, P_TC] > 0.0:
+                    if kappa > on:
+                        td *= max(0.0, 1.0 - (kappa - on) / band)
+                    td = min(td, fx_cap)
                 tb = t_brake * share_b
-                if vp[v, P_ABS] > 0.0 and kappa < -on:
-                    tb *= max(0.0, 1.0 - (-kappa - on) / band)
+                if vp[v, P_ABS] > 0.0:
+                    if kappa < -on:
+                        tb *= max(0.0, 1.0 - (-kappa - on) / band)
+                    tb = min(tb, fx_cap)
+                applied_d += td
+                applied_b += tb
                 t_rr = vp[v, P_FRR] * fz * r_e
                 d_tire = r_e * r_e * c_k * slope / den
                 lin = tb + t_rr
@@ -321,6 +337,11 @@ def run(mp, dp, n_steps, k_sample, dt, dt_in, xpos, xmat, xipos, cvel, subtree_c
                     out[v, row, C_FX + c] = fx
                     out[v, row, C_FY + c] = fy
                     out[v, row, C_MU + c] = mu
+            vs[v, S_SAT] = 0.0
+            if t_drive > 0.0 and applied_d < 0.95 * t_drive:
+                vs[v, S_SAT] = 1.0
+            elif t_brake > 0.0 and applied_b < 0.95 * t_brake:
+                vs[v, S_SAT] = -1.0
             # anti-roll bars on the suspension travel difference
             for ax_i in range(2):
                 ql = qpos[idx[v, I_SUSP_QPOS + 2 * ax_i]]

@@ -88,8 +88,8 @@ class DriverSettings:
     kd: float = 0.05
     traction_control: bool = True
     abs: bool = True
-    slip_on: float = 0.08  # slip ratio at which TC/ABS start to cut torque
-    slip_band: float = 0.08  # ... and the band over which they cut it to zero
+    slip_on: float = 0.7  # TC/ABS start to cut torque at this fraction of the peak slip 3 mu F_z / C_kappa
+    slip_band: float = 0.5  # ... and have cut it to zero this fraction of the peak slip later
     steer_rate_limit_deg_s: float | None = None  # at the steering wheel
 
 

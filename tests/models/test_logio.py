@@ -1,0 +1,168 @@
+"""The logged-test format: what is refused, with file, column and row named; round trips."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from models.logio import LogError, load_vehicle, read_log, read_sidecar, write_log
+from models.vehicle import Vehicle, VehicleError
+
+SIDECAR = """name = "Test car"
+mass_kg = 1500.0
+yaw_inertia_kgm2 = 2500.0
+wheel_radius_m = 0.32
+cg_to_front_m = 1.2
+cg_to_rear_m = 1.5
+track_m = 1.55
+steering_ratio = 16.0
+
+[test]
+maneuver = "step steer"
+mu = 0.8
+"""
+
+
+def _frame(n=80):
+    t = np.arange(n) * 0.025
+    r = 0.1 * np.sin(t)
+    return pd.DataFrame({"t": t, "swa": 0.5 * np.sin(t), "omega_fl": 60.0 + 0 * t, "omega_fr": 60.0 + 0 * t,
+                         "omega_rl": 60.0 + 0 * t, "omega_rr": 60.0 + 0 * t, "ax": 0 * t, "ay": 20 * r,
+                         "yaw_rate": r, "vx": 19.2 + 0 * t, "vy": 0.01 * r})
+
+
+def _write(tmp_path, frame, sidecar=SIDECAR, name="run7", fmt="parquet"):
+    p = tmp_path / f"{name}.{fmt}"
+    if fmt == "csv":
+        frame.to_csv(p, index=False)
+    else:
+        frame.to_parquet(p, index=False)
+    if sidecar is not None:
+        (tmp_path / f"{name}.vehicle.toml").write_text(sidecar)
+    return p
+
+
+def test_reads_a_valid_log_and_its_sidecar(tmp_path):
+    test = read_log(_write(tmp_path, _frame()))
+    assert len(test.frame) == 80 and test.vehicle.mass_kg == 1500.0 and test.mu == 0.8
+    assert test.test["maneuver"] == "step steer"
+
+
+def test_csv_is_accepted_on_input(tmp_path):
+    test = read_log(_write(tmp_path, _frame(), fmt="csv"))
+    assert test.frame.shape[0] == 80
+
+
+# columns: how the frame is broken, column named in the error, row named (1-based data row)
+BAD_FRAMES = [
+    (lambda f: f.drop(columns="yaw_rate"), "yaw_rate", None),
+    (lambda f: f.assign(ay=f.ay.where(f.index != 11, np.nan)), "ay", 12),
+    (lambda f: f.assign(swa=f.swa.where(f.index != 5, 20.0)), "swa", 6),  # degrees for radians
+    (lambda f: f.assign(vx=f.vx * 3.6 * 2), "vx", 1),  # kph for m/s, fast
+    (lambda f: f.assign(ax=f.ax.where(f.index != 30, 80.0)), "ax", 31),
+    (lambda f: f.assign(t=f.t.where(f.index != 40, f.t[38])), "t", 41),
+    (lambda f: f.assign(omega_rr=f.omega_rr * 60 / (2 * math.pi) * 10), "omega_rr", 1),  # rpm-like
+]
+
+
+@pytest.mark.parametrize("breaker,column,row", BAD_FRAMES)
+def test_bad_frames_are_refused_naming_file_column_and_row(tmp_path, breaker, column, row):
+    p = _write(tmp_path, breaker(_frame()))
+    with pytest.raises(LogError) as err:
+        read_log(p)
+    assert err.value.column == column and err.value.row == row
+    assert str(p) in str(err.value) and f"'{column}'" in str(err.value)
+
+
+def test_irregular_time_steps_are_refused(tmp_path):
+    f = _frame()
+    f.loc[50:, "t"] += 0.01
+    with pytest.raises(LogError, match="irregular"):
+        read_log(_write(tmp_path, f))
+
+
+def test_other_constant_rate_is_resampled_to_40hz(tmp_path):
+    f = _frame(200)
+    f["t"] = np.arange(200) * 0.01
+    with pytest.warns(UserWarning, match="resampled to 40 Hz"):
+        test = read_log(_write(tmp_path, f))
+    assert np.allclose(np.diff(test.frame.t), 0.025)
+
+
+def test_missing_sidecar_is_refused(tmp_path):
+    with pytest.raises(LogError, match="sidecar vehicle file is missing"):
+        read_log(_write(tmp_path, _frame(), sidecar=None))
+
+
+@pytest.mark.parametrize("field", ["mass_kg", "steering_ratio", "track_m"])
+def test_missing_or_invalid_vehicle_field_is_named(tmp_path, field):
+    missing = "\n".join(l for l in SIDECAR.splitlines() if not l.startswith(field))
+    with pytest.raises(LogError) as err:
+        read_log(_write(tmp_path, _frame(), sidecar=missing))
+    assert err.value.column == field
+    invalid = SIDECAR.replace(f"{field} = ", f"{field} = -")
+    with pytest.raises(LogError) as err:
+        read_log(_write(tmp_path, _frame(), sidecar=invalid, name="b"))
+    assert err.value.column == field
+
+
+def test_unreadable_sidecar_is_refused(tmp_path):
+    with pytest.raises(LogError, match="unreadable"):
+        read_log(_write(tmp_path, _frame(), sidecar="mass_kg = = 3"))
+
+
+def test_write_then_read_round_trips(tmp_path):
+    v = Vehicle.from_mapping({"name": "X", "mass_kg": 1500, "yaw_inertia_kgm2": 2500, "wheel_radius_m": 0.32,
+                              "cg_to_front_m": 1.2, "cg_to_rear_m": 1.5, "track_m": 1.55, "steering_ratio": 16})
+    p = write_log(tmp_path / "out" / "x.parquet", _frame(), v, test={"mu": 0.5})
+    back = read_log(p)
+    pd.testing.assert_frame_equal(back.frame, _frame())
+    assert back.vehicle == v and back.mu == 0.5
+    assert not list((tmp_path / "out").glob(".*tmp"))
+
+
+def test_presets_carry_table_6_1_exactly():
+    # columns: preset, mass, I_z, R_e, a, b, T_w, steering ratio (thesis Table 6.1)
+    table = [("e_class", 1860, 2687, 0.40, 1.18, 1.77, 1.57, 20.05),
+             ("d_class", 1530, 2355, 0.33, 1.11, 1.67, 1.55, 17.41),
+             ("chevrolet_equinox", 2270, 4605, 0.34, 1.42, 1.44, 1.62, 17.40),
+             ("c_class", 1830, 3234, 0.33, 1.40, 1.65, 1.60, 17.61),
+             ("cadillac_escalade", 2444, 4183, 0.40, 1.45, 1.49, 1.75, 17.77),
+             ("c_class_hatchback", 1413, 1537, 0.33, 1.01, 1.89, 1.67, 17.97)]
+    for key, m, iz, re_, a, b, tw, sr in table:
+        v = load_vehicle(key)
+        assert (v.mass_kg, v.yaw_inertia_kgm2, v.wheel_radius_m, v.cg_to_front_m, v.cg_to_rear_m, v.track_m,
+                v.steering_ratio) == (m, iz, re_, a, b, tw, sr)
+
+
+def test_vehicle_from_eight_numbers_derives_everything():
+    v = read_sidecar_from_text(SIDECAR)
+    optional = {"steer_rate_limit_rad_s"}  # off unless asked for
+    for k, val in v.assumptions().items():
+        assert k in optional or val is not None, k
+    assert v.sprung_mass_kg < v.mass_kg and v.c_alpha_front_n_per_rad > 0
+
+
+def read_sidecar_from_text(text, tmp=None):
+    import tempfile
+    from pathlib import Path
+
+    d = Path(tempfile.mkdtemp())
+    (d / "v.vehicle.toml").write_text(text)
+    return read_sidecar(d / "v.vehicle.toml")[0]
+
+
+# columns: field, impossible value
+IMPOSSIBLE = [("mass_kg", 0.0), ("yaw_inertia_kgm2", -1.0), ("steering_ratio", 1.0), ("wheel_radius_m", 3.0),
+              ("cg_to_front_m", float("nan"))]
+
+
+@pytest.mark.parametrize("field,value", IMPOSSIBLE)
+def test_impossible_vehicle_values_are_refused(field, value):
+    data = {"name": "X", "mass_kg": 1500, "yaw_inertia_kgm2": 2500, "wheel_radius_m": 0.32,
+            "cg_to_front_m": 1.2, "cg_to_rear_m": 1.5, "track_m": 1.55, "steering_ratio": 16}
+    data[field] = value
+    with pytest.raises(VehicleError) as err:
+        Vehicle.from_mapping(data)
+    assert err.value.field == field

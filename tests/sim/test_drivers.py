@@ -1,0 +1,73 @@
+"""Speed tracking of a logged profile and the maneuver specs."""
+
+import numpy as np
+import pytest
+
+from models.logio import load_vehicle, preset_names
+from sim import maneuvers as M
+from sim.simulator import Road, Run, simulate
+
+
+def _logged_profile():
+    """A 40 Hz 'logged' test: 20 -> 100 -> 20 kph at 1.5 / 4 m/s^2 with mild sine steering and speed ripple."""
+    m = M.accel_brake(20, 100, 1.5, 4.0, swa_deg=10, steer_freq_hz=0.3)
+    t = np.arange(0.0, m.duration_s, 0.025)
+    vx = m.vx(t) + 0.3 * np.sin(2 * np.pi * 0.2 * t)
+    return t, vx, M.replay(t, m.swa(t), vx)
+
+
+# columns: preset, road friction
+TRACKING_CASES = [(p, mu) for p in preset_names() for mu in (0.5, 0.9)]
+
+
+@pytest.mark.parametrize("preset,mu", TRACKING_CASES)
+def test_pid_tracks_a_logged_speed_profile_within_half_a_kph(preset, mu):
+    t, vx, man = _logged_profile()
+    res = simulate(Run(load_vehicle(preset), man, Road.uniform(mu)))
+    err_kph = (res.frame.vx.to_numpy() - np.interp(res.frame.t, t, vx)) * 3.6
+    assert res.status == "ok"
+    assert np.sqrt(np.mean(err_kph ** 2)) <= 0.5
+
+
+def test_unreachable_acceleration_on_ice_is_friction_limited_without_windup():
+    """Demand 20 -> 40 kph in 1 s on mu 0.15 (FWD): TC keeps the slip near the peak, the car accelerates at
+    about mu g times the front axle's load share, and reaches 40 kph without the overshoot a wound-up integral
+    would cause."""
+    v = load_vehicle("d_class")
+    man = M.Maneuver("ice launch", M.NoSteer(), M.SpeedPoints((0, 1, 2, 20), (20, 20, 40, 40)), 20.0)
+    res = simulate(Run(v, man, Road.uniform(0.15)))
+    f = res.frame
+    launch = f[(f.t > 2.0) & (f.vx < 38 / 3.6)]
+    # TC uses 95 % of the front tires' capacity; rolling resistance takes f_r g
+    a_limit = 0.95 * 0.15 * 9.81 * v.cg_to_rear_m / v.wheelbase_m - v.rolling_resistance * 9.81
+    assert np.gradient(launch.vx, launch.t).mean() == pytest.approx(a_limit, rel=0.15)
+    kappa_sl = 3 * 0.15 / 21.687  # 3 mu F_z / C_kappa with C_kappa = PKX1 F_z
+    assert np.percentile(launch.kappa_fl, 95) <= 1.3 * kappa_sl
+    assert f.vx.max() <= 40 / 3.6 + 1 / 3.6
+
+
+def test_flick_profile_counter_steers_beyond_the_first_step():
+    f = M.Flick(swa_deg=100, counter_ratio=1.5, hold_s=0.8, ramp_s=0.2, t_start_s=1.0)
+    t = np.linspace(0, 4, 4001)
+    swa = np.degrees(f.swa(t))
+    assert swa.max() == pytest.approx(100, abs=1e-6)
+    assert swa.min() == pytest.approx(-150, abs=1e-6)
+    assert t[np.argmax(swa)] < t[np.argmin(swa)]
+
+
+def test_acceleration_in_turn_ramps_from_10_to_150_kph_at_its_slope():
+    m = M.acceleration_in_turn(swa_deg=60, slope_mps2=2.0)
+    t = np.linspace(0, m.duration_s, 2001)
+    v = m.vx(t) * 3.6
+    assert v[0] == pytest.approx(10) and v[-1] == pytest.approx(150)
+    slope = np.gradient(m.vx(t), t)
+    assert slope.max() == pytest.approx(2.0, rel=1e-6)
+    assert np.degrees(m.swa(t[-1])) == pytest.approx(60)
+
+
+def test_double_lane_change_is_two_opposite_sine_periods():
+    m = M.lane_change(80, 60.0, double=True, period_s=2.0)
+    t = np.linspace(0, m.duration_s, 5001)
+    swa = m.swa(t)
+    assert abs(np.trapezoid(swa, t)) < 1e-3  # returns to the original lane heading
+    assert np.degrees(swa.max()) == pytest.approx(60, rel=1e-3)
