@@ -21,6 +21,7 @@ G = 9.81  # m/s^2
 PKY1 = 21.92
 PKY2 = 2.0127
 PKX1 = 21.687
+PACEJKA_FZ0_N = 4000.0  # that tire's nominal load; heavier cars get a larger tire (Fz0 = mean static load)
 
 SIDECAR_FIELDS = (
     "mass_kg",
@@ -69,7 +70,7 @@ class Vehicle:
     c_alpha_front_n_per_rad: float | None = None  # per tire at static load, Pacejka MF load curve
     c_alpha_rear_n_per_rad: float | None = None
     c_kappa_n: float | None = None  # longitudinal slip stiffness per tire, PKX1 * mean static load
-    tire_nominal_load_n: float | None = None  # Fz0: the tire is sized to the mean static wheel load
+    tire_nominal_load_n: float | None = None  # Fz0: max(4000 N, mean static wheel load), see PACEJKA_FZ0_N
     tire_vertical_stiffness_n_per_m: float = 220e3  # radial passenger-car tire
     tire_vertical_damping_ns_per_m: float = 400.0
     ride_frequency_front_hz: float = 1.3  # typical passenger-car ride frequencies
@@ -118,7 +119,7 @@ class Vehicle:
             set_("wheel_inertia_kgm2", 0.4 * self.unsprung_mass_kg * (0.8 * self.wheel_radius_m) ** 2)
         fz_f, fz_r = self.static_wheel_load_n
         if self.tire_nominal_load_n is None:
-            set_("tire_nominal_load_n", 0.5 * (fz_f + fz_r))
+            set_("tire_nominal_load_n", max(PACEJKA_FZ0_N, 0.5 * (fz_f + fz_r)))
         if self.c_alpha_front_n_per_rad is None:
             set_("c_alpha_front_n_per_rad", cornering_stiffness(fz_f, self.tire_nominal_load_n))
         if self.c_alpha_rear_n_per_rad is None:
