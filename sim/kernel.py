@@ -387,3 +387,10 @@ def run(mp, dp, n_steps, k_sample, dt, dt_in, xpos, xmat, xipos, cvel, subtree_c
                 o[C_TB] = t_brake
                 vs[v, S_NOUT] = row + 1
         _mj_step2(mp, dp)
+        alive = False
+        for v in range(n_veh):
+            if vs[v, S_STOPPED] == 0.0:
+                alive = True
+                break
+        if not alive:
+            break

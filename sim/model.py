@@ -11,6 +11,7 @@ the kernel needs.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -119,11 +120,23 @@ class VehicleLayout:
 
 
 def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 50.0):
-    """Compile one MuJoCo model holding ``vehicles`` side by side; returns (MjModel, MjData, VehicleLayout).
+    """One MuJoCo model holding ``vehicles`` side by side; returns (MjModel, fresh MjData, VehicleLayout).
 
-    The model is composed with ``mjcf`` (one part per vehicle, attached under a free joint) and compiled
-    once; the simulator steps it with the raw ``mujoco`` API.
+    The model is composed with ``mjcf`` (one part per vehicle, attached under a free joint) and compiled once
+    per set of vehicles and step (cached per process); the simulator steps it with the raw ``mujoco`` API.
+    Fields the step loop changes (``dof_damping``) are restored on every call.
     """
+    import mujoco
+
+    model, layout, damping0 = _compiled(tuple(vehicles), float(timestep_s), float(spacing_m))
+    model.dof_damping[:] = damping0
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    return model, data, layout
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
     import mujoco
 
     mjcf = _mjcf()
@@ -135,7 +148,6 @@ def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 50.0):
         free_names.append(frame.add("freejoint", name="free").full_identifier)
     physics = mjcf.Physics.from_mjcf_model(world)
     model = physics.model.ptr
-    data = mujoco.MjData(model)
     n = len(vehicles)
 
     def body(i, name):
@@ -178,8 +190,7 @@ def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 50.0):
         d1 = layout.free_dof[i + 1] if i + 1 < n else model.nv
         layout.qpos_range[i] = (q0, q1)
         layout.dof_range[i] = (d0, d1)
-    mujoco.mj_forward(model, data)
-    return model, data, layout
+    return model, layout, model.dof_damping.copy()
 
 
 __all__ = ["build", "vehicle_part", "VehicleLayout", "CORNERS", "unloaded_radius_m"]

@@ -22,7 +22,7 @@ from . import kernel as K
 from .maneuvers import KPH, Maneuver
 from .model import build, unloaded_radius_m
 
-PHYSICS_DT_S = 0.0025  # 400 Hz: stable in flicks and at standstill with V_REG_MPS = 1 m/s (see tests)
+PHYSICS_DT_S = 0.0025  # 400 Hz: converged in flicks, on ice and at standstill (5 ms is not; see benchmarks)
 INPUT_DT_S = 0.005  # inputs are tabulated at 200 Hz and interpolated linearly inside the loop
 SAMPLE_DT_S = 0.025  # 40 Hz output, as the logged-test format
 

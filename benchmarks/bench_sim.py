@@ -1,0 +1,76 @@
+"""Simulator speed: one vehicle, many vehicles on two processes, against a plain-Python reference integrator.
+
+Run: ``.venv/bin/python benchmarks/bench_sim.py``. Figures are ratios measured in the same run (the machine is
+noisy); targets from issue 2: >= 150x real time for one vehicle, >= 600 vehicle-seconds per second in all.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import numpy as np  # noqa: E402
+
+from models.logio import load_vehicle, preset_names  # noqa: E402
+from models.planar import simulate_planar  # noqa: E402
+from sim import maneuvers as M  # noqa: E402
+from sim.simulator import PHYSICS_DT_S, Road, Run, StopConditions, simulate  # noqa: E402
+
+BATCH = 8
+
+
+def _runs(n: int) -> list[Run]:
+    presets = preset_names()
+    out = []
+    for i in range(n):
+        v = load_vehicle(presets[i % len(presets)])
+        man = M.flick(40 + 20 * (i % 4), 60 + 10 * (i % 7)) if i % 2 else M.slalom(60 + 5 * (i % 5), 40.0)
+        out.append(Run(v, man, Road.uniform(0.4 + 0.1 * (i % 6)), StopConditions(), name=f"b{i}"))
+    return out
+
+
+def _batch_job(seed: int) -> float:
+    runs = _runs(BATCH * (seed + 1))[BATCH * seed:]
+    res = simulate(runs)
+    return float(sum(len(r.frame) * 0.025 for r in res))
+
+
+def main() -> None:
+    v = load_vehicle("chevrolet_equinox")
+    simulate(Run(v, M.straight(80, 1.0)))  # compile / load the cached kernel
+    man = M.slalom(80, 40.0, 0.5, 28)  # 60 s
+    t = time.perf_counter()
+    res = simulate(Run(v, man, Road.uniform(0.9)))
+    wall = time.perf_counter() - t
+    sim_s = len(res.frame) * 0.025
+    single = sim_s / wall
+
+    f = res.frame[res.frame.t < 10.0]
+    t = time.perf_counter()
+    simulate_planar(v, f.t.to_numpy(), f.swa.to_numpy(), 0.9, 80 / 3.6)
+    ref = 10.0 / (time.perf_counter() - t)
+
+    n_jobs = 8
+    with ProcessPoolExecutor(2) as pool:
+        list(pool.map(_batch_job, range(2)))  # warm the workers
+        t = time.perf_counter()
+        veh_s = sum(pool.map(_batch_job, range(n_jobs)))
+        wall_agg = time.perf_counter() - t
+    aggregate = veh_s / wall_agg
+
+    print(f"physics step {PHYSICS_DT_S * 1e3:.2f} ms, {os.cpu_count()} cores")
+    print(f"{'case':52s} {'figure':>14s} {'target':>8s}")
+    print(f"{'one vehicle, 60 s slalom (x real time)':52s} {single:14.0f} {'>=150':>8s}")
+    print(f"{'plain-Python reference: planar two-track, solve_ivp':52s} {ref:14.1f}")
+    print(f"{'  ratio MuJoCo kernel / reference':52s} {single / ref:14.0f}")
+    print(f"{f'{n_jobs} batches of {BATCH} harsh runs, 2 processes (veh-s/s)':52s} {aggregate:14.0f} {'>=600':>8s}")
+    print(f"{'  vehicle-seconds simulated':52s} {veh_s:14.0f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""``velheal regen``: one logged test per friction value, bad input refused with exit 2 and nothing written."""
+
+import hashlib
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from models.logio import read_log, write_log
+from pipelines.cli import main
+from sim import maneuvers as M
+from sim.simulator import Road, Run, simulate
+
+
+@pytest.fixture(scope="module")
+def logged(tmp_path_factory):
+    from models.logio import load_vehicle
+
+    v = load_vehicle("d_class")
+    res = simulate(Run(v, M.lane_change(60, 90.0, double=False), Road.uniform(0.8)))
+    d = tmp_path_factory.mktemp("log")
+    return write_log(d / "slc60.parquet", res.frame, v, test={"mu": 0.8})
+
+
+def _digest(folder):
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
+
+
+def test_regen_writes_one_log_per_mu_with_the_mu_in_the_name(logged, tmp_path, capsys):
+    out = tmp_path / "regen"
+    assert main(["regen", str(logged), "--mu", "0.3", "--mu", "0.9", "--out", str(out), "--quiet"]) == 0
+    names = sorted(p.name for p in out.glob("*.parquet"))
+    assert names == ["slc60_mu0.3.parquet", "slc60_mu0.9.parquet"]
+    low, high = (read_log(out / n, require=["vx", "vy"]) for n in names)
+    assert low.mu == 0.3 and high.mu == 0.9 and low.test["source"] == "regen"
+    # swa applied directly, vx tracked
+    orig = read_log(logged).frame
+    np.testing.assert_allclose(high.frame.swa.to_numpy(), orig.swa.to_numpy()[: len(high.frame)], atol=1e-9)
+    assert np.sqrt(np.mean((high.frame.vx.to_numpy() - orig.vx.to_numpy()) ** 2)) * 3.6 < 0.5
+    # low friction saturates: less lateral acceleration than on the high-friction road
+    assert low.frame.ay.abs().max() <= 0.3 * 9.81 * 1.05
+    assert high.frame.ay.abs().max() > 1.5 * 0.3 * 9.81
+
+
+def test_regen_default_frictions_are_the_thesis_list(logged, tmp_path):
+    out = tmp_path / "r"
+    assert main(["regen", str(logged), "--out", str(out), "--quiet"]) == 0
+    assert sorted(p.name for p in out.glob("*.parquet")) == [f"slc60_mu{m}.parquet" for m in ("0.3", "0.5", "0.7", "0.9")]
+
+
+def test_regen_is_deterministic_to_the_byte(logged, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        assert main(["regen", str(logged), "--mu", "0.5", "--out", str(d), "--quiet"]) == 0
+    assert _digest(a) == _digest(b)
+
+
+def _broken(tmp_path, logged, change):
+    frame = pd.read_parquet(logged)
+    frame = change(frame)
+    p = tmp_path / "bad.parquet"
+    frame.to_parquet(p, index=False)
+    (tmp_path / "bad.vehicle.toml").write_text(logged.with_name("slc60.vehicle.toml").read_text())
+    return p
+
+
+# columns: how the log is broken, text the error must contain
+BAD_LOGS = [
+    (lambda f: f.drop(columns="vx"), "column 'vx'"),
+    (lambda f: f.assign(swa=np.degrees(f.swa) * 10), "column 'swa'"),
+    (lambda f: f.assign(vx=f.vx.where(f.index != 7, np.inf)), "row 8"),
+]
+
+
+@pytest.mark.parametrize("change,message", BAD_LOGS)
+def test_bad_log_exits_2_naming_the_fault_and_writes_nothing(logged, tmp_path, capsys, change, message):
+    bad = _broken(tmp_path, logged, change)
+    out = tmp_path / "out"
+    assert main(["regen", str(bad), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "bad.parquet" in err
+    assert not out.exists()
+
+
+def test_missing_log_and_bad_mu_exit_2(logged, tmp_path, capsys):
+    assert main(["regen", str(tmp_path / "nope.parquet"), "--out", str(tmp_path / "o")]) == 2
+    assert "file is missing" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["regen", str(logged), "--mu", "abc", "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2
+    assert not (tmp_path / "o").exists()
