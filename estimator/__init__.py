@@ -1,0 +1,18 @@
+"""Vehicle velocity estimation with local kernel methods (Nadaraya–Watson and local GPR) on a reference store.
+
+Stands alone: depends on no other velheal package. See :class:`KernelEstimator` and :class:`ReferenceStore`.
+"""
+
+from .core import EstimatorSettings, EstimatorStream, KernelEstimator, StepResult, preset
+from .features import FEATURE_SETS, FeatureSet, VehicleConstants, compute_features, get_feature_set
+from .gpr import GPRSettings
+from .metrics import evaluate
+from .nw import NWSettings
+from .selection import SelectionSettings
+from .store import ReferenceStore, StoreError
+
+__all__ = [
+    "KernelEstimator", "EstimatorStream", "EstimatorSettings", "StepResult", "preset",
+    "VehicleConstants", "FeatureSet", "FEATURE_SETS", "compute_features", "get_feature_set",
+    "SelectionSettings", "NWSettings", "GPRSettings", "ReferenceStore", "StoreError", "evaluate",
+]

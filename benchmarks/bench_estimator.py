@@ -1,0 +1,125 @@
+"""Per-estimate cost of the streaming estimators on a 40 000-row store, lateral (kinematic_vy) feature set.
+
+Each figure is set against a naive implementation run here on the same store and samples: scipy cKDTree
+neighbours with numpy Nadaraya–Watson, and scikit-learn's GaussianProcessRegressor fitted per point.
+Run: .venv/bin/python benchmarks/bench_estimator.py
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.spatial import cKDTree
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+from estimator import KernelEstimator, ReferenceStore, compute_features
+from estimator.synthetic import THESIS_VEHICLES, maneuver_library
+
+STORE_ROWS = 40_000
+SEED = 0
+
+
+def build_store() -> tuple[ReferenceStore, pd.DataFrame, object]:
+    frames, vehicles, names = [], [], []
+    for i, v in enumerate(THESIS_VEHICLES.values()):
+        for name, df in maneuver_library(v, noise=1.0, seed=i, speeds_mps=(10.0, 20.0, 30.0), duration_s=6.0):
+            frames.append(df)
+            vehicles.append(v)
+            names.append(name)
+    rows = pd.concat([ReferenceStore.rows_of(df, v, test=n) for df, v, n in zip(frames, vehicles, names)],
+                     ignore_index=True)
+    keep = np.sort(np.random.default_rng(SEED).choice(len(rows), STORE_ROWS, replace=False))
+    store = ReferenceStore.from_rows(rows.iloc[keep], rows_before=len(rows), variants=("pearson", "pearson_abs"))
+    v = THESIS_VEHICLES["C-class"]
+    test = maneuver_library(v, kinds=("lane_change",), speeds_mps=(18.0,), amplitudes_rad=(1.2,), noise=1.0,
+                            seed=99, duration_s=10.0)[0][1]
+    return store, test, v
+
+
+def per_estimate_ms(est: KernelEstimator, df: pd.DataFrame, vehicle, n: int) -> float:
+    rows = df.iloc[:n].to_dict("records")
+    stream = est.stream(vehicle)
+    for row in rows[:5]:
+        stream.step(row)  # numba compilation and caches
+    stream = est.stream(vehicle)
+    started = time.perf_counter()
+    for row in rows:
+        stream.step(row)
+    return 1e3 * (time.perf_counter() - started) / len(rows)
+
+
+def naive_queries(est: KernelEstimator, df: pd.DataFrame, vehicle) -> np.ndarray:
+    X = compute_features(df, vehicle, est.feature_set, u=df["vx"]).to_numpy()
+    return est.selector_.scaled(X)
+
+
+def naive_nw_ms(est: KernelEstimator, Zq: np.ndarray) -> float:
+    tree = cKDTree(est.selector_.Z)
+    y = est.y_
+    started = time.perf_counter()
+    for z in Zq:
+        d, i = tree.query(z, 400)
+        h = np.median(d)
+        w = np.exp(-0.5 * (d / h) ** 2)
+        float(w @ y[i] / w.sum())
+    return 1e3 * (time.perf_counter() - started) / len(Zq)
+
+
+def naive_gpr_ms(est: KernelEstimator, Zq: np.ndarray, optimise: bool) -> float:
+    tree = cKDTree(est.selector_.Z)
+    Z, y = est.selector_.Z, est.y_
+    kernel = ConstantKernel() * RBF() + WhiteKernel()
+    started = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        for z in Zq:
+            _, i = tree.query(z, 30)
+            gp = GaussianProcessRegressor(kernel, normalize_y=True, optimizer="fmin_l_bfgs_b" if optimise else None)
+            gp.fit(Z[i], y[i]).predict(z[None], return_std=True)
+    return 1e3 * (time.perf_counter() - started) / len(Zq)
+
+
+def load_seconds(store: ReferenceStore) -> float:
+    big = pd.concat([store.table] * 8, ignore_index=True).iloc[:300_000]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = ReferenceStore.from_rows(big, list(store.feature_sets.values()), variants=("pearson",)).write(
+            Path(tmp) / "big")
+        started = time.perf_counter()
+        ReferenceStore.load(path)
+        return time.perf_counter() - started
+
+
+def main() -> None:
+    t0 = time.perf_counter()
+    store, test, vehicle = build_store()
+    print(f"store: {len(store)} rows (from {store.manifest['rows_before_reduction']}), built in "
+          f"{time.perf_counter() - t0:.1f} s; test log {len(test)} samples")
+    nw = KernelEstimator("vy", "nw", speed="log").fit(store)
+    nw_chain = KernelEstimator("vy", "nw").fit(store)
+    gpr_fast = KernelEstimator("vy", "gpr", speed="log", hyperparameters="fast").fit(store)
+    gpr_full = KernelEstimator("vy", "gpr", speed="log").fit(store)
+    Zq = naive_queries(nw, test, vehicle)
+    rows = [
+        ("NW streaming (u from log)", per_estimate_ms(nw, test, vehicle, 400), naive_nw_ms(nw, Zq), 0.1),
+        ("NW streaming (u from NW vx estimator)", per_estimate_ms(nw_chain, test, vehicle, 400), 2 * naive_nw_ms(nw, Zq),
+         None),
+        ("GPR fast (hyperparameters per store)", per_estimate_ms(gpr_fast, test, vehicle, 400),
+         naive_gpr_ms(gpr_fast, Zq[:100], optimise=False), 0.5),
+        ("GPR hyperparameters per estimate", per_estimate_ms(gpr_full, test, vehicle, 200),
+         naive_gpr_ms(gpr_full, Zq[:60], optimise=True), 5.0),
+    ]
+    print(f"\n{'estimator':42s} {'ms/estimate':>11s} {'naive ms':>9s} {'speed-up':>8s} {'target ms':>9s}")
+    for name, ms, naive, target in rows:
+        print(f"{name:42s} {ms:11.3f} {naive:9.3f} {naive / ms:8.1f} {'' if target is None else target:>9}")
+    print(f"\nload of a 300 000-row store: {load_seconds(store):.2f} s (target < 2 s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,316 @@
+"""The kernel velocity estimator: scikit-learn shaped, with a 40 Hz streaming twin that reproduces it exactly.
+
+``KernelEstimator(target, method, config, **overrides)`` freezes its settings; ``fit(store)`` prepares the
+selector; ``predict(df, vehicle)`` runs a fresh :class:`EstimatorStream` over the rows, so batch and
+streaming results are the same floating-point numbers.
+
+Recursion guard (``guard='clip_rate'``): the previous-v_y value fed back as a feature is the estimate clipped
+to the store's target range and rate-limited to ``guard_rate_mps2 * dt`` per step (|v_dot| of a car stays far
+below 15 m/s^2 outside a crash); the reported estimate itself is not altered.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+import pandas as pd
+
+from .features import DEFAULT_SETS, DT_S, THESIS_SETS, FeatureStream, VehicleConstants, get_feature_set
+from .gpr import Z95, GPRSettings, between_group_variance, fit_global_hyperparameters, gpr_predict
+from .nw import NWSettings, bandwidth, nw_from_distances
+from .selection import EllipsoidSelector, SelectionSettings, auto_r0, radii
+from .store import ReferenceStore
+
+METHODS = ("nw", "gpr")
+CONFIGS = ("default", "thesis")
+SPEED_SOURCES = ("estimate", "log")
+PREV_MODES = ("recursive", "teacher")
+GUARDS = ("clip_rate", "none")
+OUTPUT_COLUMNS = ("t", "estimate", "lower", "upper", "n_ellipsoid", "n_used", "valid", "extrapolating")
+SAMPLE_COLUMNS = ("swa", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "ax", "ay", "yaw_rate")
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """``feature_set``: registry name; ``speed``: u for the lateral features from a longitudinal NW estimator
+    fitted on the same store (``estimate``) or from the log's ``vx`` (``log``); ``prev_mode``: ``recursive`` (own
+    previous output, the honest default) or ``teacher`` (true previous target, analysis only); ``initial_prev``
+    the previous-target value before the first sample (m/s)."""
+
+    feature_set: str
+    speed: str = "estimate"
+    prev_mode: str = "recursive"
+    guard: str = "clip_rate"
+    guard_rate_mps2: float = 15.0
+    initial_prev: float = 0.0
+
+    def __post_init__(self) -> None:
+        get_feature_set(self.feature_set)
+        for name, value, allowed in (("speed", self.speed, SPEED_SOURCES), ("prev_mode", self.prev_mode, PREV_MODES),
+                                     ("guard", self.guard, GUARDS)):
+            if value not in allowed:
+                raise ValueError(f"EstimatorSettings: {name} must be one of {allowed}, got {value!r}")
+        if not self.guard_rate_mps2 > 0:
+            raise ValueError("EstimatorSettings: guard_rate_mps2 must be positive")
+
+
+def preset(target: str, method: str, config: str) -> tuple[EstimatorSettings, SelectionSettings, NWSettings,
+                                                              GPRSettings]:
+    """Settings of a named configuration. ``thesis``: chapter 3/4 as published; ``default``: the improved one."""
+    if config == "thesis":
+        return (EstimatorSettings(THESIS_SETS[target], guard="none"),
+                SelectionSettings(r0=0.015, radius_rule="inverse_square", importance="pearson"),
+                NWSettings(), GPRSettings(hyperparameters="per_estimate", interval="gp"))
+    if config == "default":
+        return (EstimatorSettings(DEFAULT_SETS[target]),
+                SelectionSettings(r0="auto", radius_rule="inverse_square", importance="pearson_abs"),
+                NWSettings(), GPRSettings(hyperparameters="per_estimate", interval="honest"))
+    raise ValueError(f"unknown config {config!r}; known: {', '.join(CONFIGS)}")
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """One estimate. ``lower``/``upper`` bound the 95 % interval (GPR; NaN for NW)."""
+
+    t: float
+    estimate: float
+    lower: float
+    upper: float
+    n_ellipsoid: int
+    n_used: int
+    valid: bool
+    extrapolating: bool
+
+
+class KernelEstimator:
+    """Local kernel estimator of ``vx`` or ``vy`` (``method`` ``nw`` or ``gpr``, ``config`` ``default``/``thesis``).
+
+    Keyword overrides name a field of :class:`EstimatorSettings`, :class:`SelectionSettings`,
+    :class:`NWSettings` or :class:`GPRSettings`, e.g. ``KernelEstimator('vy', 'nw', r0=0.02, speed='log')``.
+    """
+
+    def __init__(self, target: str = "vy", method: str = "nw", config: str = "default", **overrides) -> None:
+        if target not in ("vx", "vy"):
+            raise ValueError(f"KernelEstimator: target must be 'vx' or 'vy', got {target!r}")
+        if method not in METHODS:
+            raise ValueError(f"KernelEstimator: method must be one of {METHODS}, got {method!r}")
+        self.target, self.method, self.config = target, method, config
+        groups = list(preset(target, method, config))
+        unknown = dict(overrides)
+        for gi, group in enumerate(groups):
+            names = {f.name for f in fields(group)}
+            mine = {k: unknown.pop(k) for k in list(unknown) if k in names}
+            if mine:
+                groups[gi] = replace(group, **mine)
+        if unknown:
+            raise ValueError(f"KernelEstimator: unknown setting(s) {', '.join(sorted(unknown))}")
+        self.settings, self.selection, self.nw, self.gpr = groups
+        fs = get_feature_set(self.settings.feature_set)
+        if fs.target != target:
+            raise ValueError(f"KernelEstimator: feature set {fs.name!r} is for {fs.target}, not {target}")
+        self.feature_set = fs
+        self._fitted = False
+
+    def get_params(self) -> dict:
+        return {"target": self.target, "method": self.method, "config": self.config, "settings": self.settings,
+                "selection": self.selection, "nw": self.nw, "gpr": self.gpr}
+
+    def __repr__(self) -> str:
+        return f"KernelEstimator(target={self.target!r}, method={self.method!r}, config={self.config!r})"
+
+    # --- fitting ------------------------------------------------------------------------------------------
+
+    def fit(self, store: ReferenceStore) -> KernelEstimator:
+        """Prepare normalisation, importances, radii and the k-d tree from a reference store."""
+        fs = store.feature_set(self.feature_set)
+        X = store.X(fs)
+        self.y_ = np.ascontiguousarray(store.y(self.target))
+        self.lo_, self.hi_ = store.bounds(fs)
+        self.importances_ = store.importances(fs, self.selection.importance)
+        sel = self.selection
+        shape = radii(self.importances_, 1.0, sel.radius_rule)
+        self.r0_ = (auto_r0(X, self.lo_, self.hi_, shape, sel.auto_count, sel.auto_probes, sel.seed)
+                    if sel.r0 == "auto" else float(sel.r0))
+        self.radii_ = self.r0_ * shape
+        self.selector_ = EllipsoidSelector(X, self.lo_, self.hi_, self.radii_)
+        self.groups_ = store.codes("vehicle")
+        self.y_range_ = (float(self.y_.min()), float(self.y_.max()))
+        self.store_name_ = store.name
+        self.theta_ = np.zeros(3)
+        self.density_ref_ = 1.0
+        if self.method == "gpr":
+            self._fit_gpr_reference()
+        self.speed_estimator_ = None
+        if self.target == "vy" and self.feature_set.uses_u and self.settings.speed == "estimate":
+            self.speed_estimator_ = KernelEstimator("vx", "nw", self.config).fit(store)
+        self._fitted = True
+        return self
+
+    def _fit_gpr_reference(self) -> None:
+        rng = np.random.default_rng(self.gpr.seed)
+        n = self.selector_.n
+        k = min(self.gpr.n_neighbours, n - 1)
+        probe = rng.choice(n, size=min(self.gpr.fast_fit_points, n), replace=False)
+        d, idx = self.selector_.tree.query(self.selector_.Z[probe], k + 1)
+        d, idx = d[:, 1:], idx[:, 1:]
+        self.density_ref_ = max(float(np.median(d.mean(axis=1))), 1e-12)
+        if self.gpr.hyperparameters == "fast":
+            Zs = self.selector_.Z[idx] - self.selector_.Z[probe][:, None, :]
+            ys = self.y_[idx]
+            self.theta_ = fit_global_hyperparameters(np.ascontiguousarray(Zs), np.ascontiguousarray(ys))
+
+    def _check_fitted(self) -> None:
+        if not self._fitted:
+            raise RuntimeError(f"{self!r} is not fitted: call fit(store) first")
+
+    # --- estimation ---------------------------------------------------------------------------------------
+
+    def stream(self, vehicle: VehicleConstants) -> EstimatorStream:
+        """A streaming estimator for one vehicle, fed one 40 Hz sample at a time."""
+        self._check_fitted()
+        return EstimatorStream(self, vehicle)
+
+    def predict(self, df: pd.DataFrame, vehicle: VehicleConstants) -> pd.DataFrame:
+        """Estimate every row of a logged test: DataFrame with :data:`OUTPUT_COLUMNS` (one row per sample).
+
+        ``frame.attrs['elapsed_s']`` holds the total estimation time.
+        """
+        self._check_fitted()
+        need = ["t", *SAMPLE_COLUMNS]
+        if self.feature_set.uses_u and self.settings.speed == "log":
+            need.append("vx")
+        if self.settings.prev_mode == "teacher" and self.feature_set.uses_prev:
+            need.append(self.target)
+        missing = [c for c in need if c not in df.columns]
+        if missing:
+            raise ValueError(f"predict: missing column(s) {', '.join(missing)}")
+        cols = list(dict.fromkeys(need))
+        stream = self.stream(vehicle)
+        arrays = [df[c].to_numpy(dtype=float).tolist() for c in cols]
+        started = time.perf_counter()
+        rows = [stream.step(dict(zip(cols, values))) for values in zip(*arrays)]
+        elapsed = time.perf_counter() - started
+        out = pd.DataFrame(rows, columns=list(OUTPUT_COLUMNS))
+        out = out.astype({"n_ellipsoid": np.int64, "n_used": np.int64, "valid": bool, "extrapolating": bool})
+        out.attrs["elapsed_s"] = elapsed
+        return out
+
+
+    def estimate_features(self, X: np.ndarray) -> pd.DataFrame:
+        """Estimates for ready feature rows X (shape (n, d), store column order), e.g. teacher-forced store rows."""
+        self._check_fitted()
+        stream = EstimatorStream(self, None)
+        rows = [stream._estimate(np.asarray(x, dtype=float), math.nan) for x in np.asarray(X, dtype=float)]
+        return pd.DataFrame(rows, columns=list(OUTPUT_COLUMNS))
+
+
+class EstimatorStream:
+    """Streaming twin of :meth:`KernelEstimator.predict`; keeps its own feature history and previous output.
+
+    ``step`` never raises: a sample with a missing or non-finite channel gives ``valid=False``, holds the last
+    valid estimate (NaN before the first) and is not entered into the history; the next good sample recovers.
+    """
+
+    def __init__(self, est: KernelEstimator, vehicle: VehicleConstants) -> None:
+        self.est = est
+        self.vehicle = vehicle
+        self.features = FeatureStream(vehicle, est.feature_set) if vehicle is not None else None
+        self._speed = est.speed_estimator_.stream(vehicle) if est.speed_estimator_ is not None else None
+        self._uses_u = est.feature_set.uses_u
+        self._teacher = est.settings.prev_mode == "teacher" and est.feature_set.uses_prev
+        self._needs_vx = self._uses_u and est.settings.speed == "log"
+        self._lo, self._hi = est.lo_, est.hi_
+        self._guard = est.settings.guard == "clip_rate"
+        self._max_delta = est.settings.guard_rate_mps2 * DT_S
+        self._fed = float(est.settings.initial_prev)
+        self._last_true: float | None = None
+        self._last = StepResult(math.nan, math.nan, math.nan, math.nan, 0, 0, False, False)
+        self.last_features: np.ndarray | None = None
+
+    def step(self, sample: Mapping[str, float]) -> StepResult:
+        t = math.nan
+        try:
+            t = float(sample.get("t", math.nan))
+            raw = [float(sample[c]) for c in SAMPLE_COLUMNS]
+            vx = float(sample["vx"]) if self._needs_vx else 0.0
+            truth = float(sample[self.est.target]) if self._teacher else 0.0
+            ok = all(math.isfinite(v) for v in raw) and math.isfinite(vx) and math.isfinite(truth)
+        except (KeyError, TypeError, ValueError, AttributeError):
+            ok = False
+        if ok:
+            try:
+                return self._step(t, raw, vx, truth)
+            except Exception:  # a numerical failure must not stop a 40 Hz loop
+                pass
+        held = self._last
+        return StepResult(t, held.estimate, held.lower, held.upper, 0, 0, False, False)
+
+    def _step(self, t: float, raw: list, vx: float, truth: float) -> StepResult:
+        est = self.est
+        if self._uses_u:
+            if self._speed is not None:
+                sub = self._speed.step({"t": t, **dict(zip(SAMPLE_COLUMNS, raw))})
+                u = sub.estimate
+                if not sub.valid:
+                    raise FloatingPointError("speed estimate invalid")
+            else:
+                u = vx
+        else:
+            u = 0.0
+        if self._teacher:
+            prev = truth if self._last_true is None else self._last_true
+        else:
+            prev = self._fed
+        x = self.features.push(*raw, u, prev)
+        self.last_features = x
+        result = self._estimate(x, t)
+        self._feed(result.estimate)
+        self._last_true = truth
+        self._last = result
+        return result
+
+    def _estimate(self, x: np.ndarray, t: float) -> StepResult:
+        est = self.est
+        extrapolating = bool((x < self._lo).any() or (x > self._hi).any())
+        z = est.selector_.scaled(x)
+        lower = upper = math.nan
+        if est.method == "nw":
+            d, idx, n_ell = est.selector_.select(z, est.selection.k_min, est.selection.k_max, est.selection.exact_count)
+            value = nw_from_distances(d, est.y_[idx], bandwidth(d, est.nw))
+        else:
+            d, idx, n_ell = est.selector_.neighbours(z, est.gpr.n_neighbours, est.selection.k_max,
+                                                     est.selection.exact_count)
+            value, var, _theta = gpr_predict(est.selector_.Z[idx], est.y_[idx], z, est.theta_,
+                                             est.gpr.hyperparameters == "per_estimate", est.gpr.max_iter)
+            if est.gpr.interval == "honest":
+                var += _interval_inflation(est, d, idx, var)
+            half = Z95 * math.sqrt(var)
+            lower, upper = value - half, value + half
+        if not math.isfinite(value):
+            raise FloatingPointError("non-finite estimate")
+        return StepResult(t, float(value), lower, upper, int(n_ell), int(len(idx)), True, extrapolating)
+
+    def _feed(self, value: float) -> None:
+        if not self._guard:
+            self._fed = value
+            return
+        lo, hi = self.est.y_range_
+        v = min(max(value, lo), hi)
+        self._fed = min(max(v, self._fed - self._max_delta), self._fed + self._max_delta)
+
+
+def _interval_inflation(est: KernelEstimator, d: np.ndarray, idx: np.ndarray, var: float) -> float:
+    """Extra variance (m/s)^2 for a sparse neighbourhood and for neighbours from vehicles that disagree."""
+    rho = float(d.mean()) / est.density_ref_
+    yk = est.y_[idx]
+    spread = float(yk.std()) + math.sqrt(var)
+    sparse = est.gpr.density_gain * max(rho - 1.0, 0.0) * spread
+    return sparse * sparse + between_group_variance(yk, est.groups_[idx])
+
+
+__all__ = ["KernelEstimator", "EstimatorStream", "EstimatorSettings", "StepResult", "preset", "OUTPUT_COLUMNS",
+           "METHODS", "CONFIGS"]

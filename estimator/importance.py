@@ -1,0 +1,100 @@
+"""Min–max normalisation (eq. 3.12), correlation-based feature importance (eqs. 3.10, 3.13) and its bar chart.
+
+Importance variants (all normalised to sum 1 as eq. 3.13):
+``pearson``       |rho(x_i, y)|, the thesis;
+``pearson_abs``   max(|rho(x_i, y)|, |rho(x_i, |y|)|): also sees sign-symmetric dependence (speed vs signed v_y);
+``spearman``      |rank correlation(x_i, y)|;
+``spearman_abs``  max of the rank correlations with y and |y|.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.stats import rankdata
+
+VARIANTS = ("pearson", "pearson_abs", "spearman", "spearman_abs")
+
+
+def minmax_bounds(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column minima and maxima of X (shape (n, d)); NaN rows are refused."""
+    X = np.asarray(X, dtype=float)
+    if X.ndim != 2 or len(X) == 0:
+        raise ValueError("minmax_bounds: need a non-empty 2-D array")
+    if not np.all(np.isfinite(X)):
+        raise ValueError("minmax_bounds: non-finite values")
+    return X.min(axis=0), X.max(axis=0)
+
+
+def span(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """max - min, with 1 for constant columns (which then normalise to 0)."""
+    s = np.asarray(hi, dtype=float) - np.asarray(lo, dtype=float)
+    return np.where(s > 0, s, 1.0)
+
+
+def normalise(X: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Eq. 3.12 read as X' = (X - min) / (max - min), mapping the store's range onto [0, 1]."""
+    return (np.asarray(X, dtype=float) - lo) / span(lo, hi)
+
+
+def pearson(X: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Sample Pearson correlation (eq. 3.10) of each column of X (shape (n, d)) with y (shape (n,)); 0 if constant."""
+    X = np.asarray(X, dtype=float)
+    y = np.asarray(y, dtype=float)
+    xc = X - X.mean(axis=0)
+    yc = y - y.mean()
+    num = xc.T @ yc
+    den = np.sqrt((xc * xc).sum(axis=0)) * np.sqrt(yc @ yc)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rho = np.where(den > 0, num / den, 0.0)
+    return rho
+
+
+def correlation(X: np.ndarray, y: np.ndarray, variant: str = "pearson") -> np.ndarray:
+    """Unsigned correlation scores (shape (d,)) of the chosen variant, before normalisation."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown importance variant {variant!r}; known: {', '.join(VARIANTS)}")
+    X = np.asarray(X, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if variant.startswith("spearman"):
+        X = np.apply_along_axis(rankdata, 0, X)
+        ranks_y, ranks_abs = rankdata(y), rankdata(np.abs(y))
+    else:
+        ranks_y, ranks_abs = y, np.abs(y)
+    score = np.abs(pearson(X, ranks_y))
+    if variant.endswith("_abs"):
+        score = np.maximum(score, np.abs(pearson(X, ranks_abs)))
+    return score
+
+
+def importance(X: np.ndarray, y: np.ndarray, variant: str = "pearson") -> np.ndarray:
+    """Eq. 3.13: F_i = |rho_i| / sum_i |rho_i| (shape (d,)); uniform if every score is 0."""
+    score = correlation(X, y, variant)
+    total = score.sum()
+    return score / total if total > 0 else np.full(len(score), 1.0 / len(score))
+
+
+def plot_importances(names: Sequence[str], scores: np.ndarray, *, title: str = "", ylabel: str = "|rho|",
+                     path=None):
+    """Bar chart of per-feature scores like Figures 4.1 and 4.4; saved to ``path`` when given. Returns the figure."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.45 * len(names) + 1.5), 3.2))
+    ax.bar(range(len(names)), np.asarray(scores, dtype=float), color="tab:blue")
+    ax.set_xticks(range(len(names)), list(names), rotation=60, ha="right", fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+    return fig
+
+
+__all__ = ["VARIANTS", "minmax_bounds", "normalise", "span", "pearson", "correlation", "importance",
+           "plot_importances"]

@@ -1,0 +1,304 @@
+"""The reference store (CONTRACT section 3): a folder of Parquet plus ``_manifest.json``, never pickled.
+
+Columns: the feature columns of every feature set it holds (by default the thesis's and the default sets for
+both targets, so one store serves ``--target vx|vy`` under either configuration), the targets ``vx`` and ``vy``
+(m/s) and the provenance ``source`` (original|regen|manifold), ``vehicle``, ``test``, ``mu``. The manifest
+records the inputs with content hashes, the row counts before and after reduction, per-column normalisation
+bounds (eq. 3.12), per-feature-set correlations and importances (eq. 3.13) of every variant, the feature-set
+definitions, content hashes of the data files and the schema version.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .features import FeatureSet, VehicleConstants, compute_features, get_feature_set, store_columns
+from .importance import VARIANTS, correlation, importance
+
+SCHEMA_VERSION = 1
+MANIFEST = "_manifest.json"
+DATA_FILE = "part-0.parquet"
+TARGETS = ("vx", "vy")
+PROVENANCE = ("source", "vehicle", "test", "mu")
+SOURCES = ("original", "regen", "manifold")
+DEFAULT_STORE_SETS = ("thesis_vx", "thesis_vy", "wheels_vx", "kinematic_vy")
+
+
+class StoreError(ValueError):
+    """A reference store that cannot be used; the message names the store and the problem."""
+
+    def __init__(self, store, problem: str) -> None:
+        self.store = str(store)
+        self.problem = problem
+        super().__init__(f"reference store {self.store}: {problem}")
+
+
+def file_sha256(path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _input_record(item) -> dict:
+    if isinstance(item, Mapping):
+        return {str(k): v for k, v in item.items()}
+    p = Path(item)
+    return {"path": str(p), "sha256": file_sha256(p)}
+
+
+class ReferenceStore:
+    """Reference rows (features, targets, provenance) with their normalisation bounds and importances.
+
+    Construct with :meth:`build` (from logged tests), :meth:`from_rows` (rows already computed, e.g. reduced by
+    the healing package) or :meth:`load`.
+    """
+
+    def __init__(self, table: pd.DataFrame, feature_sets: Sequence[str | FeatureSet], *,
+                 inputs: Iterable = (), rows_before: int | None = None, name: str = "<memory>",
+                 variants: Sequence[str] = VARIANTS, _manifest: Mapping | None = None) -> None:
+        self.name = str(name)
+        self.feature_sets = {fs.name: fs for fs in (get_feature_set(f) for f in feature_sets)}
+        if not self.feature_sets:
+            raise StoreError(self.name, "no feature sets")
+        self.columns = store_columns(self.feature_sets.values())
+        missing = [c for c in (*self.columns, *TARGETS, *PROVENANCE) if c not in table.columns]
+        if missing:
+            raise StoreError(self.name, f"schema mismatch: missing column(s) {', '.join(missing)}")
+        if len(table) == 0:
+            raise StoreError(self.name, "is empty (0 rows)")
+        numeric = [*self.columns, *TARGETS]
+        values = table[numeric].to_numpy(dtype=float)
+        if not np.all(np.isfinite(values)):
+            bad = [c for c, ok in zip(numeric, np.isfinite(values).all(axis=0)) if not ok]
+            raise StoreError(self.name, f"non-finite values in column(s) {', '.join(bad)}")
+        bad_sources = set(table["source"].unique()) - set(SOURCES)
+        if bad_sources:
+            raise StoreError(self.name, f"unknown source value(s) {sorted(map(str, bad_sources))}")
+        self.table = table.reset_index(drop=True)
+        self._values = {c: values[:, i] for i, c in enumerate(numeric)}
+        if _manifest is not None:
+            self.manifest = dict(_manifest)
+        else:
+            self.manifest = self._make_manifest([_input_record(i) for i in inputs],
+                                                len(table) if rows_before is None else int(rows_before), variants)
+
+    # --- construction -------------------------------------------------------------------------------------
+
+    @classmethod
+    def build(cls, frames: Sequence[pd.DataFrame], vehicles: Sequence[VehicleConstants] | VehicleConstants, *,
+              tests: Sequence[str] | None = None, sources: Sequence[str] | str = "original",
+              mu: Sequence[float] | float | None = None, feature_sets: Sequence[str | FeatureSet] = DEFAULT_STORE_SETS,
+              inputs: Iterable = (), rows_before: int | None = None) -> ReferenceStore:
+        """Store of all rows of logged tests (one vehicle, test name, source and friction per frame).
+
+        Features use the true ``vx`` as u and the true previous target (reference data).
+        """
+        n = len(frames)
+        vehicles = [vehicles] * n if isinstance(vehicles, VehicleConstants) else list(vehicles)
+        sources = [sources] * n if isinstance(sources, str) else list(sources)
+        tests = [f"test{i}" for i in range(n)] if tests is None else list(tests)
+        mu = [mu] * n if mu is None or isinstance(mu, (int, float)) else list(mu)
+        if not (len(vehicles) == len(sources) == len(tests) == len(mu) == n):
+            raise ValueError("ReferenceStore.build: vehicles, tests, sources and mu need one entry per frame")
+        parts = [cls.rows_of(df, v, test=t, source=s, mu=m, feature_sets=feature_sets)
+                 for df, v, t, s, m in zip(frames, vehicles, tests, sources, mu)]
+        if not parts:
+            raise StoreError("<memory>", "is empty (no frames)")
+        return cls(pd.concat(parts, ignore_index=True), feature_sets, inputs=inputs, rows_before=rows_before)
+
+    @staticmethod
+    def rows_of(df: pd.DataFrame, vehicle: VehicleConstants, *, test: str, source: str = "original",
+                mu: float | None = None, feature_sets: Sequence[str | FeatureSet] = DEFAULT_STORE_SETS) -> pd.DataFrame:
+        """Store rows (all columns) of one logged test."""
+        if source not in SOURCES:
+            raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
+        for target in TARGETS:
+            if target not in df.columns:
+                raise ValueError(f"test {test!r}: reference data needs the true {target!r} column")
+        cols: dict[str, np.ndarray] = {}
+        for f in feature_sets:
+            feats = compute_features(df, vehicle, f)
+            for c in feats.columns:
+                cols.setdefault(c, feats[c].to_numpy())
+        out = pd.DataFrame(cols)
+        out["vx"] = df["vx"].to_numpy(dtype=float)
+        out["vy"] = df["vy"].to_numpy(dtype=float)
+        out["source"] = source
+        out["vehicle"] = vehicle.name
+        out["test"] = str(test)
+        out["mu"] = float("nan") if mu is None else float(mu)
+        return out
+
+    @classmethod
+    def from_rows(cls, rows: pd.DataFrame, feature_sets: Sequence[str | FeatureSet] = DEFAULT_STORE_SETS, *,
+                  inputs: Iterable = (), rows_before: int | None = None,
+                  variants: Sequence[str] = VARIANTS) -> ReferenceStore:
+        """Store of rows already computed (and possibly reduced); ``rows_before`` is the count before reduction."""
+        return cls(rows, feature_sets, inputs=inputs, rows_before=rows_before, variants=variants)
+
+    def _make_manifest(self, inputs: list[dict], rows_before: int, variants: Sequence[str]) -> dict:
+        bounds = {c: [float(self._values[c].min()), float(self._values[c].max())] for c in self.columns}
+        corr, imp = {}, {}
+        for name, fs in self.feature_sets.items():
+            X = self.X(fs)
+            y = self._values[fs.target]
+            corr[name] = {v: dict(zip(fs.columns, map(float, correlation(X, y, v)))) for v in variants}
+            imp[name] = {v: dict(zip(fs.columns, map(float, importance(X, y, v)))) for v in variants}
+        return {
+            "schema_version": SCHEMA_VERSION,
+            "inputs": inputs,
+            "rows_before_reduction": int(rows_before),
+            "rows_after_reduction": int(len(self.table)),
+            "rows_by_source": {str(k): int(v) for k, v in self.table["source"].value_counts().items()},
+            "feature_sets": {n: fs.to_dict() for n, fs in self.feature_sets.items()},
+            "columns": {"features": list(self.columns), "targets": list(TARGETS), "provenance": list(PROVENANCE)},
+            "normalisation_bounds": bounds,
+            "correlations": corr,
+            "importances": imp,
+        }
+
+    # --- access -------------------------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self.table)
+
+    def feature_set(self, name_or_set: str | FeatureSet) -> FeatureSet:
+        """The named set (held by the store, else from the registry) after checking the store has its columns."""
+        if isinstance(name_or_set, str):
+            fs = self.feature_sets.get(name_or_set) or get_feature_set(name_or_set)
+        else:
+            fs = name_or_set
+        missing = [c for c in fs.columns if c not in self._values]
+        if missing:
+            raise StoreError(self.name, f"schema mismatch: feature set {fs.name!r} needs column(s) "
+                                        f"{', '.join(missing)}; store holds sets {', '.join(self.feature_sets)}")
+        return fs
+
+    def X(self, feature_set: str | FeatureSet) -> np.ndarray:
+        """Feature matrix (shape (n, d)) in the set's column order, raw units."""
+        fs = self.feature_set(feature_set)
+        return np.column_stack([self._values[c] for c in fs.columns])
+
+    def y(self, target: str) -> np.ndarray:
+        if target not in TARGETS:
+            raise ValueError(f"target must be 'vx' or 'vy', got {target!r}")
+        return self._values[target]
+
+    def bounds(self, feature_set: str | FeatureSet) -> tuple[np.ndarray, np.ndarray]:
+        """Normalisation bounds (min, max), each shape (d,)."""
+        fs = self.feature_set(feature_set)
+        b = self.manifest["normalisation_bounds"]
+        if all(c in b for c in fs.columns):
+            return (np.array([b[c][0] for c in fs.columns]), np.array([b[c][1] for c in fs.columns]))
+        X = self.X(fs)
+        return X.min(axis=0), X.max(axis=0)
+
+    def importances(self, feature_set: str | FeatureSet, variant: str = "pearson") -> np.ndarray:
+        """F_i of eq. 3.13 (shape (d,)) for the set's target."""
+        fs = self.feature_set(feature_set)
+        held = self.manifest["importances"].get(fs.name, {}).get(variant)
+        if held is not None and self.feature_sets.get(fs.name) == fs:
+            return np.array([held[c] for c in fs.columns])
+        return importance(self.X(fs), self.y(fs.target), variant)
+
+    def codes(self, column: str) -> np.ndarray:
+        """Integer codes (shape (n,)) of a provenance column."""
+        return pd.factorize(self.table[column])[0].astype(np.int64)
+
+    # --- files --------------------------------------------------------------------------------------------
+
+    def write(self, path, inputs: Iterable | None = None) -> Path:
+        """Write atomically (a temporary folder renamed into place); an existing store is never overwritten."""
+        path = Path(path)
+        if path.exists():
+            raise FileExistsError(f"reference store {path}: already exists (stores are never modified in place)")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        manifest = dict(self.manifest)
+        if inputs is not None:
+            manifest["inputs"] = list(manifest.get("inputs", [])) + [_input_record(i) for i in inputs]
+        tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex}"
+        tmp.mkdir()
+        try:
+            self.table.to_parquet(tmp / DATA_FILE, engine="pyarrow", index=False)
+            manifest["content"] = {DATA_FILE: file_sha256(tmp / DATA_FILE)}
+            with open(tmp / MANIFEST, "w") as f:
+                json.dump(_json_safe(manifest), f, indent=1, allow_nan=False)
+            os.rename(tmp, path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        self.manifest = manifest
+        self.name = str(path)
+        return path
+
+    @classmethod
+    def load(cls, path, *, verify: bool = True) -> ReferenceStore:
+        """Open a store; any problem raises :class:`StoreError` naming the store and what is wrong."""
+        path = Path(path)
+        if not path.exists():
+            raise StoreError(path, "does not exist")
+        if not path.is_dir():
+            raise StoreError(path, "is not a folder")
+        mpath = path / MANIFEST
+        if not mpath.is_file():
+            raise StoreError(path, f"missing {MANIFEST}")
+        try:
+            manifest = json.loads(mpath.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise StoreError(path, f"corrupt {MANIFEST}: {e}") from None
+        if not isinstance(manifest, dict):
+            raise StoreError(path, f"corrupt {MANIFEST}: not a JSON object")
+        version = manifest.get("schema_version")
+        if version != SCHEMA_VERSION:
+            raise StoreError(path, f"schema version {version!r}, this estimator reads {SCHEMA_VERSION}")
+        for key in ("feature_sets", "normalisation_bounds", "importances", "content", "rows_after_reduction"):
+            if key not in manifest:
+                raise StoreError(path, f"schema mismatch: manifest lacks {key!r}")
+        files = sorted(p.name for p in path.glob("*.parquet"))
+        if not files:
+            raise StoreError(path, "is empty (no Parquet files)")
+        if verify:
+            for fname in files:
+                expected = manifest["content"].get(fname)
+                if expected is None:
+                    raise StoreError(path, f"{fname} is not listed in the manifest")
+                if file_sha256(path / fname) != expected:
+                    raise StoreError(path, f"corrupt: content hash of {fname} does not match the manifest")
+        try:
+            table = pd.read_parquet(path, engine="pyarrow")
+        except Exception as e:  # pyarrow raises several types for damaged files
+            raise StoreError(path, f"corrupt Parquet data: {e}") from None
+        try:
+            sets = [FeatureSet.from_dict(d) for d in manifest["feature_sets"].values()]
+        except (KeyError, TypeError, ValueError) as e:
+            raise StoreError(path, f"schema mismatch: bad feature-set definition in manifest: {e}") from None
+        if len(table) != manifest["rows_after_reduction"]:
+            raise StoreError(path, f"holds {len(table)} rows, manifest says {manifest['rows_after_reduction']}")
+        return cls(table, sets, name=str(path), _manifest=manifest)
+
+
+def _json_safe(obj):
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, np.generic):
+        return _json_safe(obj.item())
+    return obj
+
+
+__all__ = ["ReferenceStore", "StoreError", "SCHEMA_VERSION", "DEFAULT_STORE_SETS", "SOURCES", "file_sha256"]

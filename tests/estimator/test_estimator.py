@@ -1,0 +1,105 @@
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from estimator import KernelEstimator, evaluate
+from estimator.core import OUTPUT_COLUMNS
+from estimator.validation import cross_validate
+
+# target, method, config, overrides
+CASES = [("vy", "nw", "default", {}), ("vy", "gpr", "default", {"hyperparameters": "fast"}),
+         ("vy", "gpr", "thesis", {"max_iter": 15}), ("vx", "nw", "thesis", {}), ("vy", "nw", "thesis", {})]
+
+
+@pytest.fixture(scope="module")
+def fitted(store):
+    return {i: KernelEstimator(t, m, c, **o).fit(store) for i, (t, m, c, o) in enumerate(CASES)}
+
+
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_streaming_equals_batch_bit_for_bit(fitted, held_out_logs, case):
+    _, df, v = held_out_logs[0]
+    df = df.iloc[:80]
+    batch = fitted[case].predict(df, v)
+    stream = fitted[case].stream(v)
+    rows = pd.DataFrame([stream.step(row) for row in df.to_dict("records")], columns=list(OUTPUT_COLUMNS))
+    assert list(batch.columns) == list(OUTPUT_COLUMNS)
+    for col in OUTPUT_COLUMNS:
+        assert np.array_equal(batch[col].to_numpy(), rows[col].to_numpy(), equal_nan=True), col
+
+
+def test_gpr_returns_an_interval_around_its_estimate_and_nw_none(fitted, held_out_logs):
+    _, df, v = held_out_logs[1]
+    gpr = fitted[1].predict(df.iloc[:40], v)
+    assert np.all(gpr["lower"] < gpr["estimate"]) and np.all(gpr["estimate"] < gpr["upper"])
+    assert np.all(gpr["n_used"] == 30)
+    assert fitted[0].predict(df.iloc[:5], v)["lower"].isna().all()
+
+
+def test_non_finite_sample_is_invalid_holds_the_last_output_and_recovers(fitted, held_out_logs):
+    _, df, v = held_out_logs[0]
+    rows = df.iloc[:30].to_dict("records")
+    clean = [r.estimate for r in map(fitted[0].stream(v).step, rows)]
+    stream = fitted[0].stream(v)
+    out = []
+    for k, row in enumerate(rows):
+        if k == 10:
+            row = {**row, "ay": math.nan}
+        out.append(stream.step(row))
+    assert not out[10].valid and out[10].estimate == out[9].estimate
+    assert all(r.valid for k, r in enumerate(out) if k != 10)
+    assert out[11].estimate == pytest.approx(clean[11], abs=0.05)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.dictionaries(st.sampled_from(["t", "swa", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "ax", "ay",
+                                        "yaw_rate", "vx"]),
+                       st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.none(), st.text(max_size=3),
+                                 st.integers(-10**30, 10**30))))
+def test_step_never_raises(fitted_default, sample):
+    stream = fitted_default[0]
+    result = stream.step(sample)
+    assert isinstance(result.valid, bool)
+
+
+@pytest.fixture(scope="module")
+def fitted_default(fitted, held_out_logs):
+    return [fitted[0].stream(held_out_logs[0][2])]
+
+
+def test_features_outside_the_store_range_are_flagged(fitted, held_out_logs):
+    _, df, v = held_out_logs[0]
+    hard = df.iloc[:10].copy()
+    hard["ay"] += 30.0
+    assert fitted[0].predict(hard, v)["extrapolating"].all()
+    assert not fitted[0].predict(df.iloc[:10], v)["extrapolating"].any()
+
+
+def test_recursion_guard_keeps_the_fed_back_value_in_the_store_range(fitted, held_out_logs):
+    est = fitted[0]
+    stream = est.stream(held_out_logs[0][2])
+    lo, hi = est.y_range_
+    stream._fed = hi
+    stream._feed(hi + 100.0)
+    assert stream._fed == hi
+    stream._feed(lo - 100.0)
+    assert stream._fed == pytest.approx(hi - est.settings.guard_rate_mps2 * 0.025)
+
+
+def test_configs_select_the_thesis_or_the_default_feature_sets():
+    assert KernelEstimator("vy", "nw", "thesis").feature_set.name == "thesis_vy"
+    assert KernelEstimator("vy", "gpr").feature_set.name == "kinematic_vy"
+    assert KernelEstimator("vx").feature_set.name == "wheels_vx"
+    assert KernelEstimator("vy", "nw", r0=0.02).selection.r0 == 0.02
+    with pytest.raises(ValueError, match="unknown setting"):
+        KernelEstimator("vy", "nw", bandwith=1.0)
+
+
+def test_cross_validation_leaves_whole_tests_out(store):
+    result = cross_validate(store, "vy", "nw", grid={"bandwidth_factor": (0.5, 1.0)}, n_folds=3,
+                            max_rows_per_fold=150)
+    assert list(result.columns) == ["bandwidth_factor", "rmse", "rmse_fold_std"]
+    assert result["rmse"].between(0.0, 0.5).all()

@@ -1,0 +1,58 @@
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+from estimator.gpr import Z95, _nlml_grad, _sqdist, fit_global_hyperparameters, gpr_predict
+
+
+def gp_draw(n, ell=0.3, sf=1.0, sn=0.1, seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(size=(n, 2))
+    D2 = ((X[:, None, :] - X[None, :, :]) ** 2).sum(-1)
+    K = sf**2 * np.exp(-0.5 * D2 / ell**2) + 1e-8 * np.eye(n)
+    f = np.linalg.cholesky(K) @ rng.normal(size=n)
+    return X, f + sn * rng.normal(size=n)
+
+
+@pytest.mark.parametrize("mode", ["per_estimate", "fast"])
+def test_gpr_95_percent_interval_covers_95_percent_of_gp_data(mode):
+    X, y = gp_draw(2400, seed=1)
+    ref, test = np.arange(1800), np.arange(1800, 2400)
+    tree = cKDTree(X[ref])
+    theta = np.zeros(3)
+    if mode == "fast":
+        probe = np.arange(0, 1800, 15)
+        _, nb = tree.query(X[probe], 31)
+        nb = nb[:, 1:]
+        theta = fit_global_hyperparameters(X[ref][nb] - X[probe][:, None, :], y[ref][nb])
+    hits = []
+    for q in test:
+        _, idx = tree.query(X[q], 30)
+        mean, var, _ = gpr_predict(X[ref][idx], y[ref][idx], X[q], theta, mode == "per_estimate", 60)
+        hits.append(abs(y[q] - mean) <= Z95 * np.sqrt(var))
+    assert np.mean(hits) == pytest.approx(0.95, abs=0.03)
+
+
+def test_gpr_mean_and_variance_equal_scikit_learn_at_fixed_hyperparameters():
+    X, y = gp_draw(30, seed=2)
+    ell, sf, sn = 0.4, 1.3, 0.2
+    p = np.log([ell, sf, sn])
+    q = np.array([0.4, 0.6])
+    mean, var, _ = gpr_predict(X, y, q, p, False, 0)
+    ym = np.linalg.solve(np.eye(30) * 0 + sf**2 * np.exp(-0.5 * _sqdist(X) / ell**2) + sn**2 * np.eye(30), np.ones(30))
+    beta = (ym @ y) / ym.sum()
+    kernel = ConstantKernel(sf**2, "fixed") * RBF(ell, "fixed") + WhiteKernel(sn**2, "fixed")
+    gp = GaussianProcessRegressor(kernel, optimizer=None).fit(X, y - beta)
+    m_ref, s_ref = gp.predict(q[None], return_std=True)
+    assert mean == pytest.approx(m_ref[0] + beta, abs=1e-9)
+    assert var >= s_ref[0] ** 2  # plus the variance of the fitted constant mean
+
+
+def test_marginal_likelihood_gradient_matches_finite_differences():
+    X, y = gp_draw(30, seed=3)
+    D2, ys, p = _sqdist(X)[None], y[None], np.array([-1.0, 0.2, -2.0])
+    _, g = _nlml_grad(D2, ys, p, True)
+    num = [(_nlml_grad(D2, ys, p + e, False)[0] - _nlml_grad(D2, ys, p - e, False)[0]) / 2e-6 for e in np.eye(3) * 1e-6]
+    assert np.allclose(g, num, rtol=1e-5)

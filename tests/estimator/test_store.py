@@ -1,0 +1,92 @@
+import json
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from estimator import ReferenceStore, StoreError
+from estimator.store import DATA_FILE, MANIFEST
+
+
+def test_store_round_trips_with_the_contract_layout(store, tmp_path):
+    path = store.write(tmp_path / "ref")
+    table = pd.read_parquet(path)  # CONTRACT section 3: readable as one table
+    assert {"vx", "vy", "source", "vehicle", "test", "mu", "prev", "ay_g_lag12", "m_ay"} <= set(table.columns)
+    manifest = json.loads((path / MANIFEST).read_text())
+    assert {"inputs", "rows_before_reduction", "rows_after_reduction", "normalisation_bounds", "importances",
+            "schema_version", "content"} <= set(manifest)
+    loaded = ReferenceStore.load(path)
+    assert len(loaded) == len(store)
+    assert np.array_equal(loaded.X("kinematic_vy"), store.X("kinematic_vy"))
+    assert np.array_equal(loaded.importances("thesis_vy"), store.importances("thesis_vy"))
+    assert [p.name for p in tmp_path.iterdir()] == ["ref"]  # no temporary folder left
+
+
+def test_store_records_inputs_and_reduction_counts(store, tmp_path):
+    src = tmp_path / "log.parquet"
+    src.write_bytes(b"abc")
+    reduced = ReferenceStore.from_rows(store.table.iloc[::3], list(store.feature_sets.values()),
+                                       rows_before=len(store), inputs=[src])
+    m = reduced.manifest
+    assert m["rows_before_reduction"] == len(store)
+    assert m["rows_after_reduction"] == len(store.table.iloc[::3])
+    assert m["inputs"][0]["sha256"] == "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+
+
+def test_a_store_is_never_overwritten(store, tmp_path):
+    store.write(tmp_path / "ref")
+    with pytest.raises(FileExistsError):
+        store.write(tmp_path / "ref")
+
+
+def _damage(path, how):
+    if how == "missing":
+        return path.parent / "nowhere"
+    if how == "no manifest":
+        (path / MANIFEST).unlink()
+    elif how == "corrupt manifest":
+        (path / MANIFEST).write_text("{not json")
+    elif how == "schema version":
+        m = json.loads((path / MANIFEST).read_text())
+        m["schema_version"] = 99
+        (path / MANIFEST).write_text(json.dumps(m))
+    elif how == "corrupt data":
+        data = bytearray((path / DATA_FILE).read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        (path / DATA_FILE).write_bytes(bytes(data))
+    elif how == "no data":
+        (path / DATA_FILE).unlink()
+    return path
+
+
+# damage, words the message must contain
+@pytest.mark.parametrize("how,words", [("missing", "does not exist"), ("no manifest", "missing _manifest.json"),
+                                       ("corrupt manifest", "corrupt"), ("schema version", "schema version"),
+                                       ("corrupt data", "corrupt"), ("no data", "empty")])
+def test_bad_stores_raise_store_error_naming_the_store(store, tmp_path, how, words):
+    path = _damage(store.write(tmp_path / "ref"), how)
+    with pytest.raises(StoreError, match=words) as err:
+        ReferenceStore.load(path)
+    assert str(path) in str(err.value)
+
+
+def test_schema_mismatch_names_the_missing_columns(store):
+    with pytest.raises(StoreError, match="schema mismatch.*ay_g"):
+        ReferenceStore.from_rows(store.table.drop(columns=["ay_g"]))
+    with pytest.raises(StoreError, match="empty"):
+        ReferenceStore.from_rows(store.table.iloc[:0])
+
+
+def test_store_never_unpickles(store, tmp_path):
+    path = store.write(tmp_path / "ref")
+    assert not any(p.suffix in (".pkl", ".pickle") for p in path.iterdir())
+
+
+@pytest.mark.slow
+def test_a_300k_row_store_loads_in_under_two_seconds(store, tmp_path):
+    big = pd.concat([store.table] * (300_000 // len(store) + 1), ignore_index=True).iloc[:300_000]
+    path = ReferenceStore.from_rows(big, list(store.feature_sets.values()), variants=("pearson",)).write(tmp_path / "b")
+    started = time.perf_counter()
+    ReferenceStore.load(path)
+    assert time.perf_counter() - started < 2.0
