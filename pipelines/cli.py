@@ -63,6 +63,63 @@ def cmd_regen(args: argparse.Namespace) -> int:
     return 0
 
 
+def _new_store_path(path: Path, flag: str = "--out") -> Path:
+    if path.exists():
+        raise UsageError(f"{path}: {flag} already exists (reference stores are never modified in place)")
+    return path
+
+
+def cmd_build_reference(args: argparse.Namespace) -> int:
+    from healing.library import LibrarySpec
+    from healing.reference import build_reference
+
+    out = _new_store_path(Path(args.out))
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    rep = build_reference(out, LibrarySpec(seed=args.seed), workers=args.workers, progress=not args.quiet)
+    print(f"{out}: {rep.runs} runs, {rep.rows_before} rows reduced to {rep.rows_after}")
+    return 0
+
+
+def cmd_heal(args: argparse.Namespace) -> int:
+    from estimator.store import ReferenceStore
+    from healing.reference import addition_rows, heal
+
+    out = _new_store_path(Path(args.out))
+    ReferenceStore.load(args.reference)  # a bad store is bad input: exit 2 before any work
+    addition_rows([Path(d) for d in args.add])  # every added log is validated before anything is written
+    store = heal(Path(args.reference), [Path(d) for d in args.add], out, mode=args.mode,
+                 reduce_again=args.reduce_again)
+    by = store.manifest.get("rows_by_source", {})
+    print(f"{out}: {len(store)} rows ({', '.join(f'{k} {v}' for k, v in sorted(by.items()))})")
+    return 0
+
+
+def cmd_estimate(args: argparse.Namespace) -> int:
+    from estimator.store import ReferenceStore
+    from models.logio import ESTIMATION_COLUMNS, read_log
+    from pipelines.estimate import fitted_estimator, metrics_of, run_estimation, write_estimate
+
+    out = Path(args.out)
+    if out.exists() and out.is_dir():
+        raise UsageError(f"{out}: --out must be a file path, a folder is in the way")
+    test = read_log(Path(args.log), require=ESTIMATION_COLUMNS)
+    estimator = None
+    if args.method != "kf":
+        if not args.reference:
+            raise UsageError(f"--method {args.method} needs --reference STORE")
+        estimator = fitted_estimator(ReferenceStore.load(args.reference), args.target, args.method, args.config)
+    est = run_estimation(test, args.target, args.method, estimator)
+    write_estimate(out, est)
+    if args.target in test.frame.columns:
+        m = metrics_of(test, est)
+        print(f"{test.name} {args.method} {args.target}: RMSE {m['rmse']:.4f}, r2 {m['r2']:.4f}, "
+              f"max |err| {m['max_abs_err']:.4f}, {m['n_points']} points, {m['per_point_ms']:.3f} ms/estimate"
+              + (f", 95 % coverage {m['coverage']:.3f}" if m['coverage'] == m['coverage'] else ""))
+    print(out)
+    return 0
+
+
 def cmd_vehicles(args: argparse.Namespace) -> int:
     from models.logio import load_vehicle, preset_names
 
@@ -84,6 +141,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "regen": cmd_regen,
+    "build-reference": cmd_build_reference,
+    "heal": cmd_heal,
+    "estimate": cmd_estimate,
     "vehicles": cmd_vehicles,
     "demo": cmd_demo,
 }
@@ -100,6 +160,30 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="output directory (one logged test per mu)")
     r.add_argument("--no-stop", action="store_true", help="disable the stop conditions (vx, vy, r, wheel lift)")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+
+    b = sub.add_parser("build-reference", help="build the base reference store from the base maneuver library")
+    b.add_argument("--out", required=True, help="new store folder")
+    b.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
+    b.add_argument("--seed", type=int, default=0, help="seed of the library's random choices and the reduction")
+    b.add_argument("--quiet", action="store_true")
+
+    h = sub.add_parser("heal", help="merge generated logged tests into a new, reduced reference store")
+    h.add_argument("--reference", required=True, help="input store (never modified)")
+    h.add_argument("--add", required=True, action="append", help="folder of logged tests (regen or sweep output)")
+    h.add_argument("--out", required=True, help="new store folder")
+    h.add_argument("--reduce-again", action="store_true", help="reduce the merged store once more (thesis)")
+    h.add_argument("--mode", choices=("separate", "thesis"), default="separate",
+                   help="separate: reduce base and additions each on their own (default); thesis: reduce the "
+                        "merged set")
+
+    e = sub.add_parser("estimate", help="estimate vx or vy of a logged test sample by sample")
+    e.add_argument("log")
+    e.add_argument("--reference", help="reference store (not needed for --method kf)")
+    e.add_argument("--target", choices=("vx", "vy"), required=True)
+    e.add_argument("--method", choices=("nw", "gpr", "kf"), required=True)
+    e.add_argument("--config", choices=("default", "thesis"), default="default",
+                   help="estimator configuration: ours (default) or the thesis's as published")
+    e.add_argument("--out", required=True, help="output Parquet file")
 
     v = sub.add_parser("vehicles", help="list the vehicle presets")
     v.add_argument("--assumptions", action="store_true", help="also print every derived parameter")

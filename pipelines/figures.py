@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Mapping
 
@@ -9,6 +10,8 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+
+
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
@@ -40,5 +43,90 @@ def regen_overlay(original: pd.DataFrame, regenerated: Mapping[str, pd.DataFrame
     axes[-1].set_xlabel("t (s)")
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def estimation_panels(test, estimation, path: Path, title: str = "") -> Path:
+    """The thesis's three panels (Figures 5.2, 6.2, 6.5): counts in the ellipsoid and used; truth vs estimate
+    (with the GPR 95 % band); error."""
+    f = estimation.frame
+    t = f["t"].to_numpy(float)
+    truth = test.frame[estimation.target].to_numpy(float) if estimation.target in test.frame else None
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True, gridspec_kw={"height_ratios": [1, 2, 1]})
+    axes[0].plot(t, f["n_ellipsoid"], lw=0.8, label="in ellipsoid")
+    axes[0].plot(t, f["n_used"], lw=0.8, label="used")
+    axes[0].set_ylabel("reference points")
+    axes[0].set_yscale("symlog", linthresh=10)
+    axes[0].legend(fontsize=8, loc="upper right")
+    lo, hi = f["lower"].to_numpy(float), f["upper"].to_numpy(float)
+    if np.isfinite(lo).any():
+        axes[1].fill_between(t, lo, hi, color="tab:orange", alpha=0.25, lw=0, label="95 % interval")
+    if truth is not None:
+        axes[1].plot(t, truth, "k", lw=1.2, label="ground truth")
+    axes[1].plot(t, f["estimate"], color="tab:orange", lw=1.0, label="estimate")
+    axes[1].set_ylabel(f"{estimation.target} (m/s)")
+    axes[1].legend(fontsize=8, loc="upper right")
+    if truth is not None:
+        axes[2].plot(t, f["estimate"].to_numpy(float) - truth, color="tab:red", lw=0.8)
+    axes[2].set_ylabel("error (m/s)")
+    axes[2].set_xlabel("t (s)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def worst_point_distribution(test, estimation, estimator, store, path: Path) -> Path | None:
+    """Box plots and histograms of the normalised features of the reference points selected for the estimate
+    with the largest error (Figures 6.3 and 6.4); the test point is marked in red."""
+    from healing.reference import vehicle_constants
+
+    if estimation.target not in test.frame:
+        return None
+    err = np.abs(estimation.frame["estimate"].to_numpy(float) - test.frame[estimation.target].to_numpy(float))
+    err[~estimation.frame["valid"].to_numpy(bool)] = np.nan
+    if not np.isfinite(err).any():
+        return None
+    k = int(np.nanargmax(err))
+    stream = estimator.stream(vehicle_constants(test.vehicle))
+    frame = test.frame
+    for i in range(k + 1):
+        stream.step(frame.iloc[i].to_dict())
+    x = stream.last_features
+    if x is None:
+        return None
+    sel = estimator.selector_
+    z = sel.scaled(x)
+    if estimator.method == "nw":
+        _, idx, _ = sel.select(z, estimator.selection.k_min, estimator.selection.k_max)
+    else:
+        _, idx, _ = sel.neighbours(z, estimator.gpr.n_neighbours, estimator.selection.k_max)
+    fs = estimator.feature_set
+    X = store.X(fs)[idx]
+    lo, hi = estimator.lo_, estimator.hi_
+    span = np.where(hi > lo, hi - lo, 1.0)
+    Xn = (X - lo) / span
+    xn = (x - lo) / span
+    names = list(fs.columns)
+    d = len(names)
+    fig = plt.figure(figsize=(12, 4 + 1.6 * math.ceil(d / 6)))
+    ax = fig.add_subplot(2, 1, 1)
+    ax.boxplot([Xn[:, j] for j in range(d)], tick_labels=names, showfliers=True)
+    ax.plot(range(1, d + 1), xn, "r*", ms=10, label="test point")
+    ax.set_ylabel("normalised value")
+    ax.tick_params(axis="x", rotation=60, labelsize=7)
+    ax.legend(fontsize=8)
+    ax.set_title(f"{len(idx)} reference points at t = {frame['t'].iloc[k]:.2f} s, |error| = {err[k]:.3f} m/s")
+    cols = 6
+    rows_ = math.ceil(d / cols)
+    for j in range(d):
+        a = fig.add_subplot(2 * rows_, cols, rows_ * cols + j + 1)
+        a.hist(Xn[:, j], bins=10, color="tab:blue")
+        a.axvline(xn[j], color="r")
+        a.set_title(names[j], fontsize=7)
+        a.tick_params(labelsize=6)
     fig.tight_layout()
     return _save(fig, path)

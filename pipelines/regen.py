@@ -2,21 +2,13 @@
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Iterable
 
+from estimator.store import file_sha256
 from models.logio import REGEN_COLUMNS, read_log, write_log
 from sim.regen import regenerate as simulate_regen
 from sim.simulator import StopConditions
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def regen_name(stem: str, mu: float) -> str:

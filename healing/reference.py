@@ -1,0 +1,180 @@
+"""Reference stores from simulations and logged tests: the base store, and healed stores (thesis 3.5, 6.3, 6.4).
+
+``build_reference`` simulates the base library (``healing.library``), turns every run into store rows
+(features of both targets, true targets, provenance), reduces them with the K-means rule and writes the store.
+``heal`` merges the rows of regenerated or manifold logs into a new store. How the additions are reduced
+decides whether healing works (FIELD-NOTES): the thesis reduces the merged set, which drowns a few hundred
+regenerated rows among tens of thousands of base rows; the default mode ``"separate"`` reduces the base and
+the additions each on their own, so the additions keep their weight near the test. ``"thesis"`` is the
+published rule, and ``reduce_again`` is the thesis's second reduction of an already merged store.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+
+from estimator.features import VehicleConstants
+from estimator.store import TARGETS, ReferenceStore, file_sha256
+from models.logio import LoggedTest, LogError, read_log
+from models.vehicle import Vehicle
+from sim.simulator import Run, simulate
+
+from .library import LibrarySpec, library_runs
+from .reduction import ReductionSettings, reduce
+
+HEAL_MODES = ("separate", "thesis")
+BATCH = 8
+
+
+def vehicle_constants(vehicle: Vehicle) -> VehicleConstants:
+    """The estimator's view of a vehicle: its eight sidecar numbers."""
+    return VehicleConstants.from_mapping(vehicle.sidecar())
+
+
+def rows_of_frame(frame: pd.DataFrame, vehicle: Vehicle, test: str, source: str, mu: float | None) -> pd.DataFrame:
+    return ReferenceStore.rows_of(frame, vehicle_constants(vehicle), test=test, source=source, mu=mu)
+
+
+def _simulate_rows(runs: Sequence[Run]) -> list[pd.DataFrame]:
+    out = []
+    for res in simulate(list(runs)):
+        if res.failed or len(res.frame) < 8:
+            continue
+        out.append(rows_of_frame(res.frame, res.run.vehicle, res.run.name, "original", res.run.road.nominal_mu))
+    return out
+
+
+def _map_batches(fn: Callable, batches: list, workers: int, progress: bool, label: str) -> list:
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(batches), desc=label, unit="batch", disable=not progress)
+    results = []
+    if workers <= 1:
+        for b in batches:
+            results.append(fn(b))
+            bar.update()
+    else:
+        with ProcessPoolExecutor(workers) as pool:
+            for r in pool.map(fn, batches):
+                results.append(r)
+                bar.update()
+    bar.close()
+    return results
+
+
+def reduction_columns(store_like: ReferenceStore | pd.DataFrame) -> list[str]:
+    """The space the reduction clusters in: every feature column of the store and both targets."""
+    from estimator.features import store_columns
+    from estimator.store import DEFAULT_STORE_SETS
+
+    return [*store_columns(DEFAULT_STORE_SETS), *TARGETS]
+
+
+def reduce_rows(rows: pd.DataFrame, settings: ReductionSettings) -> pd.DataFrame:
+    """K-means reduction (thesis 3.5.1) of store rows in their min–max normalised feature and target space."""
+    if len(rows) == 0:
+        return rows
+    cols = reduction_columns(rows)
+    X = rows[cols].to_numpy(dtype=float)
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    keep = reduce((X - lo) / span, settings)
+    return rows.iloc[np.sort(keep)].reset_index(drop=True)
+
+
+@dataclass(frozen=True)
+class BuildReport:
+    runs: int
+    rows_before: int
+    rows_after: int
+    path: Path
+
+
+def build_reference(out: Path, spec: LibrarySpec = LibrarySpec(), reduction: ReductionSettings = ReductionSettings(),
+                    workers: int = 2, progress: bool = True) -> BuildReport:
+    """Simulate the base library, reduce it, and write the base store at ``out`` (deterministic)."""
+    runs = library_runs(spec)
+    batches = [runs[i:i + BATCH] for i in range(0, len(runs), BATCH)]
+    parts = [p for chunk in _map_batches(_simulate_rows, batches, workers, progress, "base library")
+             for p in chunk]
+    rows = pd.concat(parts, ignore_index=True)
+    reduced = reduce_rows(rows, reduction)
+    inputs = [{"path": "healing.library", "sha256": _spec_digest(spec, reduction), "rows": len(rows),
+               "runs": len(runs)}]
+    store = ReferenceStore.from_rows(reduced, rows_before=len(rows), inputs=inputs)
+    store.write(out)
+    return BuildReport(len(runs), len(rows), len(reduced), out)
+
+
+def _spec_digest(*specs) -> str:
+    return hashlib.sha256(repr(specs).encode()).hexdigest()
+
+
+# --- healing ---------------------------------------------------------------------------------
+
+def addition_logs(folder: Path) -> list[Path]:
+    """Logged tests in an ``--add`` folder (regen or sweep output), sorted by name."""
+    if not folder.is_dir():
+        raise LogError(folder, "--add must be a folder of logged tests")
+    logs = sorted(p for p in folder.glob("*.parquet") if not p.name.startswith("."))
+    if not logs:
+        raise LogError(folder, "holds no logged tests (*.parquet)")
+    return logs
+
+
+def _source_of(test: LoggedTest) -> str:
+    src = str(test.test.get("source", "")).lower()
+    return src if src in ("regen", "manifold") else "regen"
+
+
+def addition_rows(folders: Iterable[Path]) -> tuple[pd.DataFrame, list[dict]]:
+    """Store rows of every logged test in ``folders`` (each validated first) and their input records."""
+    tests = []
+    for folder in folders:
+        for path in addition_logs(Path(folder)):
+            tests.append(read_log(path, require=("t", "swa", "omega_fl", "omega_fr", "omega_rl", "omega_rr",
+                                                 "ax", "ay", "yaw_rate", "vx", "vy")))
+    parts, inputs = [], []
+    for t in tests:
+        if t.test.get("status") == "failed" or len(t.frame) < 8:
+            continue
+        parts.append(rows_of_frame(t.frame, t.vehicle, t.name, _source_of(t), t.mu))
+        inputs.append({"path": str(t.path), "sha256": file_sha256(t.path), "rows": len(t.frame)})
+    if not parts:
+        raise LogError(", ".join(map(str, folders)), "no usable logged tests to add")
+    return pd.concat(parts, ignore_index=True), inputs
+
+
+def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate", reduce_again: bool = False,
+         reduction: ReductionSettings = ReductionSettings()) -> ReferenceStore:
+    """Write a healed store at ``out``: the base rows plus the additions' rows; the inputs are never modified."""
+    if mode not in HEAL_MODES:
+        raise ValueError(f"heal mode must be one of {HEAL_MODES}, got {mode!r}")
+    base = ReferenceStore.load(reference)
+    added, inputs = addition_rows(add)
+    base_rows = base.table
+    rows_before = int(base.manifest.get("rows_before_reduction", len(base_rows))) + len(added)
+    if mode == "thesis":
+        merged = reduce_rows(pd.concat([base_rows, added], ignore_index=True), reduction)
+    else:
+        merged = pd.concat([base_rows, reduce_rows(added, reduction)], ignore_index=True)
+    if reduce_again:
+        merged = reduce_rows(merged, reduction)
+    base_input = {"path": str(reference), "sha256": base.manifest.get("content", {}), "rows": len(base_rows),
+                  "role": "reference"}
+    store = ReferenceStore.from_rows(merged, rows_before=rows_before,
+                                     inputs=[base_input, *inputs,
+                                             {"heal_mode": mode, "reduce_again": bool(reduce_again)}])
+    store.write(out)
+    return store
+
+
+__all__ = ["build_reference", "heal", "reduce_rows", "rows_of_frame", "vehicle_constants", "addition_rows",
+           "HEAL_MODES", "BuildReport"]

@@ -1,0 +1,96 @@
+"""One code path from a logged test to estimates and their metrics, shared by ``estimate`` and ``compare``.
+
+Methods: ``nw`` and ``gpr`` (the kernel estimators on a reference store) and ``kf`` (the model-based
+baselines, no store: a linear bicycle-model Kalman filter for vy, the wheel-speed estimate for vx).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from estimator import KernelEstimator, ReferenceStore, evaluate
+from estimator.core import OUTPUT_COLUMNS
+from healing.reference import vehicle_constants
+from models.logio import ESTIMATION_COLUMNS, LoggedTest
+from models.observers import BicycleKalmanFilter, WheelSpeedVx
+
+METHODS = ("nw", "gpr", "kf")
+TARGETS = ("vx", "vy")
+
+
+@dataclass
+class Estimation:
+    frame: pd.DataFrame  # OUTPUT_COLUMNS, one row per sample
+    total_s: float
+    method: str
+    target: str
+
+    @property
+    def per_point_ms(self) -> float:
+        return 1e3 * self.total_s / max(len(self.frame), 1)
+
+
+def fitted_estimator(store: ReferenceStore, target: str, method: str, config: str = "default") -> KernelEstimator:
+    return KernelEstimator(target, method, config).fit(store)
+
+
+def run_estimation(test: LoggedTest, target: str, method: str, estimator: KernelEstimator | None = None) -> Estimation:
+    """Estimate ``target`` on every sample of ``test`` with ``method`` (``estimator`` fitted for nw/gpr)."""
+    if target not in TARGETS:
+        raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    frame = test.frame
+    if method == "kf":
+        observer = BicycleKalmanFilter(test.vehicle) if target == "vy" else WheelSpeedVx(test.vehicle)
+        started = time.perf_counter()
+        est = np.asarray(observer.run(frame), dtype=float)
+        total = time.perf_counter() - started
+        out = pd.DataFrame({"t": frame["t"].to_numpy(dtype=float), "estimate": est, "lower": np.nan,
+                            "upper": np.nan, "n_ellipsoid": 0, "n_used": 0, "valid": np.isfinite(est),
+                            "extrapolating": False})
+        return Estimation(out, total, method, target)
+    if estimator is None:
+        raise ValueError(f"method {method!r} needs a fitted estimator (a reference store)")
+    out = estimator.predict(frame, vehicle_constants(test.vehicle))
+    return Estimation(out, float(out.attrs.get("elapsed_s", math.nan)), method, target)
+
+
+def metrics_of(test: LoggedTest, estimation: Estimation) -> dict:
+    """The thesis's table row: test points, total run time, per-estimate time, RMSE, r^2, max error (+ coverage)."""
+    truth = test.frame[estimation.target].to_numpy(dtype=float)
+    m = evaluate(truth, estimation.frame)
+    m.update(total_s=estimation.total_s, per_point_ms=estimation.per_point_ms)
+    return m
+
+
+def write_estimate(path: Path, estimation: Estimation) -> Path:
+    """Atomic Parquet write of the contract's estimate file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    estimation.frame[list(OUTPUT_COLUMNS)].to_parquet(buf, index=False)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(buf.getvalue())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+REQUIRED = ESTIMATION_COLUMNS
+
+__all__ = ["run_estimation", "metrics_of", "write_estimate", "fitted_estimator", "Estimation", "METHODS",
+           "TARGETS", "REQUIRED"]
