@@ -120,6 +120,26 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    from pipelines.compare import compare, format_table, load_inputs
+
+    out = Path(args.out)
+    _ensure_output_dir(out)
+    methods = list(dict.fromkeys(args.method))
+    if any(m != "kf" for m in methods) and not args.reference:
+        raise UsageError("--method nw/gpr needs at least one --reference STORE")
+    try:
+        inputs = load_inputs([Path(p) for p in args.logs], [Path(r) for r in args.reference or []], args.target)
+    except ValueError as exc:
+        if isinstance(exc, _bad_input_types()):
+            raise
+        raise UsageError(str(exc)) from None
+    table = compare(inputs, methods, args.target, out, config=args.config, progress=not args.quiet)
+    print(format_table(table))
+    print(f"wrote {out / 'metrics.csv'}, {out / 'metrics.json'}, {out / 'report.html'}")
+    return 0
+
+
 def cmd_vehicles(args: argparse.Namespace) -> int:
     from models.logio import load_vehicle, preset_names
 
@@ -135,7 +155,9 @@ def cmd_vehicles(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipelines.demo import run_demo
 
-    run_demo(Path(args.out), quick=args.quick)
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    run_demo(Path(args.out), quick=args.quick, workers=args.workers)
     return 0
 
 
@@ -144,6 +166,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "build-reference": cmd_build_reference,
     "heal": cmd_heal,
     "estimate": cmd_estimate,
+    "compare": cmd_compare,
     "vehicles": cmd_vehicles,
     "demo": cmd_demo,
 }
@@ -185,12 +208,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="estimator configuration: ours (default) or the thesis's as published")
     e.add_argument("--out", required=True, help="output Parquet file")
 
+    c = sub.add_parser("compare", help="the thesis's comparison tables and figures (logs x methods x stores)")
+    c.add_argument("logs", nargs="+", help="logged tests with ground truth")
+    c.add_argument("--reference", action="append", help="reference store (repeat)")
+    c.add_argument("--method", action="append", choices=("nw", "gpr", "kf"), required=True, help="repeat")
+    c.add_argument("--target", choices=("vx", "vy"), required=True)
+    c.add_argument("--config", choices=("default", "thesis"), default="default")
+    c.add_argument("--out", required=True, help="output folder: metrics.csv/json, figures/, report.html")
+    c.add_argument("--quiet", action="store_true")
+
     v = sub.add_parser("vehicles", help="list the vehicle presets")
     v.add_argument("--assumptions", action="store_true", help="also print every derived parameter")
 
     d = sub.add_parser("demo", help="the main job end to end on the shipped data")
     d.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
-    d.add_argument("--quick", action="store_true", help="a shorter demonstration")
+    d.add_argument("--quick", action="store_true", help="a shorter demonstration (smaller sweep, fewer logs)")
+    d.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
     return p
 
 

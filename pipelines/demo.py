@@ -1,36 +1,135 @@
-"""``velheal demo``: the main job end to end on shipped data.
+"""``velheal demo``: the main job end to end on the shipped data.
 
-Until the estimator and healing stages are wired in, the demo exercises the simulator: it simulates a double
-lane change of the Chevrolet Equinox preset as a logged test, regenerates that log at the four default road
-frictions with ``velheal regen``'s code path, and draws the overlay figure (like the thesis's Figure 6.10).
+1. build the base reference store from the base maneuver library (``velheal build-reference``);
+2. regenerate the shipped lateral tests 3 and 4 (noisy logs: what a user has) at mu 0.3, 0.5, 0.7, 0.9 and heal;
+3. sweep the harsh-maneuver manifolds (flick, acceleration in turn) on the Chevrolet Equinox and heal;
+4. regenerate the real Stanford run (evaluation only: it is never put into a store) at mu 0.9, 1.0, 1.1 and heal;
+5. compare base and healed stores with NW, GPR and the Kalman-filter baseline on the shipped noisy logs and the
+   Stanford run's last 90 s; print the tables; write figures and one HTML report.
+
+Every step calls the same functions as the command of the same name. ``--quick`` uses a smaller sweep grid
+and fewer logs (about a third of the time).
 """
 
 from __future__ import annotations
 
+import html
+import shutil
 import time
 from pathlib import Path
 
-from models.logio import load_vehicle, read_log, write_log
-from pipelines.figures import regen_overlay
-from pipelines.regen import regenerate
-from sim import maneuvers as M
-from sim.simulator import Road, Run, simulate
+import pandas as pd
+
+from healing.reference import build_reference, heal
+from models.logio import data_root, read_log, write_log
+
+from .compare import compare, format_table, load_inputs
+from .regen import regenerate
+
+LATERAL = ("lat1_dlc_85kph_dry", "lat2_step_steer_70kph", "lat3_low_speed_step_steer_wet",
+           "lat4_harsh_steer_ice_lt20kph", "lat5_low_speed_harsh_steer_wet", "lat6_flick_80kph")
+LONGITUDINAL = ("lon1_wide_speed_range", "lon2_dlc_mu06", "lon3_accel_brake_steer_mu06")
+REGEN_TESTS = ("lat3_low_speed_step_steer_wet", "lat4_harsh_steer_ice_lt20kph")
+STANFORD = "stanford_20140222_01_01_03_250lm_first_half"
+STANFORD_MUS = (0.9, 1.0, 1.1)
+STANFORD_EVAL_S = 90.0  # the last 90 s of the shipped first half
 
 
-def run_demo(out: Path, quick: bool = False) -> None:
-    t0 = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
-    vehicle = load_vehicle("chevrolet_equinox")
-    print("[1/3] simulating a double lane change at 80 kph, mu 0.9 (Chevrolet Equinox)", flush=True)
-    res = simulate(Run(vehicle, M.lane_change(80, 60.0, double=True), Road.uniform(0.9), name="dlc80"))
-    log = write_log(out / "logs" / "dlc80.parquet", res.frame, vehicle,
-                    test={"maneuver": "double lane change", "mu": 0.9, "source": "velheal simulator"})
-    print("[2/3] regenerating it at mu 0.3, 0.5, 0.7, 0.9", flush=True)
-    mus = [0.9] if quick else [0.3, 0.5, 0.7, 0.9]
-    paths = regenerate(log, mus, out / "regen", progress=True)
-    print("[3/3] figure", flush=True)
-    original = read_log(log).frame
-    regen = {f"mu {mu:g}": read_log(p).frame for mu, p in zip(mus, paths)}
-    fig = regen_overlay(original, regen, out / "figures" / "regen_overlay.png",
-                        "Double lane change at 80 kph: original (mu 0.9) and regenerated")
-    print(f"wrote {fig}  ({time.perf_counter() - t0:.1f} s)", flush=True)
+def _step(i: int, n: int, text: str) -> float:
+    print(f"\n[{i}/{n}] {text}", flush=True)
+    return time.perf_counter()
+
+
+def _done(t0: float) -> None:
+    print(f"      done in {time.perf_counter() - t0:.1f} s", flush=True)
+
+
+def stanford_eval_log(out: Path) -> Path:
+    """The Stanford run's last 90 s, written as its own logged test for the comparison."""
+    test = read_log(data_root() / "real" / f"{STANFORD}.parquet", require=("vx", "vy"))
+    f = test.frame
+    tail = f[f["t"] >= f["t"].iloc[-1] - STANFORD_EVAL_S].reset_index(drop=True)
+    return write_log(out / "stanford_last90s.parquet", tail, test.vehicle,
+                     test={**test.test, "note": "last 90 s of the shipped first half (evaluation only)"})
+
+
+def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
+    from healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
+
+    t_all = time.perf_counter()
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    logs = data_root() / "logs"
+    stores = out / "stores"
+    n = 6
+
+    t0 = _step(1, n, "base reference store from the base maneuver library (six Table 6.1 vehicles)")
+    rep = build_reference(stores / "base", workers=workers)
+    print(f"      {rep.runs} runs, {rep.rows_before} rows -> {rep.rows_after} after K-means reduction")
+    _done(t0)
+
+    t0 = _step(2, n, "regenerate lateral tests 3 and 4 at mu 0.3 0.5 0.7 0.9, heal")
+    for name in REGEN_TESTS:
+        regenerate(logs / f"{name}_noisy.parquet", (0.3, 0.5, 0.7, 0.9), out / "regen", progress=True)
+    heal(stores / "base", [out / "regen"], stores / "healed_regen")
+    _done(t0)
+
+    t0 = _step(3, n, "harsh-maneuver manifolds (flick, acceleration in turn) on the Chevrolet Equinox, heal")
+    spec = (SweepSpec(flick_limit_ratios=(0.8, 1.0, 1.3, 1.6), ait_cross_kph=(40.0, 75.0, 105.0),
+                      ait_slopes_mps2=(1.0, 2.0)) if quick else SweepSpec())
+    runs = run_sweep(spec, out / "sweep", workers=workers, progress=True)
+    print(f"      {len(runs)} runs; status: {runs['status'].value_counts().to_dict()}")
+    print("      share of runs that left the envelope, per (vx, mu):")
+    print("      " + envelope_share_table(runs).to_string().replace("\n", "\n      "))
+    print("      acceleration-in-turn runs that lost control, per mu:")
+    print("      " + lost_control_table(runs).to_string().replace("\n", "\n      "))
+    heal(stores / "base", [out / "sweep"], stores / "healed_manifold")
+    _done(t0)
+
+    t0 = _step(4, n, f"regenerate the real Stanford run at mu {' '.join(map(str, STANFORD_MUS))}, heal")
+    regenerate(data_root() / "real" / f"{STANFORD}.parquet", STANFORD_MUS, out / "regen_stanford", progress=True)
+    heal(stores / "base", [out / "regen_stanford"], stores / "healed_stanford")
+    eval_dir = out / "eval_logs"
+    stanford = stanford_eval_log(eval_dir)
+    _done(t0)
+
+    t0 = _step(5, n, "compare: lateral velocity, NW / GPR / kf, base and healed stores")
+    lateral = [logs / f"{name}_noisy.parquet" for name in (LATERAL[2:] if quick else LATERAL)]
+    refs = [stores / s for s in ("base", "healed_regen", "healed_manifold")]
+    vy = compare(load_inputs(lateral, refs, "vy"), ("nw", "gpr", "kf"), "vy", out / "compare_vy")
+    print(format_table(vy))
+    real = compare(load_inputs([stanford], [stores / "base", stores / "healed_stanford"], "vy"),
+                   ("nw", "gpr", "kf"), "vy", out / "compare_stanford")
+    print(format_table(real))
+    _done(t0)
+
+    t0 = _step(6, n, "compare: longitudinal velocity, NW / GPR / wheel speeds, base store")
+    lon = [logs / f"{name}_noisy.parquet" for name in (LONGITUDINAL[:1] if quick else LONGITUDINAL)]
+    vx = compare(load_inputs(lon, [stores / "base"], "vx"), ("nw", "gpr", "kf"), "vx", out / "compare_vx")
+    print(format_table(vx))
+    _done(t0)
+
+    write_index(out, {"lateral velocity": vy, "Stanford run (real data), last 90 s": real,
+                      "longitudinal velocity": vx})
+    print(f"\nreport: {out / 'index.html'}  (total {time.perf_counter() - t_all:.0f} s)", flush=True)
+
+
+def write_index(out: Path, tables: dict[str, pd.DataFrame]) -> Path:
+    """A landing page linking the three comparison reports, with their tables."""
+    parts = []
+    links = {"lateral velocity": "compare_vy/report.html",
+             "Stanford run (real data), last 90 s": "compare_stanford/report.html",
+             "longitudinal velocity": "compare_vx/report.html"}
+    for title, table in tables.items():
+        parts.append(f'<h2>{html.escape(title)} — <a href="{links[title]}">figures</a></h2>')
+        parts.append(table.to_html(index=False, float_format=lambda v: f"{v:.4g}", na_rep=""))
+    page = ("<!doctype html><html><head><meta charset='utf-8'><title>velheal demo</title>"
+            "<style>body{font-family:sans-serif;margin:2em} td,th{padding:2px 8px}</style></head><body>"
+            "<h1>velheal demo</h1>" + "\n".join(parts) + "</body></html>")
+    path = out / "index.html"
+    path.write_text(page, encoding="utf-8")
+    return path
+
+
+__all__ = ["run_demo"]

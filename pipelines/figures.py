@@ -112,18 +112,19 @@ def worst_point_distribution(test, estimation, estimator, store, path: Path) -> 
     xn = (x - lo) / span
     names = list(fs.columns)
     d = len(names)
-    fig = plt.figure(figsize=(12, 4 + 1.6 * math.ceil(d / 6)))
-    ax = fig.add_subplot(2, 1, 1)
+    cols = 6
+    rows_ = math.ceil(d / cols)
+    fig = plt.figure(figsize=(12, 4 + 1.8 * rows_))
+    grid = fig.add_gridspec(1 + rows_, cols, height_ratios=[2.2] + [1] * rows_)
+    ax = fig.add_subplot(grid[0, :])
     ax.boxplot([Xn[:, j] for j in range(d)], tick_labels=names, showfliers=True)
     ax.plot(range(1, d + 1), xn, "r*", ms=10, label="test point")
     ax.set_ylabel("normalised value")
     ax.tick_params(axis="x", rotation=60, labelsize=7)
     ax.legend(fontsize=8)
     ax.set_title(f"{len(idx)} reference points at t = {frame['t'].iloc[k]:.2f} s, |error| = {err[k]:.3f} m/s")
-    cols = 6
-    rows_ = math.ceil(d / cols)
     for j in range(d):
-        a = fig.add_subplot(2 * rows_, cols, rows_ * cols + j + 1)
+        a = fig.add_subplot(grid[1 + j // cols, j % cols])
         a.hist(Xn[:, j], bins=10, color="tab:blue")
         a.axvline(xn[j], color="r")
         a.set_title(names[j], fontsize=7)

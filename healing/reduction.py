@@ -1,0 +1,171 @@
+"""K-means data reduction of a reference set (thesis section 3.5.1).
+
+The points are partitioned by K-means into k clusters; every cluster holding more than the cluster threshold
+n / k points loses its excess, chosen at random; clustering and trimming are repeated on what is left until the
+size converges. Dense regions (straight running, zero steering) are thinned hard, sparse regions (the edges,
+where the kernel estimators need every point) keep nearly all their points.
+
+Rules (``ReductionSettings``):
+
+* clusters: k = 50 above 2000 points (the thesis); at or below, k = max(2, n // 40), i.e. about 40 points per
+  cluster, which joins the two rules continuously at n = 2000. Sets of fewer than 4 points are kept whole.
+* threshold: floor(n / k) points per cluster, k and the threshold fixed from the size n of the input (the
+  thesis determines both before the reduction begins); each iteration re-clusters what is left (a new seed) and
+  trims the clusters above the threshold. (Recomputing n / k every iteration never converges: K-means
+  clusters are not of equal size, so every iteration would trim again, down to a few hundred points.)
+* convergence: stop after an iteration that removes fewer than 0.5 % of the points it started with (or none),
+  or after ``max_iterations`` iterations.
+* the rows that hold a column's minimum or maximum are never deleted (``keep_extremes``), so the reduced set
+  spans the range of every feature.
+* seeded: the same input and settings give the same kept rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import pandas as pd
+
+
+@dataclass(frozen=True)
+class ReductionSettings:
+    """Parameters of the reduction; see the module docstring for the rules."""
+
+    k_large: int = 50  # clusters above ``large_above`` points (thesis)
+    large_above: int = 2000
+    points_per_cluster_small: int = 40  # k = max(2, n // 40) at or below ``large_above`` points
+    max_iterations: int = 25
+    min_removed_share: float = 0.005  # converged: an iteration removed fewer than this share of the points
+    keep_extremes: bool = True  # never delete a row holding a column's min or max
+    minibatch_above: int = 50_000  # MiniBatchKMeans above this many points, Lloyd KMeans (n_init=1) below
+    seed: int = 0
+
+    def clusters_for(self, n_points: int) -> int:
+        """Number of clusters k for a set of ``n_points``."""
+        if n_points > self.large_above:
+            return self.k_large
+        return max(2, n_points // self.points_per_cluster_small)
+
+
+def _labels(x: np.ndarray, k: int, settings: ReductionSettings, seed: int) -> np.ndarray:
+    from sklearn.cluster import KMeans, MiniBatchKMeans
+
+    if len(x) > settings.minibatch_above:
+        km = MiniBatchKMeans(n_clusters=k, n_init=1, random_state=seed, batch_size=8192, max_iter=50,
+                             max_no_improvement=5, reassignment_ratio=0.01)
+    else:
+        km = KMeans(n_clusters=k, n_init=1, random_state=seed, max_iter=100, tol=1e-4)
+    return km.fit_predict(x)
+
+
+def _extreme_rows(x: np.ndarray) -> np.ndarray:
+    return np.unique(np.concatenate([np.argmin(x, axis=0), np.argmax(x, axis=0)]))
+
+
+def reduce(x: np.ndarray, settings: ReductionSettings = ReductionSettings()) -> np.ndarray:
+    """Sorted indices of the rows of ``x`` (n, d; normalised features) kept by the K-means reduction."""
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 2:
+        raise ValueError(f"reduce needs a 2-d array (n, d), got shape {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError("reduce needs finite features")
+    n0 = len(x)
+    keep = np.arange(n0)
+    if n0 < 4:
+        return keep
+    protected = np.zeros(n0, dtype=bool)
+    if settings.keep_extremes:
+        protected[_extreme_rows(x)] = True
+    seeds = np.random.SeedSequence(settings.seed).spawn(settings.max_iterations)
+    k = settings.clusters_for(n0)
+    threshold = max(1, n0 // k)
+    for it in range(settings.max_iterations):
+        n = len(keep)
+        if n <= k:
+            break
+        labels = _labels(x[keep], k, settings, seed=int(seeds[it].generate_state(1)[0] % (2 ** 31)))
+        rng = np.random.default_rng(seeds[it])
+        order = np.argsort(labels, kind="stable")
+        bounds = np.searchsorted(labels[order], np.arange(k + 1))
+        drop = []
+        for c in range(k):
+            members = order[bounds[c]:bounds[c + 1]]
+            excess = len(members) - threshold
+            if excess <= 0:
+                continue
+            free = members[~protected[keep[members]]]
+            drop.append(rng.choice(free, size=min(excess, len(free)), replace=False))
+        removed = int(sum(len(d) for d in drop))
+        if removed:
+            mask = np.ones(n, dtype=bool)
+            mask[np.concatenate(drop)] = False
+            keep = keep[mask]
+        if removed == 0 or removed < settings.min_removed_share * n:
+            break
+    return np.sort(keep)
+
+
+def normalise(frame: pd.DataFrame, columns: Sequence[str]) -> tuple[np.ndarray, dict[str, tuple[float, float]]]:
+    """Min–max normalised features (x - min) / (max - min) and the bounds per column (a constant column -> 0)."""
+    x = frame[list(columns)].to_numpy(dtype=float)
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    bounds = {c: (float(a), float(b)) for c, a, b in zip(columns, lo, hi)}
+    return (x - lo) / span, bounds
+
+
+def reduce_frame(frame: pd.DataFrame, columns: Sequence[str],
+                 settings: ReductionSettings = ReductionSettings()) -> pd.DataFrame:
+    """The rows of ``frame`` kept by ``reduce`` on its min–max normalised ``columns`` (original index kept)."""
+    x, _ = normalise(frame, columns)
+    return frame.iloc[reduce(x, settings)]
+
+
+__all__ = ["ReductionSettings", "reduce", "reduce_frame", "normalise"]
+
+
+SYNTHETIC_COLUMNS = ("vx", "vy", "delta", "swa", "ay", "ax", "yaw_rate", "yaw_accel", "omega_fl", "omega_fr",
+                     "omega_rl", "omega_rr", "vy_prev", "beta")
+
+
+def synthetic_features(n_rows: int, seed: int = 0) -> pd.DataFrame:
+    """A feature table shaped like vehicle reference data (SI units, 14 columns), for tests and benchmarks.
+
+    Like the thesis's fig. 3.1 (half of 252k points in |vy| < 1 kph, |WA| < 1 deg, "most of the tests start and
+    end with zero steering"): 52 % of the samples are the start and end of tests, straight at 0-1 m/s (road-wheel
+    angle ~ N(0, 0.2 deg), |vy| ~ 0.02 m/s: the huge dense cluster); 1 % straight running at one of eight test
+    speeds (30-120 kph); 39 % cornering at the test speeds (|angle| 1-5 deg); 8 % sparse edges (up to +-12 deg,
+    large sideslip, any speed 3-40 m/s).
+    """
+    rng = np.random.default_rng(seed)
+    n = int(n_rows)
+    group = rng.choice(4, size=n, p=[0.52, 0.01, 0.39, 0.08])  # 0 start/stop, 1 straight, 2 cornering, 3 edge
+    deg = np.pi / 180.0
+    test_speeds_mps = np.linspace(30.0, 120.0, 8) / 3.6
+    at_test_speed = rng.choice(test_speeds_mps, n) + rng.normal(0.0, 0.5, n)
+    vx = np.select([group == 0, group == 3], [rng.uniform(0.0, 1.0, n), rng.uniform(3.0, 40.0, n)], at_test_speed)
+    sign = rng.choice([-1.0, 1.0], n)
+    delta = np.select([group <= 1, group == 2],
+                      [rng.normal(0.0, 0.2 * deg, n), sign * rng.uniform(1.0 * deg, 5.0 * deg, n)],
+                      rng.uniform(-12 * deg, 12 * deg, n))
+    wheelbase_m, track_m, radius_m, ratio = 2.86, 1.62, 0.34, 17.4
+    ay = np.clip(vx ** 2 * delta / wheelbase_m / (1 + 0.002 * vx ** 2), -9.0, 9.0)
+    r = ay / np.maximum(vx, 0.5)
+    noise = np.choose(group, [0.02, 0.04, 0.1, 0.5])
+    vy = -np.where(group == 3, 0.24, 0.06) * vx * ay / 9.81 + rng.normal(0.0, 1.0, n) * noise
+    half = 0.5 * track_m * r
+    cols = {
+        "vx": vx, "vy": vy, "delta": delta, "swa": delta * ratio, "ay": ay + rng.normal(0, 0.1, n),
+        "ax": rng.normal(0.0, np.choose(group, [0.3, 0.3, 0.5, 2.0])), "yaw_rate": r,
+        "yaw_accel": rng.normal(0.0, 1.0, n) * np.choose(group, [0.02, 0.02, 0.1, 0.6]),
+        "omega_fl": (vx - half) / radius_m, "omega_fr": (vx + half) / radius_m,
+        "omega_rl": (vx - half) / radius_m * (1 + rng.normal(0, 0.002, n)),
+        "omega_rr": (vx + half) / radius_m * (1 + rng.normal(0, 0.002, n)),
+        "vy_prev": vy + rng.normal(0.0, 0.02, n), "beta": np.arctan2(vy, np.maximum(vx, 0.5)),
+    }
+    return pd.DataFrame({c: cols[c] for c in SYNTHETIC_COLUMNS})
+
+
+__all__ += ["synthetic_features", "SYNTHETIC_COLUMNS"]

@@ -1,0 +1,159 @@
+"""``estimate``, ``compare``, ``heal`` and ``build-reference`` on a small simulated store: outputs, one metrics
+code path, inputs never modified, bad input refused with exit 2 and nothing written."""
+
+import hashlib
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from estimator import ReferenceStore, evaluate
+from healing.reference import rows_of_frame
+from models.logio import load_vehicle, write_log
+from pipelines.cli import main
+from sim import maneuvers as M
+from sim.simulator import Road, Run, simulate
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A store from 8 simulated runs of two vehicles, and two held-out logs of a third vehicle."""
+    root = tmp_path_factory.mktemp("world")
+    runs = []
+    for key in ("d_class", "c_class"):
+        v = load_vehicle(key)
+        for mu in (0.5, 0.9):
+            runs.append(Run(v, M.lane_change(60, 60.0 * mu), Road.uniform(mu), name=f"{key}_dlc_{mu}"))
+            runs.append(Run(v, M.sine_steer(45, 50.0 * mu, 0.5, 3), Road.uniform(mu), name=f"{key}_sine_{mu}"))
+    rows = [rows_of_frame(r.frame, r.run.vehicle, r.run.name, "original", r.run.road.nominal_mu)
+            for r in simulate(runs)]
+    store = ReferenceStore.from_rows(pd.concat(rows, ignore_index=True))
+    store.write(root / "base")
+    test_vehicle = load_vehicle("e_class")
+    logs = []
+    for name, man in (("slc", M.lane_change(55, 45.0, double=False)), ("sine", M.sine_steer(50, 35.0, 0.4, 2))):
+        res = simulate(Run(test_vehicle, man, Road.uniform(0.7)))
+        logs.append(write_log(root / "logs" / f"{name}.parquet", res.frame, test_vehicle, test={"mu": 0.7}))
+    return root, root / "base", logs
+
+
+def _tree_digest(folder):
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("method", ["nw", "gpr", "kf"])
+def test_estimate_writes_the_contract_columns(world, tmp_path, method):
+    _, store, logs = world
+    out = tmp_path / "est.parquet"
+    assert main(["estimate", str(logs[0]), "--reference", str(store), "--target", "vy", "--method", method,
+                 "--out", str(out)]) == 0
+    f = pd.read_parquet(out)
+    assert list(f.columns[:7]) == ["t", "estimate", "lower", "upper", "n_ellipsoid", "n_used", "valid"]
+    assert len(f) == len(pd.read_parquet(logs[0]))
+    assert f["valid"].all()
+    if method == "gpr":
+        assert (f["upper"] > f["lower"]).all()
+    else:
+        assert f["lower"].isna().all()
+    truth = pd.read_parquet(logs[0])["vy"].to_numpy()
+    assert evaluate(truth, f)["rmse"] < 0.3  # a normal lane change of an unseen vehicle
+
+
+def test_compare_rmse_equals_rmse_of_estimate_output(world, tmp_path):
+    _, store, logs = world
+    out = tmp_path / "cmp"
+    assert main(["compare", *map(str, logs), "--reference", str(store), "--method", "nw", "--method", "kf",
+                 "--target", "vy", "--out", str(out), "--quiet"]) == 0
+    table = pd.read_csv(out / "metrics.csv")
+    assert set(table.columns) >= {"log", "method", "reference", "n_points", "total_s", "per_point_ms", "rmse",
+                                  "r2", "max_abs_err"}
+    assert len(table) == 4  # 2 logs x (nw on one store + kf)
+    assert json.loads((out / "metrics.json").read_text())[0]["log"] == table["log"][0]
+    html = (out / "report.html").read_text()
+    for img in [p.name for p in (out / "figures").glob("*.png")]:
+        assert img in html
+    for method in ("nw", "kf"):
+        est = tmp_path / f"{method}.parquet"
+        assert main(["estimate", str(logs[1]), "--reference", str(store), "--target", "vy", "--method", method,
+                     "--out", str(est)]) == 0
+        rmse = evaluate(pd.read_parquet(logs[1])["vy"].to_numpy(), pd.read_parquet(est))["rmse"]
+        row = table[(table["log"] == "sine") & (table["method"] == method)]
+        assert float(row["rmse"].iloc[0]) == pytest.approx(rmse, rel=1e-12)
+
+
+def test_heal_adds_rows_and_never_modifies_its_inputs(world, tmp_path):
+    _, store, logs = world
+    regen_dir = tmp_path / "regen"
+    assert main(["regen", str(logs[0]), "--mu", "0.4", "--mu", "0.8", "--out", str(regen_dir), "--quiet"]) == 0
+    before = _tree_digest(store), _tree_digest(regen_dir)
+    for mode, extra in (("separate", []), ("thesis", ["--reduce-again"])):
+        out = tmp_path / f"healed_{mode}"
+        assert main(["heal", "--reference", str(store), "--add", str(regen_dir), "--out", str(out),
+                     "--mode", mode, *extra]) == 0
+        healed = ReferenceStore.load(out)
+        assert healed.manifest["rows_by_source"].get("regen", 0) > 0
+        assert healed.manifest["rows_before_reduction"] >= len(healed)
+        assert any("heal_mode" in i for i in healed.manifest["inputs"])
+    assert (_tree_digest(store), _tree_digest(regen_dir)) == before
+    base_n = len(ReferenceStore.load(store))
+    assert len(ReferenceStore.load(tmp_path / "healed_separate")) > base_n
+
+
+def _corrupt_store(tmp_path, store):
+    import shutil
+
+    bad = tmp_path / "corrupt"
+    shutil.copytree(store, bad)
+    (bad / "_manifest.json").write_text("{not json")
+    return bad
+
+
+# columns: argv builder (tmp_path, store, logs) -> argv, text expected in the message
+BAD_COMMANDS = [
+    (lambda d, s, l: ["estimate", str(l[0]), "--reference", str(d / "missing"), "--target", "vy", "--method", "nw",
+                      "--out", str(d / "o.parquet")], "does not exist"),
+    (lambda d, s, l: ["estimate", str(l[0]), "--reference", str(_corrupt_store(d, s)), "--target", "vy",
+                      "--method", "gpr", "--out", str(d / "o.parquet")], "corrupt"),
+    (lambda d, s, l: ["estimate", str(l[0]), "--target", "vy", "--method", "nw", "--out", str(d / "o.parquet")],
+     "--reference"),
+    (lambda d, s, l: ["compare", str(l[0]), str(d / "nolog.parquet"), "--reference", str(s), "--method", "nw",
+                      "--target", "vy", "--out", str(d / "o")], "file is missing"),
+    (lambda d, s, l: ["heal", "--reference", str(s), "--add", str(d / "nodir"), "--out", str(d / "o")],
+     "must be a folder"),
+    (lambda d, s, l: ["heal", "--reference", str(s), "--add", str(l[0].parent), "--out", str(s)], "already exists"),
+    (lambda d, s, l: ["build-reference", "--out", str(s)], "already exists"),
+]
+
+
+@pytest.mark.parametrize("argv,message", BAD_COMMANDS)
+def test_bad_input_exits_2_and_writes_nothing(world, tmp_path, capsys, argv, message):
+    _, store, logs = world
+    args = argv(tmp_path, store, logs)
+    before = _tree_digest(store)
+    assert main(args) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "o").exists() and not (tmp_path / "o.parquet").exists()
+    assert _tree_digest(store) == before
+
+
+def test_log_missing_a_channel_is_refused_by_estimate(world, tmp_path, capsys):
+    _, store, logs = world
+    f = pd.read_parquet(logs[0]).drop(columns="yaw_rate")
+    bad = tmp_path / "bad.parquet"
+    f.to_parquet(bad)
+    (tmp_path / "bad.vehicle.toml").write_text(logs[0].with_name("slc.vehicle.toml").read_text())
+    assert main(["estimate", str(bad), "--reference", str(store), "--target", "vy", "--method", "kf",
+                 "--out", str(tmp_path / "o.parquet")]) == 2
+    assert "column 'yaw_rate'" in capsys.readouterr().err
+    assert not (tmp_path / "o.parquet").exists()
+
+
+def test_kf_needs_no_store_and_tracks_a_gentle_test(world, tmp_path):
+    _, _, logs = world
+    out = tmp_path / "kf.parquet"
+    assert main(["estimate", str(logs[1]), "--target", "vx", "--method", "kf", "--out", str(out)]) == 0
+    f = pd.read_parquet(out)
+    vx = pd.read_parquet(logs[1])["vx"].to_numpy()
+    assert np.sqrt(np.mean((f["estimate"].to_numpy() - vx) ** 2)) < 0.2
