@@ -22,7 +22,7 @@ import pandas as pd
 
 from estimator.features import VehicleConstants
 from estimator.store import TARGETS, ReferenceStore, file_sha256
-from models.logio import LoggedTest, LogError, read_log
+from models.logio import LoggedTest, LogError, read_log, read_sidecar, sidecar_path
 from models.vehicle import Vehicle
 from sim.simulator import Run, simulate
 
@@ -139,11 +139,13 @@ def addition_rows(folders: Iterable[Path]) -> tuple[pd.DataFrame, list[dict]]:
     tests = []
     for folder in folders:
         for path in addition_logs(Path(folder)):
+            if read_sidecar(sidecar_path(path))[1].get("status") == "failed":
+                continue  # a diverged run is recorded by its sweep, not merged
             tests.append(read_log(path, require=("t", "swa", "omega_fl", "omega_fr", "omega_rl", "omega_rr",
                                                  "ax", "ay", "yaw_rate", "vx", "vy")))
     parts, inputs = [], []
     for t in tests:
-        if t.test.get("status") == "failed" or len(t.frame) < 8:
+        if len(t.frame) < 8:
             continue
         parts.append(rows_of_frame(t.frame, t.vehicle, t.name, _source_of(t), t.mu))
         inputs.append({"path": str(t.path), "sha256": file_sha256(t.path), "rows": len(t.frame)})

@@ -140,6 +140,25 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
+    from models.logio import load_vehicle
+
+    out = Path(args.out)
+    _ensure_output_dir(out)
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    load_vehicle(args.vehicle)  # an unknown vehicle is bad input
+    spec = SweepSpec(vehicle=args.vehicle, drivetrain=None if args.drivetrain == "preset" else args.drivetrain,
+                     traction_control=args.traction_control)
+    runs = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
+    print(f"{out}: {len(runs)} runs; status {runs['status'].value_counts().to_dict()}")
+    print("share of runs that left the Bobier-Gerdes envelope:")
+    print(envelope_share_table(runs).to_string(index=False))
+    print(lost_control_table(runs).to_string(index=False))
+    return 0
+
+
 def cmd_vehicles(args: argparse.Namespace) -> int:
     from models.logio import load_vehicle, preset_names
 
@@ -163,6 +182,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "regen": cmd_regen,
+    "sweep": cmd_sweep,
     "build-reference": cmd_build_reference,
     "heal": cmd_heal,
     "estimate": cmd_estimate,
@@ -183,6 +203,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="output directory (one logged test per mu)")
     r.add_argument("--no-stop", action="store_true", help="disable the stop conditions (vx, vy, r, wheel lift)")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+
+    w = sub.add_parser("sweep", help="run the harsh-maneuver manifolds (flick, acceleration in turn)")
+    w.add_argument("--out", required=True, help="output folder: one logged test per run and runs.csv")
+    w.add_argument("--vehicle", default="chevrolet_equinox", help="preset name or sidecar path")
+    w.add_argument("--drivetrain", choices=("rwd", "fwd", "awd", "preset"), default="rwd",
+                   help="drivetrain of the swept car (default rwd: acceleration in turn then loses control)")
+    w.add_argument("--traction-control", action="store_true", help="traction control on (default off)")
+    w.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
+    w.add_argument("--scheduler", help="address of a Dask distributed scheduler (instead of local processes)")
+    w.add_argument("--quiet", action="store_true")
 
     b = sub.add_parser("build-reference", help="build the base reference store from the base maneuver library")
     b.add_argument("--out", required=True, help="new store folder")

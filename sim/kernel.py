@@ -56,9 +56,11 @@ D_FILTER_S = 0.05  # time constant of the PID's derivative filter
 IN_SWA, IN_VX, IN_DVX, IN_MU = 0, 1, 2, 3
 NIN = 7
 
-STOP_NONE, STOP_VX, STOP_VY, STOP_R, STOP_FZ, STOP_DIVERGED, STOP_END = 0, 1, 2, 3, 4, 5, 6
+STOP_NONE, STOP_VX, STOP_VY, STOP_R, STOP_FZ, STOP_DIVERGED, STOP_END, STOP_SPIN = 0, 1, 2, 3, 4, 5, 6, 7
 STOP_REASONS = {STOP_NONE: "", STOP_VX: "vx_max", STOP_VY: "vy_max", STOP_R: "yaw_rate_max",
-                STOP_FZ: "wheel_lift", STOP_DIVERGED: "non_finite", STOP_END: "end"}
+                STOP_FZ: "wheel_lift", STOP_DIVERGED: "non_finite", STOP_END: "end", STOP_SPIN: "wheel_spin"}
+# Always on, like the non-finite check: a wheel spun up beyond what a logged test may hold (CONTRACT: 100 m/s)
+WHEEL_SPEED_LIMIT_MPS = 95.0
 
 CHANNELS = (
     "t", "swa", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "ax", "ay", "yaw_rate", "vx", "vy",
@@ -178,6 +180,10 @@ def run(mp, dp, n_steps, k_sample, dt, dt_in, xpos, xmat, xipos, cvel, subtree_c
                 code = STOP_R
             elif t >= vp[v, P_END_T]:
                 code = STOP_END
+            if code == STOP_NONE:
+                for c in range(4):
+                    if abs(qvel[idx[v, I_SPIN_DOF + c]]) * vp[v, P_RE] > WHEEL_SPEED_LIMIT_MPS:
+                        code = STOP_SPIN
             if code != STOP_NONE:
                 vs[v, S_STOPPED] = 1.0
                 vs[v, S_STOP_T] = t
@@ -300,6 +306,9 @@ def run(mp, dp, n_steps, k_sample, dt, dt_in, xpos, xmat, xipos, cvel, subtree_c
                 share_d = (vp[v, P_DSPLIT] if front else 1.0 - vp[v, P_DSPLIT]) * 0.5
                 share_b = (vp[v, P_BSPLIT] if front else 1.0 - vp[v, P_BSPLIT]) * 0.5
                 td = t_drive * share_d
+                # the engine's power reaches each driven wheel through its own spin: T <= P_share / omega
+                if share_d > 0.0:
+                    td = min(td, share_d * vp[v, P_POWER] / max(abs(omega), 1.0 / r_e))
                 # TC and ABS act on the slip ratio relative to the tire's peak slip 3 mu F_z / C_kappa
                 kappa_sl = 3.0 * mu * fz / c_k if c_k > 0.0 else 1.0
                 on, band = vp[v, P_SLIP_ON] * kappa_sl, vp[v, P_SLIP_BAND] * kappa_sl

@@ -119,8 +119,11 @@ class VehicleLayout:
     dof_range: np.ndarray  # (n_veh, 2) [start, end) in qvel
 
 
-def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 50.0):
-    """One MuJoCo model holding ``vehicles`` side by side; returns (MjModel, fresh MjData, VehicleLayout).
+def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 0.0):
+    """One MuJoCo model holding ``vehicles``; returns (MjModel, fresh MjData, VehicleLayout).
+
+    Vehicles do not interact (no contacts), so they all start at the origin by default: a vehicle's numbers
+    are then the same to the last bit whatever its slot in a batch (``spacing_m`` > 0 lines them up for viewing).
 
     The model is composed with ``mjcf`` (one part per vehicle, attached under a free joint) and compiled once
     per set of vehicles and step (cached per process); the simulator steps it with the raw ``mujoco`` API.

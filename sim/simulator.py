@@ -214,7 +214,10 @@ def _run_batch(runs: Sequence[Run], dt: float) -> tuple[list[SimResult], bool]:
     K.run(model._address, data._address, n_steps, k_sample, dt, INPUT_DT_S, data.xpos, data.xmat, data.xipos,
           data.cvel, data.subtree_com, data.qpos, data.qvel, data.xfrc_applied, data.qfrc_applied,
           model.dof_damping, data.ctrl, body_range, idx, vp, vs, inp, out, freeze_qpos)
-    reset = int(data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number) > 0
+    reset = any(int(data.warning[w].number) > 0 for w in (mujoco.mjtWarning.mjWARN_BADQACC,
+                                                          mujoco.mjtWarning.mjWARN_BADQPOS,
+                                                          mujoco.mjtWarning.mjWARN_BADQVEL,
+                                                          mujoco.mjtWarning.mjWARN_BADCTRL))
     results = []
     for i, r in enumerate(runs):
         n_rows = int(vs[i, K.S_NOUT])
@@ -228,12 +231,37 @@ def _run_batch(runs: Sequence[Run], dt: float) -> tuple[list[SimResult], bool]:
     return results, reset
 
 
+def _invalid_inputs(run: Run) -> str:
+    """Why a run cannot be simulated ("" if it can): its inputs must be finite over the whole maneuver."""
+    t = np.arange(int(math.ceil(run.maneuver.duration_s / INPUT_DT_S)) + 2) * INPUT_DT_S
+    for name, values in (("swa", run.maneuver.swa(t)), ("vx target", run.maneuver.vx(t))):
+        bad = ~np.isfinite(values)
+        if bad.any():
+            return f"invalid input: non-finite {name} at t = {t[int(np.argmax(bad))]:.3f} s"
+    return ""
+
+
+def _failed(run: Run, reason: str) -> SimResult:
+    frame = pd.DataFrame(columns=[*K.CHANNELS, "stop_reason"])
+    return SimResult(run, frame, reason, 0.0, "failed")
+
+
 def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S) -> list[SimResult] | SimResult:
-    """Simulate one run or a batch of runs in one model; a MuJoCo reset re-runs the batch one by one."""
+    """Simulate one run or a batch of runs in one model.
+
+    A run with non-finite inputs is not simulated (status 'failed', reason given); a batch in which MuJoCo
+    itself had to reset (any of its instability warnings) is re-run one vehicle at a time.
+    """
     single = isinstance(runs, Run)
     batch = [runs] if single else list(runs)
     if not batch:
         return []
+    invalid = [_invalid_inputs(r) for r in batch]
+    if any(invalid):
+        good = [r for r, why in zip(batch, invalid) if not why]
+        done = iter(simulate(good, dt) if good else [])
+        results = [_failed(r, why) if why else next(done) for r, why in zip(batch, invalid)]
+        return results[0] if single else results
     results, reset = _run_batch(batch, dt)
     if reset:
         if len(batch) == 1:

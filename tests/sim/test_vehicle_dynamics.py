@@ -83,7 +83,28 @@ def test_vehicles_in_one_batch_do_not_interact(equinox):
     alone = simulate(calm).frame
     together = simulate([wild, calm, wild])[1].frame
     cols = ["vx", "vy", "yaw_rate", "ay", "fz_fl"]
-    np.testing.assert_allclose(together[cols].to_numpy(), alone[cols].to_numpy(), rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(together[cols].to_numpy(), alone[cols].to_numpy())  # bit for bit
+
+
+def test_a_run_with_non_finite_input_fails_alone(equinox):
+    calm = Run(equinox, M.lane_change(80, 60.0), Road.uniform(0.9), name="calm")
+    broken = Run(equinox, M.Maneuver("nan", M.SteerSamples((0.0, 1.0, 2.0), (0.0, float("nan"), 0.0)),
+                                     M.ConstantSpeed(60), 3.0), name="broken")
+    alone = simulate(calm).frame
+    res = simulate([broken, calm])
+    assert res[0].status == "failed" and "non-finite swa" in res[0].stop_reason
+    np.testing.assert_array_equal(res[1].frame[["vx", "vy"]].to_numpy(), alone[["vx", "vy"]].to_numpy())
+
+
+def test_a_wheel_spun_beyond_a_logged_tests_range_stops_the_run(equinox):
+    from sim.simulator import DriverSettings
+
+    rwd = equinox.replace(drivetrain="rwd", max_drive_accel_g=1.5, power_to_mass_w_per_kg=400.0)
+    launch = M.Maneuver("burnout", M.NoSteer(), M.SpeedPoints((0, 0.5, 3), (5, 5, 150)), 20.0)
+    res = simulate(Run(rwd, launch, Road.uniform(0.1), driver=DriverSettings(traction_control=False)))
+    assert res.stop_reason == "wheel_spin"
+    omega = res.frame[["omega_rl", "omega_rr"]].abs().to_numpy().max()
+    assert omega * equinox.wheel_radius_m <= 100.0
 
 
 def test_split_mu_braking_yaws_toward_the_high_friction_side(equinox):

@@ -1,0 +1,373 @@
+"""Harsh-maneuver manifolds (thesis section 6.4.1): the flick and acceleration-in-turn sweep, envelope labels.
+
+The grid (``SweepSpec`` -> ``grid``): flicks at constant speed x friction x steering level, the first step at
+``limit_ratio`` times the steady-state limit steering-wheel angle of that (vehicle, speed, mu) from
+``models.steady_state.limit_steer`` (levels 0.6-1.6: from just below the limit to well past it), the counter-steer
+1.5 times larger; acceleration in turn (vx ramped 10 -> 150 kph) at constant steering, each level the limit
+steering angle of a *crossing speed* (30-120 kph), so that every ramp crosses the steady-state limit on its way
+up, x ramp slopes x the same frictions. The default grid has 160 + 160 = 320 runs.
+
+Drivetrain and driver: the Equinox preset is all-wheel drive. Measured on this simulator over the default
+160 acceleration-in-turn runs, the share that lost control (|vy|, |r| or wheel-lift stop) at mu 0.4/0.6/0.8/0.9:
+AWD with traction control 48/53/75/88 %, AWD without TC 25/0/10/13 % (most reach 150 kph), RWD with TC
+5/25/55/73 % (TC holds the speed below the limit on low friction), RWD without TC 100/100/98/98 % (power
+oversteer). The sweep therefore drives the Equinox as RWD with traction control off (``SweepSpec.drivetrain``,
+``traction_control``); ABS stays on.
+
+Every sample is labelled against the Bobier–Gerdes envelope of its own vx and the run's mu
+(``envelope_inside``, ``envelope_exceedance``); every run gets one row in ``runs.csv`` (``RUNS_COLUMNS``).
+Execution, resume and failure handling: see ``run_sweep``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+import os
+import tempfile
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import pandas as pd
+
+from models.envelope import envelope, exceedance
+from models.logio import LOG_COLUMNS, load_vehicle, sidecar_path, write_log
+from models.vehicle import Vehicle
+from sim.maneuvers import Maneuver, acceleration_in_turn, flick
+from sim.simulator import DriverSettings, Road, Run, StopConditions
+
+FLICK = "flick"
+AIT = "acceleration in turn"
+SOURCE = "manifold"
+MIN_ENVELOPE_VX_MPS = 0.5  # below this the envelope (r_max = mu g / vx) is not defined: samples count as inside
+LOST_CONTROL_REASONS = ("vy_max", "yaw_rate_max", "wheel_lift")
+
+RUNS_COLUMNS = (
+    "id", "maneuver", "speed_kph", "slope_mps2", "swa_deg", "level", "limit_ratio", "limit_swa_deg", "mu",
+    "vehicle", "drivetrain", "traction_control", "status", "stop_reason", "stop_time_s", "n_samples",
+    "duration_s", "max_exceedance", "share_outside", "t_first_outside_s", "lost_control",
+)
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """The sweep's grid, vehicle and driver. Angles at the steering wheel (deg), speeds in kph, slopes m/s^2."""
+
+    vehicle: str = "chevrolet_equinox"  # preset key, display name, or a sidecar path
+    drivetrain: str | None = "rwd"  # override of the preset's drivetrain; None keeps it (see module docstring)
+    traction_control: bool = False
+    mus: tuple[float, ...] = (0.4, 0.6, 0.8, 0.9)
+    flick_speeds_kph: tuple[float, ...] = (40.0, 60.0, 80.0, 100.0)
+    flick_limit_ratios: tuple[float, ...] = (0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.45, 1.6)
+    flick_counter_ratio: float = 1.5
+    flick_hold_s: float = 0.8
+    flick_duration_s: float = 6.0
+    ait_cross_kph: tuple[float, ...] = (30.0, 40.0, 50.0, 60.0, 75.0, 90.0, 105.0, 120.0)
+    ait_slopes_mps2: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 3.0)
+    ait_v0_kph: float = 10.0
+    ait_v1_kph: float = 150.0
+    max_swa_deg: float = 700.0  # largest |swa| of any run, counter-steer included (the contract allows 4 pi)
+    batch_size: int = 8  # runs per simulate() call; part of the result's identity (see run_sweep)
+    stops: StopConditions = field(default_factory=StopConditions)
+
+    def resolved_vehicle(self) -> Vehicle:
+        v = load_vehicle(self.vehicle)
+        return v.replace(drivetrain=self.drivetrain) if self.drivetrain else v
+
+    def driver(self) -> DriverSettings:
+        return DriverSettings(traction_control=self.traction_control)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of the grid. ``speed_kph``: the flick's speed, or the acceleration-in-turn crossing speed (where
+    its constant steering reaches the steady-state limit); ``limit_ratio``: the flick's first step over the
+    limit angle (NaN for acceleration in turn); ``slope_mps2`` NaN for flicks."""
+
+    id: str
+    maneuver: str
+    mu: float
+    swa_deg: float
+    level: int
+    speed_kph: float
+    limit_swa_deg: float
+    limit_ratio: float = math.nan
+    slope_mps2: float = math.nan
+    counter_ratio: float = math.nan
+    hold_s: float = math.nan
+    duration_s: float = math.nan
+    v0_kph: float = math.nan
+    v1_kph: float = math.nan
+
+    def build(self) -> Maneuver:
+        if self.maneuver == FLICK:
+            return flick(self.speed_kph, self.swa_deg, self.counter_ratio, self.hold_s, self.duration_s)
+        if self.maneuver == AIT:
+            return acceleration_in_turn(self.swa_deg, self.slope_mps2, self.v0_kph, self.v1_kph)
+        raise ValueError(f"run {self.id}: unknown maneuver {self.maneuver!r}")
+
+    def params(self) -> dict[str, Any]:
+        return {k: v for k, v in dataclasses.asdict(self).items() if not (isinstance(v, float) and math.isnan(v))}
+
+
+def limit_swa_deg(vehicle: Vehicle, speed_kph: float, mu: float) -> float:
+    """Steady-state limit steering-wheel angle (deg) at a speed (kph) and friction (casadi, Fiala bicycle)."""
+    from models.steady_state import limit_steer
+
+    return math.degrees(limit_steer(vehicle, speed_kph / 3.6, mu)) * vehicle.steering_ratio
+
+
+def grid(spec: SweepSpec = SweepSpec()) -> list[RunSpec]:
+    """The runs of a sweep in a fixed order (flicks by speed, mu, level; then acceleration in turn by mu, slope,
+    level), each with a stable id such as ``flick_v080_mu0.6_l3`` or ``ait_a1.5_mu0.6_l3``."""
+    vehicle = spec.resolved_vehicle()
+    runs = []
+    for v in spec.flick_speeds_kph:
+        for mu in spec.mus:
+            lim = limit_swa_deg(vehicle, v, mu)
+            for lvl, ratio in enumerate(spec.flick_limit_ratios):
+                swa = min(ratio * lim, spec.max_swa_deg / max(1.0, spec.flick_counter_ratio))
+                runs.append(RunSpec(f"flick_v{v:03.0f}_mu{mu:g}_l{lvl}", FLICK, mu, round(swa, 3), lvl, v,
+                                    round(lim, 3), limit_ratio=ratio, counter_ratio=spec.flick_counter_ratio,
+                                    hold_s=spec.flick_hold_s, duration_s=spec.flick_duration_s))
+    for mu in spec.mus:
+        lims = [limit_swa_deg(vehicle, v, mu) for v in spec.ait_cross_kph]
+        for a in spec.ait_slopes_mps2:
+            for lvl, (v, lim) in enumerate(zip(spec.ait_cross_kph, lims)):
+                runs.append(RunSpec(f"ait_a{a:g}_mu{mu:g}_l{lvl}", AIT, mu, round(min(lim, spec.max_swa_deg), 3),
+                                    lvl, v, round(lim, 3), slope_mps2=a, v0_kph=spec.ait_v0_kph,
+                                    v1_kph=spec.ait_v1_kph))
+    ids = [r.id for r in runs]
+    if len(set(ids)) != len(ids):
+        raise ValueError("sweep grid has duplicate run ids (two speeds, frictions or slopes print alike)")
+    return runs
+
+
+def batches(runs: Sequence[RunSpec], batch_size: int) -> list[list[RunSpec]]:
+    """Fixed partition of the runs into batches of similar duration (flicks together; acceleration in turn by
+    slope, then crossing speed): it depends on the grid only, never on which outputs exist."""
+    def key(r: RunSpec):
+        return (r.maneuver != FLICK, r.slope_mps2 if r.maneuver == AIT else 0.0, r.speed_kph, r.mu, r.level)
+
+    ordered = sorted(runs, key=key)
+    return [ordered[i:i + batch_size] for i in range(0, len(ordered), max(1, batch_size))]
+
+
+# --- envelope labels ---------------------------------------------------------------------------
+
+def envelope_labels(frame: pd.DataFrame, vehicle: Vehicle, mu: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample: inside the Bobier–Gerdes envelope of its own vx and ``mu`` (bool), and the exceedance.
+
+    Uses ``beta`` (rad) and ``yaw_rate`` (rad/s); samples slower than 0.5 m/s count as inside (exceedance 0).
+    """
+    vx = frame["vx"].to_numpy(dtype=float)
+    beta = frame["beta"].to_numpy(dtype=float)
+    r = frame["yaw_rate"].to_numpy(dtype=float)
+    ok = np.isfinite(vx) & (vx >= MIN_ENVELOPE_VX_MPS)
+    vx_safe = np.where(ok, vx, 1.0)
+    env_1 = envelope(vehicle, 1.0, mu)  # r_max = mu g / vx: the 1 m/s envelope scaled per sample
+    env = dataclasses.replace(env_1, vx=vx_safe, r_max=env_1.r_max / vx_safe)
+    exc = np.where(ok, exceedance(env, beta, r), 0.0)
+    exc = np.where(np.isfinite(exc), exc, 0.0)
+    return exc <= 0.0, exc
+
+
+def _run_figures(frame: pd.DataFrame) -> dict[str, Any]:
+    outside = ~frame["envelope_inside"].to_numpy(dtype=bool)
+    n = len(frame)
+    first = frame["t"].to_numpy()[np.argmax(outside)] if outside.any() else math.nan
+    return {"n_samples": n,
+            "duration_s": float(frame["t"].iloc[-1]) if n else 0.0,
+            "max_exceedance": float(frame["envelope_exceedance"].max()) if n else 0.0,
+            "share_outside": float(outside.mean()) if n else 0.0,
+            "t_first_outside_s": float(first)}
+
+
+def _finite_prefix(frame: pd.DataFrame) -> pd.DataFrame:
+    cols = [c for c in LOG_COLUMNS if c in frame.columns]
+    bad = ~np.isfinite(frame[cols].to_numpy(dtype=float)).all(axis=1)
+    return frame.iloc[:int(np.argmax(bad))] if bad.any() else frame
+
+
+# --- the worker ----------------------------------------------------------------------------------
+
+def _finite_inputs(maneuver: Maneuver, dt_s: float = 0.005) -> bool:
+    """Steering and speed finite over the whole run. A non-finite input makes MuJoCo reset the whole batch's
+    state at t = 0 without the simulator noticing (every vehicle of the batch then reports 'ok' from rest), so
+    such a run is refused before it joins a batch."""
+    t = np.arange(0.0, maneuver.duration_s + dt_s, dt_s)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return bool(np.isfinite(maneuver.swa(t)).all() and np.isfinite(maneuver.vx(t)).all())
+
+
+def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditions, runs: Sequence[RunSpec],
+                   out_dir: str, write_ids: Sequence[str]) -> list[str]:
+    """Simulate one batch in one MuJoCo model, label it, and write (atomically) the outputs named in
+    ``write_ids``: ``<id>.parquet`` + ``<id>.vehicle.toml`` whose ``[test]`` table holds the run's parameters,
+    envelope figures, status and stop reason. A run that cannot be built or raises is written as failed."""
+    from sim.simulator import simulate
+
+    out = Path(out_dir)
+    todo = set(write_ids)
+    built, errors = [], {}
+    for r in runs:
+        try:
+            maneuver = r.build()
+        except Exception as exc:  # absurd parameters: recorded, the batch goes on
+            errors[r.id] = f"invalid: {type(exc).__name__}: {exc}"
+            continue
+        if not _finite_inputs(maneuver):
+            errors[r.id] = "invalid: non-finite steering or speed input"
+            continue
+        built.append(Run(vehicle, maneuver, Road.uniform(r.mu), stops, driver, r.id))
+    try:
+        results = {res.run.name: res for res in simulate(built)} if built else {}
+    except Exception:  # one run broke the batch: each run alone, so the others still count
+        results = {}
+        for run in built:
+            try:
+                results[run.name] = simulate(run)
+            except Exception as exc:
+                errors[run.name] = f"exception: {type(exc).__name__}: {exc}"
+    written = []
+    for r in runs:
+        if r.id not in todo:
+            continue
+        test = {"maneuver": r.maneuver, "mu": r.mu, "source": SOURCE, **r.params(),
+                "vehicle": vehicle.name, "drivetrain": vehicle.drivetrain,
+                "traction_control": driver.traction_control}
+        res = results.get(r.id)
+        if res is None:
+            frame = pd.DataFrame({c: pd.Series(dtype=float) for c in LOG_COLUMNS})
+            frame["envelope_inside"] = pd.Series(dtype=bool)
+            frame["envelope_exceedance"] = pd.Series(dtype=float)
+            test.update(status="failed", stop_reason=errors.get(r.id, "not simulated"), stop_time_s=math.nan)
+        else:
+            frame = _finite_prefix(res.frame) if res.failed else res.frame
+            inside, exc = envelope_labels(frame, vehicle, r.mu)
+            frame = frame.assign(envelope_inside=inside, envelope_exceedance=exc)
+            test.update(status=res.status, stop_reason=res.stop_reason or "end", stop_time_s=res.stop_time_s)
+        test.update(_run_figures(frame))
+        test["lost_control"] = test["stop_reason"] in LOST_CONTROL_REASONS
+        write_log(out / f"{r.id}.parquet", frame, vehicle, test=test)
+        written.append(r.id)
+    return written
+
+
+# --- the sweep -----------------------------------------------------------------------------------
+
+def _complete(out_dir: Path, run_id: str) -> bool:
+    p = out_dir / f"{run_id}.parquet"
+    return p.is_file() and sidecar_path(p).is_file()
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def runs_table(out_dir: str | os.PathLike, runs: Sequence[RunSpec]) -> pd.DataFrame:
+    """One row per run (``RUNS_COLUMNS``), read from the runs' sidecars; a run without output is 'missing'."""
+    out = Path(out_dir)
+    rows = []
+    for r in runs:
+        side = out / f"{r.id}.vehicle.toml"
+        if _complete(out, r.id):
+            t = tomllib.loads(side.read_text(encoding="utf-8")).get("test", {})
+            row = {c: t.get(c, math.nan) for c in RUNS_COLUMNS}
+        else:
+            row = {c: math.nan for c in RUNS_COLUMNS}
+            row.update(r.params(), status="missing", stop_reason="no output")
+        row["id"] = r.id
+        rows.append(row)
+    return pd.DataFrame(rows, columns=list(RUNS_COLUMNS))
+
+
+def write_runs_csv(out_dir: str | os.PathLike, runs: Sequence[RunSpec]) -> pd.DataFrame:
+    """Rebuild ``runs.csv`` from the sidecars and write it atomically."""
+    table = runs_table(out_dir, runs)
+    buf = io.StringIO()
+    table.to_csv(buf, index=False, lineterminator="\n")
+    _atomic_write_text(Path(out_dir) / "runs.csv", buf.getvalue())
+    return table
+
+
+def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep", workers: int = 2,
+              scheduler: Any = None, progress: bool = True, runs: Sequence[RunSpec] | None = None) -> pd.DataFrame:
+    """Run the sweep into ``out_dir`` and return the runs table (also written as ``out_dir/runs.csv``).
+
+    The unit of work is a batch of ``spec.batch_size`` runs of similar duration simulated in one MuJoCo model,
+    sent to a local process pool (``workers``) or to the Dask cluster at ``scheduler`` (executor.py). Each
+    worker writes its runs' outputs atomically. Resume: started again with the same arguments, only batches
+    holding a run without output are simulated, and only the missing outputs are written; a batch is always
+    re-simulated whole because the simulator's results depend (at the 1e-12 level) on a vehicle's slot in its
+    batch, so this gives the same bytes as an uninterrupted sweep. ``runs.csv`` is rebuilt from the sidecars
+    at the end. A run that diverges is written with status 'failed' and its reason; a batch whose worker died
+    leaves its runs 'missing' (a rerun retries them); the sweep goes on either way. ``runs`` replaces
+    ``grid(spec)`` (tests, partial sweeps).
+    """
+    from tqdm.auto import tqdm
+
+    from .executor import open_executor, run_all
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = list(grid(spec) if runs is None else runs)
+    vehicle, driver = spec.resolved_vehicle(), spec.driver()
+    payloads = []
+    for batch in batches(runs, spec.batch_size):
+        missing = [r.id for r in batch if not _complete(out, r.id)]
+        if missing:
+            payloads.append((vehicle, driver, spec.stops, batch, str(out), missing))
+    n_todo = sum(len(p[-1]) for p in payloads)
+    errors = []
+    with tqdm(total=n_todo, unit="run", desc="sweep", disable=not progress) as bar:
+        def done(i, result, error):
+            if error is not None:
+                errors.append(f"batch {i}: {type(error).__name__}: {error}")
+            bar.update(len(payloads[i][-1]))
+
+        if payloads:
+            with open_executor(workers, scheduler) as ex:
+                run_all(ex, simulate_batch, payloads, done)
+    table = write_runs_csv(out, runs)
+    if errors:
+        import warnings
+
+        warnings.warn("sweep: batches without output (rerun to retry): " + "; ".join(errors), stacklevel=2)
+    return table
+
+
+# --- summaries -----------------------------------------------------------------------------------
+
+def envelope_share_table(runs: pd.DataFrame) -> pd.DataFrame:
+    """Per (maneuver, speed_kph, mu): runs simulated, runs that left the envelope (max exceedance > 0), share."""
+    ok = runs[runs["status"].isin(["ok", "stopped"])].copy()
+    ok["left"] = ok["max_exceedance"].astype(float) > 0.0
+    g = ok.groupby(["maneuver", "speed_kph", "mu"], sort=True)["left"]
+    return pd.DataFrame({"n_runs": g.size(), "n_left": g.sum().astype(int), "share_left": g.mean()}).reset_index()
+
+
+def lost_control_table(runs: pd.DataFrame) -> pd.DataFrame:
+    """Per (maneuver, mu): runs simulated and runs ended by a loss-of-control stop (|vy|, |r| or wheel lift)."""
+    ok = runs[runs["status"].isin(["ok", "stopped"])].copy()
+    ok["lost"] = ok["stop_reason"].isin(LOST_CONTROL_REASONS)
+    g = ok.groupby(["maneuver", "mu"], sort=True)["lost"]
+    return pd.DataFrame({"n_runs": g.size(), "n_lost_control": g.sum().astype(int),
+                         "share_lost_control": g.mean()}).reset_index()
+
+
+__all__ = ["SweepSpec", "RunSpec", "grid", "batches", "limit_swa_deg", "envelope_labels", "simulate_batch",
+           "run_sweep", "runs_table", "write_runs_csv", "envelope_share_table", "lost_control_table",
+           "RUNS_COLUMNS", "FLICK", "AIT"]
