@@ -88,7 +88,9 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     _done(t0)
 
     t0 = _step(4, n, f"regenerate the real Stanford run at mu {' '.join(map(str, STANFORD_MUS))}, heal")
-    regenerate(data_root() / "real" / f"{STANFORD}.parquet", STANFORD_MUS, out / "regen_stanford", progress=True)
+    # a race car beyond 150 kph and at 1 g: the thesis's stop conditions would end it early; none apply here
+    regenerate(data_root() / "real" / f"{STANFORD}.parquet", STANFORD_MUS, out / "regen_stanford", stops=False,
+               progress=True)
     heal(stores / "base", [out / "regen_stanford"], stores / "healed_stanford")
     eval_dir = out / "eval_logs"
     stanford = stanford_eval_log(eval_dir)

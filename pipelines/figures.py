@@ -125,7 +125,11 @@ def worst_point_distribution(test, estimation, estimator, store, path: Path) -> 
     ax.set_title(f"{len(idx)} reference points at t = {frame['t'].iloc[k]:.2f} s, |error| = {err[k]:.3f} m/s")
     for j in range(d):
         a = fig.add_subplot(grid[1 + j // cols, j % cols])
-        a.hist(Xn[:, j], bins=10, color="tab:blue")
+        col = Xn[:, j]
+        lo_j, hi_j = float(col.min()), float(col.max())
+        if hi_j - lo_j < 1e-6:  # (nearly) constant over the selection: one bar around the value
+            lo_j, hi_j = lo_j - 1e-3, hi_j + 1e-3
+        a.hist(col, bins=10, range=(lo_j, hi_j), color="tab:blue")  # 10 equal sub-intervals (Figure 6.4)
         a.axvline(xn[j], color="r")
         a.set_title(names[j], fontsize=7)
         a.tick_params(labelsize=6)

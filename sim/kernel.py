@@ -3,9 +3,9 @@
 The whole time loop runs inside one numba function that calls ``mj_step1`` and ``mj_step2`` of the MuJoCo
 library through ctypes. Between the two calls the state is current (positions and velocities of this step),
 so tire forces use fresh kinematics (FIELD-NOTES: forces written between two plain ``mj_step`` calls lag a
-step). The wheel-spin mode is stiff: the tire's d(torque)/d(omega), and the brake and rolling-resistance
-slopes near standstill, are written into ``dof_damping`` each step, which MuJoCo's Euler integrator treats
-implicitly, and the same amount is added back explicitly so that the net torque is the linearised one.
+step). The wheel-spin mode is stiff: it is integrated implicitly here (backward Euler linearised with the tire's
+d(torque)/d(omega) and the brake and rolling-resistance slopes near standstill), by scaling the wheel's net
+torque; MuJoCo's own implicit damping (a second factorisation per step) is switched off, which halves the cost.
 
 Array layouts (n_veh vehicles, 4 corners FL, FR, RL, RR):
   idx  (n_veh, NI) int64   body/dof indices, see I_* below
@@ -334,10 +334,12 @@ def run(mp, dp, n_steps, k_sample, dt, dt_in, xpos, xmat, xipos, cvel, subtree_c
                 else:
                     tau = td - lin / OMEGA_EPS * omega
                     damp += lin / OMEGA_EPS
-                # mj_step1 already applied -dof_damping_old * omega as a passive force: cancel it, so that
-                # the only damping left is mj_step2's implicit -h * damp * qacc (the linearisation)
-                qfrc[sd] = tau + dof_damping[sd] * omega
-                dof_damping[sd] = damp
+                # the stiff spin mode, implicitly: backward Euler of I omega' = tau(omega) linearised with
+                # damp = -d tau / d omega gives omega+ = omega + h tau / (I + h damp), i.e. the wheel's net
+                # torque (drive/brake here plus the tire's moment about the spin axis) scaled by I/(I + h damp)
+                tau_tire = xfrc[wb, 3] * ax_ + xfrc[wb, 4] * ay_ + xfrc[wb, 5] * az_
+                k_imp = vp[v, P_IW] / (vp[v, P_IW] + dt * damp)
+                qfrc[sd] = k_imp * tau - (1.0 - k_imp) * tau_tire
                 if record and row < n_out:
                     out[v, row, C_OMEGA + c] = omega
                     out[v, row, C_ALPHA + c] = math.atan(tan_a)

@@ -92,7 +92,8 @@ def arena(timestep_s: float, n_vehicles: int) -> object:
     mjcf = _mjcf()
     root = mjcf.RootElement(model="velheal_arena")
     root.option.timestep = timestep_s
-    root.option.integrator = "Euler"  # joint damping (incl. the wheel-spin damping we set) is implicit
+    root.option.integrator = "Euler"
+    root.option.flag.eulerdamp = "disable"  # the stiff wheel spin is made implicit in the kernel instead
     root.option.flag.contact = "disable"
     root.option.flag.constraint = "disable"
     root.compiler.inertiafromgeom = "false"
