@@ -30,4 +30,38 @@ def regenerate(test: LoggedTest, mus: Iterable[float], stops: StopConditions | N
     return results
 
 
-__all__ = ["regen_runs", "regenerate"]
+
+
+
+def replay_fidelity(test: LoggedTest, vehicle_from_eight_numbers: bool = True) -> dict:
+    """How well the simulator reproduces a logged test replayed at its own friction (``test.mu``).
+
+    Returns yaw-rate RMS error relative to the RMS of the logged yaw rate, the correlation of vy, the ratio of
+    vy standard deviations (simulated / logged) and the vx RMS error (kph). With ``vehicle_from_eight_numbers``
+    the sidecar's ``[simulator]`` table is ignored except the drivetrain.
+    """
+    import numpy as np
+
+    from models.vehicle import Vehicle
+
+    vehicle = test.vehicle
+    if vehicle_from_eight_numbers:
+        vehicle = Vehicle.from_mapping({**vehicle.sidecar(), "drivetrain": vehicle.drivetrain})
+    mu = test.mu if test.mu is not None else 0.9
+    replay_test = LoggedTest(test.frame, vehicle, test.test, test.metadata, test.path)
+    res = regenerate(replay_test, [mu], StopConditions.none())[0]
+    n = min(len(res.frame), len(test.frame))
+    sim, log = res.frame.iloc[:n], test.frame.iloc[:n]
+    r_log = log["yaw_rate"].to_numpy(float)
+    r_sim = sim["yaw_rate"].to_numpy(float)
+    vy_log, vy_sim = log["vy"].to_numpy(float), sim["vy"].to_numpy(float)
+    return {
+        "log": test.name, "vehicle": vehicle.name, "mu": mu, "status": res.status,
+        "yaw_rate_rel_rms_err": float(np.sqrt(np.mean((r_sim - r_log) ** 2)) / np.sqrt(np.mean(r_log ** 2))),
+        "vy_corr": float(np.corrcoef(vy_sim, vy_log)[0, 1]),
+        "vy_std_ratio": float(np.std(vy_sim) / np.std(vy_log)),
+        "vx_rms_err_kph": float(np.sqrt(np.mean((sim["vx"].to_numpy(float) - log["vx"].to_numpy(float)) ** 2))
+                                * 3.6),
+    }
+
+__all__ = ["regen_runs", "regenerate", "replay_fidelity"]

@@ -1,0 +1,23 @@
+"""Replay every shipped CommonRoad log with only its eight vehicle numbers; write benchmarks/results/fidelity.md."""
+
+import os
+import sys
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import pandas as pd  # noqa: E402
+
+from models.logio import data_root, read_log  # noqa: E402
+from sim.regen import replay_fidelity  # noqa: E402
+
+logs = sorted(p for p in (data_root() / "logs").glob("*.parquet") if not p.name.endswith("_noisy.parquet"))
+table = pd.DataFrame([replay_fidelity(read_log(p, require=["vx", "vy"])) for p in logs])
+summary = (f"\nmedian yaw-rate relative RMS error {table.yaw_rate_rel_rms_err.median():.3f} (target <= 0.15), "
+           f"median vy correlation {table.vy_corr.median():.3f} (target >= 0.95)\n")
+print(table.to_string(index=False))
+print(summary)
+out = os.path.join(os.path.dirname(__file__), "results", "fidelity.md")
+with open(out, "w") as fh:
+    fh.write("# Replay of the CommonRoad multi-body logs (eight vehicle numbers + drivetrain)\n\n```\n"
+             + table.to_string(index=False) + "\n```\n" + summary)
