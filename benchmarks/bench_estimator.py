@@ -43,6 +43,9 @@ def build_store() -> tuple[ReferenceStore, pd.DataFrame, object]:
     return store, test, v
 
 
+LAST_STATS: dict = {}
+
+
 def per_estimate_ms(est: KernelEstimator, df: pd.DataFrame, vehicle, n: int) -> float:
     rows = df.iloc[:n].to_dict("records")
     stream = est.stream(vehicle)
@@ -52,7 +55,21 @@ def per_estimate_ms(est: KernelEstimator, df: pd.DataFrame, vehicle, n: int) -> 
     started = time.perf_counter()
     for row in rows:
         stream.step(row)
+    sel = stream.selector
+    LAST_STATS.update(queries=sel.queries, searches=sel.searches, candidates=sel.candidates, fallbacks=sel.fallbacks)
     return 1e3 * (time.perf_counter() - started) / len(rows)
+
+
+def stream_rows(store, test, vehicle) -> list[tuple]:
+    """Streaming NW (u from the log) with the scipy-tree and the warm-started radius search, same samples."""
+    out = []
+    for search in ("tree", "radius"):
+        est = KernelEstimator("vy", "nw", speed="log", stream_search=search).fit(store)
+        ms = per_estimate_ms(est, test, vehicle, 400)
+        st = dict(LAST_STATS)
+        first = (st["queries"] - st["fallbacks"]) / max(st["searches"], 1) if search == "radius" else float("nan")
+        out.append((search, ms, first, st["candidates"] / max(st["searches"], 1)))
+    return out
 
 
 def naive_queries(est: KernelEstimator, df: pd.DataFrame, vehicle) -> np.ndarray:
@@ -118,6 +135,10 @@ def main() -> None:
     print(f"\n{'estimator':42s} {'ms/estimate':>11s} {'naive ms':>9s} {'speed-up':>8s} {'target ms':>9s}")
     for name, ms, naive, target in rows:
         print(f"{name:42s} {ms:11.3f} {naive:9.3f} {naive / ms:8.1f} {'' if target is None else target:>9}")
+    print("\nstreaming NW selection, same run (exact: both give identical estimates):")
+    print(f"{'stream_search':14s} {'ms/estimate':>11s} {'answered by 1st search':>22s} {'candidates/search':>17s}")
+    for search, ms, first, cand in stream_rows(store, test, vehicle):
+        print(f"{search:14s} {ms:11.3f} {first:22.2f} {cand:17.0f}")
     print(f"\nload of a 300 000-row store: {load_seconds(store):.2f} s (target < 2 s)")
 
 

@@ -22,7 +22,7 @@ import pandas as pd
 from .features import DEFAULT_SETS, DT_S, THESIS_SETS, FeatureStream, VehicleConstants, get_feature_set
 from .gpr import Z95, GPRSettings, between_group_variance, fit_global_hyperparameters, gpr_predict
 from .nw import NWSettings, bandwidth, nw_from_distances
-from .selection import EllipsoidSelector, SelectionSettings, auto_r0, radii
+from .selection import EllipsoidSelector, StreamSelector, SelectionSettings, auto_r0, radii
 from .store import ReferenceStore
 
 METHODS = ("nw", "gpr")
@@ -211,7 +211,8 @@ class KernelEstimator:
 class EstimatorStream:
     """Streaming twin of :meth:`KernelEstimator.predict`; keeps its own feature history and previous output.
 
-    ``step`` never raises: a sample with a missing or non-finite channel gives ``valid=False``, holds the last
+    Selection goes through a :class:`~estimator.selection.StreamSelector` (``selector``; exact, faster on a
+    trajectory). ``step`` never raises: a sample with a missing or non-finite channel gives ``valid=False``, holds the last
     valid estimate (NaN before the first) and is not entered into the history; the next good sample recovers.
     """
 
@@ -224,6 +225,7 @@ class EstimatorStream:
         self._teacher = est.settings.prev_mode == "teacher" and est.feature_set.uses_prev
         self._needs_vx = self._uses_u and est.settings.speed == "log"
         self._lo, self._hi = est.lo_, est.hi_
+        self.selector = StreamSelector(est.selector_, est.selection.stream_search)
         self._guard = est.settings.guard == "clip_rate"
         self._max_delta = est.settings.guard_rate_mps2 * DT_S
         self._fed = float(est.settings.initial_prev)
@@ -279,10 +281,10 @@ class EstimatorStream:
         z = est.selector_.scaled(x)
         lower = upper = math.nan
         if est.method == "nw":
-            d, idx, n_ell = est.selector_.select(z, est.selection.k_min, est.selection.k_max, est.selection.exact_count)
+            d, idx, n_ell = self.selector.select(z, est.selection.k_min, est.selection.k_max, est.selection.exact_count)
             value = nw_from_distances(d, est.y_[idx], bandwidth(d, est.nw))
         else:
-            d, idx, n_ell = est.selector_.neighbours(z, est.gpr.n_neighbours, est.selection.k_max,
+            d, idx, n_ell = self.selector.neighbours(z, est.gpr.n_neighbours, est.selection.k_max,
                                                      est.selection.exact_count)
             value, var, _theta = gpr_predict(est.selector_.Z[idx], est.y_[idx], z, est.theta_,
                                              est.gpr.hyperparameters == "per_estimate", est.gpr.max_iter)

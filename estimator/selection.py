@@ -4,12 +4,30 @@ In normalised coordinates X' (eq. 3.12) a reference point is inside the ellipsoi
 sum_i ((x'_i - X'_i) / r_i)^2 <= 1. Scaling every axis by 1/r_i turns the ellipsoid into the Euclidean unit
 ball, so membership and nearest neighbours are k-d tree queries in the scaled coordinates z = X' / r.
 "Nearest" in the fallback is measured in the same scaled metric.
+
+Selection semantics (the reference every path reproduces exactly): squared distances as scipy's cKDTree
+computes them (:func:`sqdist`), a point is inside when its squared distance is below ``UPPER**2`` (cKDTree's
+strict ``distance_upper_bound``), neighbours are ordered by (distance, index). The tree gives that order except
+for exactly equal distances; when it returns any, :class:`EllipsoidSelector` answers by exhaustive search.
+
+:class:`StreamSelector` is an optional streaming path (``stream_search='radius'``; same answers, to the last
+bit; on the 40 000-row benchmark store it is not faster than the scipy tree, so the tree stays the default):
+a radius search in a numba k-d tree (:func:`build_kdtree`, :func:`_radius`) that returns every point closer
+than rho, then :func:`_choose`. rho is first guessed from the previous query's k-th distance (any rho gives
+the exact answer when the points found inside it certify it), then the triangle-inequality bound
+d_k(previous) + |z - z_previous| (which holds at least k points), the unit ball, or doubled.
+(A candidate cache around an earlier query point, certified by the same inequality, was measured first and
+lost: 40 Hz samples move about half an ellipsoid radius per step in 15 scaled dimensions, while the radius of
+the M nearest grows only as M^(1/15); its hit rate was 40 % at M = 1536.)
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -17,6 +35,7 @@ from .importance import VARIANTS, span
 
 RADIUS_RULES = ("inverse_square", "square", "inverse", "uniform")
 F_FLOOR = 1e-6
+STREAM_SEARCHES = ("radius", "tree")
 
 
 @dataclass(frozen=True)
@@ -26,7 +45,10 @@ class SelectionSettings:
     ``auto_count`` other store points (seeded probe of ``auto_probes`` points). ``importance``: a variant of
     :mod:`estimator.importance`. Fewer than ``k_min`` points inside -> the ``k_min`` nearest; more than ``k_max``
     -> the ``k_max`` nearest. ``n_ellipsoid`` is exact up to ``k_max``; above it is reported as ``k_max + 1``
-    ("more than k_max") unless ``exact_count`` (one more tree query, slow for large ellipsoids)."""
+    ("more than k_max") unless ``exact_count`` (one more tree query, slow for large ellipsoids). ``stream_search``:
+    ``tree`` (every estimate queries the scipy k-d tree; faster on the benchmark) or ``radius`` (the
+    warm-started numba radius search of :class:`StreamSelector`);
+    it changes speed only, never a result."""
 
     r0: float | str = 0.015
     radius_rule: str = "inverse_square"
@@ -37,6 +59,7 @@ class SelectionSettings:
     auto_count: int = 100
     auto_probes: int = 500
     seed: int = 0
+    stream_search: str = "tree"
 
     def __post_init__(self) -> None:
         if not (self.r0 == "auto" or (isinstance(self.r0, (int, float)) and self.r0 > 0)):
@@ -47,11 +70,20 @@ class SelectionSettings:
             raise ValueError(f"SelectionSettings: radius_rule must be one of {RADIUS_RULES}, got {self.radius_rule!r}")
         if self.importance not in VARIANTS:
             raise ValueError(f"SelectionSettings: importance must be one of {VARIANTS}, got {self.importance!r}")
+        if self.stream_search not in STREAM_SEARCHES:
+            raise ValueError(f"SelectionSettings: stream_search must be one of {STREAM_SEARCHES}, "
+                             f"got {self.stream_search!r}")
         if not 1 <= self.k_min <= self.k_max:
             raise ValueError(f"SelectionSettings: need 1 <= k_min <= k_max, got {self.k_min}, {self.k_max}")
 
 
 UPPER = float(np.nextafter(1.0, 2.0))  # cKDTree's distance_upper_bound is strict; the ellipsoid includes its surface
+UPPER2 = UPPER * UPPER  # cKDTree compares squared distances with the squared bound
+MODE_SELECT, MODE_NEIGHBOURS = 0, 1
+UNIT_RHO = 1.0 + 2e-9  # search radius that certifies the ellipsoid count ...
+UNIT_MARGIN = 1.0 + 1e-9  # ... which needs a certified radius of at least this
+GUESS = 1.2  # first search radius of a stream query, relative to the previous query's k-th distance
+SLACK = 1e-9  # relative slack on pruning bounds (float rounding of distances is ~1e-16 relative)
 
 
 def radii(F: np.ndarray, r0: float, rule: str = "inverse_square") -> np.ndarray:
@@ -70,6 +102,200 @@ def radii(F: np.ndarray, r0: float, rule: str = "inverse_square") -> np.ndarray:
     return r
 
 
+@numba.njit(cache=True)
+def _sqdist1(Z: np.ndarray, j: int, z: np.ndarray) -> float:
+    """Squared distance of row j of Z to z, summed in cKDTree's order (four partial sums over blocks of four
+    coordinates, then the rest), so that it equals the tree's to the last bit."""
+    d = Z.shape[1]
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    a3 = 0.0
+    i = 0
+    while i + 4 <= d:
+        t0 = z[i] - Z[j, i]
+        t1 = z[i + 1] - Z[j, i + 1]
+        t2 = z[i + 2] - Z[j, i + 2]
+        t3 = z[i + 3] - Z[j, i + 3]
+        a0 += t0 * t0
+        a1 += t1 * t1
+        a2 += t2 * t2
+        a3 += t3 * t3
+        i += 4
+    s = a0 + a1 + a2 + a3
+    while i < d:
+        t = z[i] - Z[j, i]
+        s += t * t
+        i += 1
+    return s
+
+
+@numba.njit(cache=True)
+def sqdist(Z: np.ndarray, z: np.ndarray, out: np.ndarray) -> None:
+    """Squared distances (cKDTree's arithmetic) of the rows of Z (shape (m, d)) to z into out (shape (m,))."""
+    for j in range(Z.shape[0]):
+        out[j] = _sqdist1(Z, j, z)
+
+
+@numba.njit(cache=True)
+def _choose(d2: np.ndarray, idx: np.ndarray, rho: float, mode: int, k_a: int, k_max: int):
+    """The selection among candidate points (squared distances d2, store indices idx, any order) that hold
+    every store point closer than ``rho`` to the query. Returns (indices in (distance, index) order, their
+    squared distances, ellipsoid count capped at k_max + 1, ok, squared distance of the (k_max + 1)-th
+    candidate when more than k_max are inside, else -1); ok is False when the candidates cannot certify the
+    exact answer. ``mode`` 0: section 3.6.2 with k_a = k_min; 1: the k_a nearest (GPR)."""
+    m = d2.shape[0]
+    n_in = 0
+    for j in range(m):
+        if d2[j] < UPPER2:
+            n_in += 1
+    empty_i = np.empty(0, dtype=np.int64)
+    empty_d = np.empty(0)
+    capped = n_in > k_max
+    if capped:
+        n_ell = k_max + 1
+    elif rho >= UNIT_MARGIN:
+        n_ell = n_in
+    else:
+        return empty_i, empty_d, 0, False, -1.0
+    if mode == 0:
+        k = k_max if capped else (n_in if n_in >= k_a else k_a)
+    else:
+        k = k_a
+    if k > m or k < 1:
+        return empty_i, empty_d, 0, False, -1.0
+    kk = max(k, k_max + 1) if capped else k  # sorted prefix needed
+    if m > 2 * kk + 64:  # keep the sort small: only the candidates up to the kk-th distance
+        t = np.partition(d2.copy(), kk - 1)[kk - 1]
+        c = 0
+        for j in range(m):
+            if d2[j] <= t:
+                c += 1
+        sub_d = np.empty(c)
+        sub_i = np.empty(c, dtype=np.int64)
+        c = 0
+        for j in range(m):
+            if d2[j] <= t:
+                sub_d[c] = d2[j]
+                sub_i[c] = idx[j]
+                c += 1
+    else:
+        sub_d = d2
+        sub_i = idx
+    order = np.argsort(sub_d, kind="mergesort")
+    n = order.shape[0]
+    i = 0
+    while i < n - 1:  # equal distances: ascending store index
+        j = i + 1
+        while j < n and sub_d[order[j]] == sub_d[order[i]]:
+            j += 1
+        if j - i > 1:
+            run = order[i:j].copy()
+            order[i:j] = run[np.argsort(sub_i[run], kind="mergesort")]
+        i = j
+    t = sub_d[order[k - 1]]
+    if not t < (rho * rho if rho > 0.0 else -1.0):
+        return empty_i, empty_d, 0, False, -1.0
+    sel = order[:k]
+    dcap2 = sub_d[order[k_max]] if capped else -1.0
+    return sub_i[sel], sub_d[sel], n_ell, True, dcap2
+
+
+LEAF_SIZE = 24
+
+
+def build_kdtree(Z: np.ndarray, leaf_size: int = LEAF_SIZE):
+    """A k-d tree for :func:`_radius`: (Zp, perm, child, start, end, box_lo, box_hi).
+
+    Points are reordered (``Zp = Z[perm]``) so that every node is a contiguous range start:end; a node splits
+    at the median of its widest axis; ``child[node]`` is its left child (the right one is child + 1), -1 for
+    a leaf; box_lo/box_hi (shape (nodes, d)) are the nodes' bounding boxes."""
+    n, d = Z.shape
+    perm = np.arange(n, dtype=np.int64)
+    start, end, child = [0], [n], [-1]
+    q = 0
+    while q < len(start):
+        s0, e0 = start[q], end[q]
+        if e0 - s0 > leaf_size:
+            pts = Z[perm[s0:e0]]
+            width = pts.max(axis=0) - pts.min(axis=0)
+            if (width > 0).any():
+                ax = int(np.argmax(width))
+                mid = (e0 - s0) // 2
+                perm[s0:e0] = perm[s0:e0][np.argpartition(pts[:, ax], mid)]
+                child[q] = len(start)
+                start += [s0, s0 + mid]
+                end += [s0 + mid, e0]
+                child += [-1, -1]
+        q += 1
+    start_a = np.asarray(start, dtype=np.int64)
+    end_a = np.asarray(end, dtype=np.int64)
+    Zp = np.ascontiguousarray(Z[perm])
+    box_lo = np.empty((len(start), d))
+    box_hi = np.empty((len(start), d))
+    for i in range(len(start)):
+        box_lo[i] = Zp[start[i]:end[i]].min(axis=0)
+        box_hi[i] = Zp[start[i]:end[i]].max(axis=0)
+    return Zp, perm, np.asarray(child, dtype=np.int64), start_a, end_a, box_lo, box_hi
+
+
+@numba.njit(cache=True)
+def _radius(Zp, perm, child, start, end, box_lo, box_hi, z, rho):
+    """Store indices and exact squared distances (cKDTree arithmetic) of a superset of the points closer than
+    rho to z: nodes whose box is farther than rho are skipped."""
+    r = rho * (1.0 + SLACK)
+    r2 = r * r
+    d = Zp.shape[1]
+    cap = 256
+    out_i = np.empty(cap, dtype=np.int64)
+    out_d = np.empty(cap)
+    c = 0
+    stack = np.empty(128, dtype=np.int64)
+    stack[0] = 0
+    top = 1
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        s = 0.0
+        for a in range(d):
+            t = box_lo[node, a] - z[a]
+            if t > 0.0:
+                s += t * t
+            else:
+                t = z[a] - box_hi[node, a]
+                if t > 0.0:
+                    s += t * t
+        if s > r2:
+            continue
+        ch = child[node]
+        if ch >= 0:
+            stack[top] = ch + 1
+            stack[top + 1] = ch
+            top += 2
+            continue
+        for p in range(start[node], end[node]):
+            d2 = _sqdist1(Zp, p, z)
+            if d2 <= r2:
+                if c == cap:
+                    cap *= 2
+                    ni = np.empty(cap, dtype=np.int64)
+                    nd = np.empty(cap)
+                    ni[:c] = out_i[:c]
+                    nd[:c] = out_d[:c]
+                    out_i, out_d = ni, nd
+                out_i[c] = perm[p]
+                out_d[c] = d2
+                c += 1
+    return out_i[:c], out_d[:c]
+
+
+def _has_ties(d: np.ndarray, upto: int) -> bool:
+    """Equal finite distances among the first ``upto`` entries of an ascending tree answer."""
+    d = d[:upto]
+    d = d[np.isfinite(d)]
+    return bool(len(d) > 1 and (d[1:] == d[:-1]).any())
+
+
 class EllipsoidSelector:
     """k-d tree over reference points X (shape (n, d), raw units) in the scaled coordinates z = (X - min) / (span r)."""
 
@@ -80,6 +306,7 @@ class EllipsoidSelector:
         self.Z = np.ascontiguousarray((X - self.lo) * self.scale)
         self.n = len(X)
         self.tree = cKDTree(self.Z)
+        self._kdtree = None
 
     def scaled(self, x: np.ndarray) -> np.ndarray:
         """Scaled coordinates of raw feature vectors x (shape (..., d))."""
@@ -95,14 +322,26 @@ class EllipsoidSelector:
         d, i = self.tree.query(z, k)
         return np.atleast_1d(d), np.atleast_1d(i)
 
+    def exhaustive(self, z: np.ndarray, mode: int, k: int, k_max: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """The defining answer by exhaustive search: distances, indices in (distance, index) order, capped count."""
+        d2 = np.empty(self.n)
+        sqdist(self.Z, np.ascontiguousarray(z, dtype=float), d2)
+        idx, d2, n_ell, _, _ = _choose(d2, np.arange(self.n, dtype=np.int64), math.inf, mode, min(k, self.n),
+                                       k_max)
+        return np.sqrt(d2), idx, n_ell
+
     def select(self, z: np.ndarray, k_min: int, k_max: int, exact_count: bool = False
                ) -> tuple[np.ndarray, np.ndarray, int]:
         """Section 3.6.2: distances, indices (ascending) of the points used, and the count inside the ellipsoid."""
         d, i = self.tree.query(z, k_max + 1, distance_upper_bound=UPPER)
         n_in = int(np.searchsorted(d, np.inf))
         if n_in < k_min:
-            d, i = self.nearest(z, k_min)
-            return d, i, n_in
+            d, i = self.nearest(z, k_min + 1)
+            if _has_ties(d, k_min + 1):
+                d, i, _ = self.exhaustive(z, MODE_SELECT, k_min, k_max)
+            return d[:k_min], i[:k_min], n_in
+        if _has_ties(d, min(n_in, k_max + 1)):
+            d, i, _ = self.exhaustive(z, MODE_SELECT, k_min, k_max)
         if n_in <= k_max:
             return d[:n_in], i[:n_in], n_in
         return d[:k_max], i[:k_max], (self.count(z) if exact_count else k_max + 1)
@@ -110,13 +349,120 @@ class EllipsoidSelector:
     def neighbours(self, z: np.ndarray, k: int, k_max: int, exact_count: bool = False
                    ) -> tuple[np.ndarray, np.ndarray, int]:
         """The k nearest (GPR) and the ellipsoid count, capped at k_max + 1 as in :meth:`select`."""
-        d, i = self.tree.query(z, max(k, k_max + 1), distance_upper_bound=UPPER)
+        d, i = self.tree.query(z, max(k + 1, k_max + 1), distance_upper_bound=UPPER)
         n_in = int(np.searchsorted(d, np.inf))
         n_ell = self.count(z) if exact_count and n_in > k_max else min(n_in, k_max + 1)
-        if n_in >= k:
-            return d[:k], i[:k], n_ell
-        d, i = self.nearest(z, k)
-        return d, i, n_ell
+        if n_in < k + 1:
+            d, i = self.nearest(z, k + 1)
+        if _has_ties(d, k + 1):
+            d, i, _ = self.exhaustive(z, MODE_NEIGHBOURS, k, k_max)
+        return d[:k], i[:k], n_ell
+
+    def kdtree(self):
+        """The numba k-d tree of :class:`StreamSelector` (:func:`build_kdtree`; built once, on demand)."""
+        if self._kdtree is None:
+            self._kdtree = build_kdtree(self.Z)
+        return self._kdtree
+
+
+class StreamSelector:
+    """Streaming twin of an :class:`EllipsoidSelector` (same answers to the last bit), warm-started by the
+    previous query; see the module docstring. Counters: ``queries`` answers, ``searches`` radius searches
+    (more than one per query when the first radius could not certify the answer), ``candidates`` exact
+    distances computed, ``fallbacks`` answers left to the scipy tree (``search='tree'``, non-finite input)."""
+
+    def __init__(self, selector: EllipsoidSelector, search: str = "radius") -> None:  # noqa: D107
+        if search not in STREAM_SEARCHES:
+            raise ValueError(f"StreamSelector: search must be one of {STREAM_SEARCHES}, got {search!r}")
+        self.selector = selector
+        self.search = search
+        self.queries = self.searches = self.fallbacks = self.candidates = 0
+        self._index = selector.kdtree() if search == "radius" else None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous query (the next one searches without a warm start)."""
+        self._z: np.ndarray | None = None
+        self._dk = math.nan  # previous query: distance of its k_a-th nearest ...
+        self._dcap = math.nan  # ... of its (k_max + 1)-th when more than k_max were inside, else NaN
+        self._short = False  # ... fewer than k_a inside the ellipsoid
+
+    def _search(self, z: np.ndarray, rho: float, mode: int, k: int, k_max: int):
+        idx, d2 = _radius(*self._index, z, rho)
+        self.searches += 1
+        self.candidates += len(idx)
+        return _choose(d2, idx, rho, mode, k, k_max)
+
+    def _answer(self, z: np.ndarray, mode: int, k: int, k_max: int):
+        if not np.isfinite(z).all():
+            return None
+        k = min(k, self.selector.n)
+        # First radius: a guess from the previous query's distances (GUESS times them; any radius gives the
+        # exact answer when the points found within it certify it), then the guaranteed triangle-inequality
+        # bound, then doubling.
+        plan = []
+        if self._z is not None:
+            dz = z - self._z
+            grow = math.sqrt(float(dz @ dz)) * (1.0 + 4 * SLACK) + 1e-12
+            bk = (self._dk + grow) * (1.0 + 4 * SLACK)  # holds >= k points (triangle inequality)
+            bcap = (self._dcap + grow) * (1.0 + 4 * SLACK)  # holds >= k_max + 1 points (NaN: unknown)
+            if self._dcap == self._dcap and GUESS * self._dcap < UNIT_RHO:  # dense: more than k_max inside
+                gk = GUESS * max(self._dcap, self._dk) if mode == MODE_NEIGHBOURS else GUESS * self._dcap
+                plan.append(gk)
+                if bcap < UNIT_RHO:
+                    plan.append(max(bcap, bk) if mode == MODE_NEIGHBOURS else bcap)
+            elif (mode == MODE_NEIGHBOURS or self._short) and GUESS * self._dk > UNIT_RHO:
+                plan += [GUESS * self._dk, bk]
+        plan.append(UNIT_RHO)
+        if self._z is not None and bk > UNIT_RHO:
+            plan.append(bk)
+        ok = False
+        rho = 0.0
+        for rho in plan:
+            idx, d2, n_ell, ok, dcap2 = self._search(z, rho, mode, k, k_max)
+            if ok:
+                break
+        while not ok and rho < 1e300:
+            rho = max(2.0 * rho, UNIT_RHO)
+            idx, d2, n_ell, ok, dcap2 = self._search(z, rho, mode, k, k_max)
+        if not ok:
+            return None
+        d = np.sqrt(d2)
+        self._z = z
+        self._dk = float(d[k - 1])
+        self._dcap = math.sqrt(dcap2) if dcap2 >= 0.0 else math.nan
+        self._short = n_ell < k
+        return d, idx, n_ell
+
+    def select(self, z: np.ndarray, k_min: int, k_max: int, exact_count: bool = False
+               ) -> tuple[np.ndarray, np.ndarray, int]:
+        """As :meth:`EllipsoidSelector.select`."""
+        self.queries += 1
+        if self._index is not None:
+            z = np.ascontiguousarray(z, dtype=float)
+            got = self._answer(z, MODE_SELECT, k_min, k_max)
+            if got is not None:
+                d, i, n_ell = got
+                if exact_count and n_ell > k_max:
+                    n_ell = self.selector.count(z)
+                return d, i, n_ell
+        self.fallbacks += 1
+        return self.selector.select(z, k_min, k_max, exact_count)
+
+    def neighbours(self, z: np.ndarray, k: int, k_max: int, exact_count: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray, int]:
+        """As :meth:`EllipsoidSelector.neighbours`."""
+        self.queries += 1
+        if self._index is not None:
+            z = np.ascontiguousarray(z, dtype=float)
+            got = self._answer(z, MODE_NEIGHBOURS, k, k_max)
+            if got is not None:
+                d, i, n_ell = got
+                if exact_count and n_ell > k_max:
+                    n_ell = self.selector.count(z)
+                return d, i, n_ell
+        self.fallbacks += 1
+        return self.selector.neighbours(z, k, k_max, exact_count)
 
 
 def auto_r0(X: np.ndarray, lo: np.ndarray, hi: np.ndarray, shape: np.ndarray, count: int, probes: int,
@@ -140,4 +486,5 @@ def select_brute_force(Xn: np.ndarray, xn: np.ndarray, r: np.ndarray, k_min: int
     return order, n_ell
 
 
-__all__ = ["SelectionSettings", "RADIUS_RULES", "radii", "auto_r0", "EllipsoidSelector", "select_brute_force"]
+__all__ = ["SelectionSettings", "RADIUS_RULES", "radii", "auto_r0", "EllipsoidSelector", "StreamSelector",
+           "select_brute_force", "sqdist", "build_kdtree"]
