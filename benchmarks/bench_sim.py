@@ -35,7 +35,16 @@ def _runs(n: int) -> list[Run]:
 
 
 def _batch_job(seed: int) -> float:
+    """A batch of mixed harsh runs (six vehicles, flicks that stop early beside full slaloms)."""
     runs = _runs(BATCH * (seed + 1))[BATCH * seed:]
+    res = simulate(runs)
+    return float(sum(len(r.frame) * 0.025 for r in res))
+
+
+def _library_job(seed: int) -> float:
+    """A batch as the base library and regeneration run them: one vehicle, runs of similar length."""
+    v = load_vehicle(preset_names()[seed % 6])
+    runs = [Run(v, M.lane_change(50 + 5 * i, 40.0 + 5 * i), Road.uniform(0.9), name=f"l{i}") for i in range(16)]
     res = simulate(runs)
     return float(sum(len(r.frame) * 0.025 for r in res))
 
@@ -62,6 +71,11 @@ def main() -> None:
         veh_s = sum(pool.map(_batch_job, range(n_jobs)))
         wall_agg = time.perf_counter() - t
     aggregate = veh_s / wall_agg
+    with ProcessPoolExecutor(2) as pool:
+        list(pool.map(_library_job, range(12)))  # warm: kernels loaded, models compiled per vehicle
+        t = time.perf_counter()
+        lib_s = sum(pool.map(_library_job, range(24)))
+        lib_rate = lib_s / (time.perf_counter() - t)
 
     print(f"physics step {PHYSICS_DT_S * 1e3:.2f} ms, {os.cpu_count()} cores")
     print(f"{'case':52s} {'figure':>14s} {'target':>8s}")
@@ -70,6 +84,8 @@ def main() -> None:
     print(f"{'  ratio MuJoCo kernel / reference':52s} {single / ref:14.0f}")
     print(f"{f'{n_jobs} batches of {BATCH} harsh runs, 2 processes (veh-s/s)':52s} {aggregate:14.0f} {'>=600':>8s}")
     print(f"{'  vehicle-seconds simulated':52s} {veh_s:14.0f}")
+    print(f"{'24 batches of 16 lane changes, 2 processes (veh-s/s)':52s} {lib_rate:14.0f} {'>=600':>8s}")
+    print(f"{'  vehicle-seconds simulated':52s} {lib_s:14.0f}")
 
 
 if __name__ == "__main__":

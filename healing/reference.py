@@ -98,14 +98,21 @@ class BuildReport:
 
 
 def build_reference(out: Path, spec: LibrarySpec = LibrarySpec(), reduction: ReductionSettings = ReductionSettings(),
-                    workers: int = 2, progress: bool = True) -> BuildReport:
-    """Simulate the base library, reduce it, and write the base store at ``out`` (deterministic)."""
+                    workers: int = 2, progress: bool = True, figure: Path | None = None) -> BuildReport:
+    """Simulate the base library, reduce it, and write the base store at ``out`` (deterministic).
+
+    ``figure``: also draw the reduction (original vs reduced vy over road-wheel angle, thesis Figure 3.1)."""
     runs = library_runs(spec)
     batches = [runs[i:i + BATCH] for i in range(0, len(runs), BATCH)]
     parts = [p for chunk in _map_batches(_simulate_rows, batches, workers, progress, "base library")
              for p in chunk]
     rows = pd.concat(parts, ignore_index=True)
     reduced = reduce_rows(rows, reduction)
+    if figure is not None:
+        from .figures import reduction_figure
+
+        reduction_figure(rows, reduced, figure, vy="vy", angle="delta",
+                         title=f"base library: {len(rows)} rows reduced to {len(reduced)}")
     inputs = [{"path": "healing.library", "sha256": _spec_digest(spec, reduction), "rows": len(rows),
                "runs": len(runs)}]
     store = ReferenceStore.from_rows(reduced, rows_before=len(rows), inputs=inputs)
@@ -154,9 +161,34 @@ def addition_rows(folders: Iterable[Path]) -> tuple[pd.DataFrame, list[dict]]:
     return pd.concat(parts, ignore_index=True), inputs
 
 
+MAX_ADDED_SHARE = 0.2
+
+
+def cap_additions(added: pd.DataFrame, n_base: int, share: float, seed: int) -> pd.DataFrame:
+    """At most ``share * n_base`` addition rows (a seeded random subset, order kept).
+
+    A manifold sweep yields as many rows as the whole base library (146 000 raw rows for the default grid);
+    merged whole, its steady near-limit cornering on low friction outvotes the base in mild tests (demo:
+    NW on a 70 kph step steer 0.024 -> 0.233 m/s). Capped at 20 % of the base it still heals the flick
+    (0.787 -> 0.051) and costs the mild cases far less (0.024 -> 0.052); regenerated tests (a few thousand
+    rows) are below the cap and kept whole.
+    """
+    limit = int(share * n_base)
+    if share <= 0 or len(added) <= limit:
+        return added
+    rng = np.random.default_rng(seed)
+    return added.iloc[np.sort(rng.choice(len(added), size=limit, replace=False))].reset_index(drop=True)
+
+
 def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate", reduce_again: bool = False,
-         reduction: ReductionSettings = ReductionSettings()) -> ReferenceStore:
-    """Write a healed store at ``out``: the base rows plus the additions' rows; the inputs are never modified."""
+         reduction: ReductionSettings = ReductionSettings(),
+         max_added_share: float = MAX_ADDED_SHARE) -> ReferenceStore:
+    """Write a healed store at ``out``: the base rows plus the additions' rows; the inputs are never modified.
+
+    ``separate`` (default): the additions are reduced on their own and capped at ``max_added_share`` of the
+    base rows (``cap_additions``), then appended to the base unchanged. ``thesis``: base and additions are
+    merged and the merged set is reduced. ``reduce_again``: one more reduction of the result (thesis).
+    """
     if mode not in HEAL_MODES:
         raise ValueError(f"heal mode must be one of {HEAL_MODES}, got {mode!r}")
     base = ReferenceStore.load(reference)
@@ -166,14 +198,16 @@ def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate"
     if mode == "thesis":
         merged = reduce_rows(pd.concat([base_rows, added], ignore_index=True), reduction)
     else:
-        merged = pd.concat([base_rows, reduce_rows(added, reduction)], ignore_index=True)
+        kept = cap_additions(reduce_rows(added, reduction), len(base_rows), max_added_share, reduction.seed)
+        merged = pd.concat([base_rows, kept], ignore_index=True)
     if reduce_again:
         merged = reduce_rows(merged, reduction)
     base_input = {"path": str(reference), "sha256": base.manifest.get("content", {}), "rows": len(base_rows),
                   "role": "reference"}
     store = ReferenceStore.from_rows(merged, rows_before=rows_before,
                                      inputs=[base_input, *inputs,
-                                             {"heal_mode": mode, "reduce_again": bool(reduce_again)}])
+                                             {"heal_mode": mode, "reduce_again": bool(reduce_again),
+                                              "max_added_share": max_added_share}])
     store.write(out)
     return store
 

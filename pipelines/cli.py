@@ -88,8 +88,10 @@ def cmd_heal(args: argparse.Namespace) -> int:
     out = _new_store_path(Path(args.out))
     ReferenceStore.load(args.reference)  # a bad store is bad input: exit 2 before any work
     addition_rows([Path(d) for d in args.add])  # every added log is validated before anything is written
+    if not 0.0 <= args.max_added_share:
+        raise UsageError(f"--max-added-share must be >= 0, got {args.max_added_share}")
     store = heal(Path(args.reference), [Path(d) for d in args.add], out, mode=args.mode,
-                 reduce_again=args.reduce_again)
+                 reduce_again=args.reduce_again, max_added_share=args.max_added_share)
     by = store.manifest.get("rows_by_source", {})
     print(f"{out}: {len(store)} rows ({', '.join(f'{k} {v}' for k, v in sorted(by.items()))})")
     return 0
@@ -228,6 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--mode", choices=("separate", "thesis"), default="separate",
                    help="separate: reduce base and additions each on their own (default); thesis: reduce the "
                         "merged set")
+    h.add_argument("--max-added-share", type=float, default=0.2,
+                   help="separate mode: cap the added rows at this share of the base rows (0 = no cap)")
 
     e = sub.add_parser("estimate", help="estimate vx or vy of a logged test sample by sample")
     e.add_argument("log")

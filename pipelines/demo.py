@@ -65,7 +65,9 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     n = 6
 
     t0 = _step(1, n, "base reference store from the base maneuver library (six Table 6.1 vehicles)")
-    rep = build_reference(stores / "base", workers=workers)
+    figures = out / "figures"
+    rep = build_reference(stores / "base", workers=workers, figure=figures / "reduction_base.png")
+    importance_figures(stores / "base", figures)
     print(f"      {rep.runs} runs, {rep.rows_before} rows -> {rep.rows_after} after K-means reduction")
     _done(t0)
 
@@ -84,6 +86,7 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     print("      " + envelope_share_table(runs).to_string().replace("\n", "\n      "))
     print("      acceleration-in-turn runs that lost control, per mu:")
     print("      " + lost_control_table(runs).to_string().replace("\n", "\n      "))
+    sweep_figures(out / "sweep", runs, spec, figures)
     heal(stores / "base", [out / "sweep"], stores / "healed_manifold")
     _done(t0)
 
@@ -117,8 +120,30 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     print(f"\nreport: {out / 'index.html'}  (total {time.perf_counter() - t_all:.0f} s)", flush=True)
 
 
+def importance_figures(store_path: Path, figures: Path) -> None:
+    """Pearson |rho| of each feature with its target in the base store (thesis Figures 4.1 and 4.4)."""
+    from estimator import ReferenceStore
+    from estimator.importance import plot_importances
+
+    store = ReferenceStore.load(store_path)
+    for name in ("thesis_vx", "thesis_vy", "kinematic_vy"):
+        fs = store.feature_set(name)
+        plot_importances(fs.columns, store.importances(fs, "pearson"), title=f"{name}: importance F_i (eq. 3.13)",
+                         ylabel="F_i", path=figures / f"importance_{name}.png")
+
+
+def sweep_figures(sweep_dir: Path, runs: pd.DataFrame, spec, figures: Path) -> None:
+    """The beta-r phase plane of the 80 kph, mu 0.6 flicks (Figure 6.24) and acceleration in turn (6.26)."""
+    from healing.figures import acceleration_in_turn_figure, phase_plane_figure
+
+    vehicle = spec.resolved_vehicle()
+    phase_plane_figure(sweep_dir, runs, vehicle, 80.0, 0.6, figures / "sweep_flick_80kph_mu0.6.png")
+    acceleration_in_turn_figure(sweep_dir, runs, vehicle, figures / "sweep_acceleration_in_turn.png",
+                                mus=(0.6, 0.8))
+
+
 def write_index(out: Path, tables: dict[str, pd.DataFrame]) -> Path:
-    """A landing page linking the three comparison reports, with their tables."""
+    """A landing page linking the three comparison reports, with their tables and the demo's own figures."""
     parts = []
     links = {"lateral velocity": "compare_vy/report.html",
              "Stanford run (real data), last 90 s": "compare_stanford/report.html",
@@ -126,6 +151,9 @@ def write_index(out: Path, tables: dict[str, pd.DataFrame]) -> Path:
     for title, table in tables.items():
         parts.append(f'<h2>{html.escape(title)} — <a href="{links[title]}">figures</a></h2>')
         parts.append(table.to_html(index=False, float_format=lambda v: f"{v:.4g}", na_rep=""))
+    for png in sorted((out / "figures").glob("*.png")):
+        parts.append(f'<figure><img src="figures/{png.name}" style="max-width:900px" alt="{png.stem}">'
+                     f"<figcaption>{png.stem}</figcaption></figure>")
     page = ("<!doctype html><html><head><meta charset='utf-8'><title>velheal demo</title>"
             "<style>body{font-family:sans-serif;margin:2em} td,th{padding:2px 8px}</style></head><body>"
             "<h1>velheal demo</h1>" + "\n".join(parts) + "</body></html>")

@@ -162,13 +162,16 @@ def run(mp, dp, n_steps, k_sample, dt, dt_in, xpos, xmat, xipos, cvel, subtree_c
             vy = -sps * vwx + cps * vwy
             # stop conditions on the current state
             code = STOP_NONE
-            finite = True
-            for q in range(idx[v, I_QPOS0], idx[v, I_QPOS1]):
-                if not math.isfinite(qpos[q]):
-                    finite = False
-            for d in range(idx[v, I_DOF0], idx[v, I_DOF1]):
-                if not math.isfinite(qvel[d]) or abs(qvel[d]) > 1e4:
-                    finite = False
+            # the full state scan runs at the 40 Hz ticks (a NaN between ticks also trips MuJoCo's own
+            # check, which the caller sees as a reset and answers by re-running the batch one by one)
+            finite = math.isfinite(vx) and math.isfinite(vy) and math.isfinite(r)
+            if record:
+                for q in range(idx[v, I_QPOS0], idx[v, I_QPOS1]):
+                    if not math.isfinite(qpos[q]):
+                        finite = False
+                for d in range(idx[v, I_DOF0], idx[v, I_DOF1]):
+                    if not math.isfinite(qvel[d]) or abs(qvel[d]) > 1e4:
+                        finite = False
             z = xpos[cb, 2]
             if not finite or z < 0.0 or z > 5.0 or R22 < 0.3:
                 code = STOP_DIVERGED

@@ -1,0 +1,34 @@
+"""Healed stores: additions keep their weight but cannot outnumber the base; the thesis's merge is selectable."""
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from healing.reference import MAX_ADDED_SHARE, cap_additions
+
+
+@given(st.integers(0, 3000), st.integers(1, 5000), st.floats(0.01, 1.0))
+def test_cap_keeps_at_most_the_share_of_the_base_in_order(n_added, n_base, share):
+    added = pd.DataFrame({"i": np.arange(n_added)})
+    kept = cap_additions(added, n_base, share, seed=3)
+    assert len(kept) == min(n_added, int(share * n_base))
+    assert np.all(np.diff(kept["i"].to_numpy()) > 0)  # a subset in the original order
+
+
+def test_additions_below_the_cap_are_kept_whole():
+    added = pd.DataFrame({"i": np.arange(500)})
+    pd.testing.assert_frame_equal(cap_additions(added, 100_000, MAX_ADDED_SHARE, seed=0), added)
+
+
+def test_cap_is_seeded():
+    added = pd.DataFrame({"i": np.arange(10_000)})
+    a, b = (cap_additions(added, 20_000, 0.2, seed=7) for _ in range(2))
+    pd.testing.assert_frame_equal(a, b)
+    assert not cap_additions(added, 20_000, 0.2, seed=8).equals(a)
+
+
+def test_zero_share_means_no_cap():
+    added = pd.DataFrame({"i": np.arange(10)})
+    assert len(cap_additions(added, 1, 0.0, seed=0)) == 10
