@@ -16,6 +16,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
+from models.sensors import SensorNoise, apply_sensor_noise
 from models.vehicle import Vehicle
 
 from . import kernel as K
@@ -103,6 +104,8 @@ class Run:
     stops: StopConditions = field(default_factory=StopConditions.none)
     driver: DriverSettings = field(default_factory=DriverSettings)
     name: str = "run"
+    sensor_noise: SensorNoise | None = None  # measured channels corrupted after the run (seeded); truth kept
+    seed: int = 0
 
 
 @dataclass
@@ -226,6 +229,8 @@ def _run_batch(runs: Sequence[Run], dt: float) -> tuple[list[SimResult], bool]:
         reason = K.STOP_REASONS[code] if code != K.STOP_END else ""
         status = "failed" if code == K.STOP_DIVERGED else ("stopped" if reason else "ok")
         stop_t = float(vs[i, K.S_STOP_T]) if code not in (K.STOP_NONE, K.STOP_END) else float("nan")
+        if r.sensor_noise is not None and len(frame):
+            frame = apply_sensor_noise(frame, r.sensor_noise, r.seed, wheel_radius_m=r.vehicle.wheel_radius_m)
         frame["stop_reason"] = reason
         results.append(SimResult(r, frame, reason, stop_t, status))
     return results, reset

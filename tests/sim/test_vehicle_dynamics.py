@@ -165,3 +165,16 @@ def test_independent_planar_model_agrees_on_a_moderate_double_lane_change(equino
     ref = simulate_planar(equinox, f.t.to_numpy(), f.swa.to_numpy(), 0.9, 80 / 3.6)
     assert np.sqrt(np.mean((ref.vy.to_numpy() - f.vy.to_numpy()) ** 2)) <= 0.05
     assert np.sqrt(np.mean((ref.yaw_rate.to_numpy() - f.yaw_rate.to_numpy()) ** 2)) <= 0.02
+
+
+def test_optional_sensor_noise_corrupts_measurements_only_and_is_seeded(equinox):
+    from models.sensors import SensorNoise
+
+    base = Run(equinox, M.lane_change(80, 45.0), Road.uniform(0.9))
+    clean = simulate(base).frame
+    noisy = [simulate(Run(equinox, base.maneuver, base.road, sensor_noise=SensorNoise(), seed=s)).frame
+             for s in (1, 1, 2)]
+    np.testing.assert_array_equal(noisy[0]["vy"].to_numpy(), clean["vy"].to_numpy())  # truth untouched
+    assert not np.array_equal(noisy[0]["ay"].to_numpy(), clean["ay"].to_numpy())
+    assert np.abs(noisy[0]["ay"] - clean["ay"]).mean() < 0.5  # automotive grade: small
+    assert _bytes(noisy[0]) == _bytes(noisy[1]) and _bytes(noisy[0]) != _bytes(noisy[2])
