@@ -24,6 +24,7 @@ from healing.reference import build_reference, heal
 from models.logio import data_root, read_log, write_log
 
 from .compare import compare, format_table, load_inputs
+from .figures import regen_overlay
 from .regen import regenerate
 
 LATERAL = ("lat1_dlc_85kph_dry", "lat2_step_steer_70kph", "lat3_low_speed_step_steer_wet",
@@ -73,7 +74,10 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
 
     t0 = _step(2, n, "regenerate lateral tests 3 and 4 at mu 0.3 0.5 0.7 0.9, heal")
     for name in REGEN_TESTS:
-        regenerate(logs / f"{name}_noisy.parquet", (0.3, 0.5, 0.7, 0.9), out / "regen", progress=True)
+        paths = regenerate(logs / f"{name}_noisy.parquet", (0.3, 0.5, 0.7, 0.9), out / "regen", progress=True)
+        regen_overlay(read_log(logs / f"{name}_noisy.parquet").frame,
+                      {p.name.rsplit("_", 1)[-1].removesuffix(".parquet"): read_log(p).frame for p in paths},
+                      figures / f"regen_{name}.png", f"{name}: logged (noisy) and regenerated (Figure 6.10)")
     heal(stores / "base", [out / "regen"], stores / "healed_regen")
     _done(t0)
 
