@@ -14,7 +14,6 @@ from concurrent.futures import ProcessPoolExecutor
 os.environ.setdefault("MUJOCO_GL", "disable")
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-import numpy as np  # noqa: E402
 
 from models.logio import load_vehicle, preset_names  # noqa: E402
 from models.planar import simulate_planar  # noqa: E402

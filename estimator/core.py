@@ -252,7 +252,6 @@ class EstimatorStream:
         return StepResult(t, held.estimate, held.lower, held.upper, 0, 0, False, False)
 
     def _step(self, t: float, raw: list, vx: float, truth: float) -> StepResult:
-        est = self.est
         if self._uses_u:
             if self._speed is not None:
                 sub = self._speed.step({"t": t, **dict(zip(SAMPLE_COLUMNS, raw))})

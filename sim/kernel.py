@@ -23,7 +23,6 @@ import os
 import llvmlite.binding as llvm
 import mujoco
 import numba
-import numpy as np
 
 from models.tire import V_REG_MPS
 from models.vehicle import PKY2
@@ -150,12 +149,11 @@ def run(mp, dp, n_steps, k_sample, dt, dt_in, xpos, xmat, xipos, cvel, subtree_c
             fd = idx[v, I_FREE_DOF]
             fq = idx[v, I_FREE_QPOS]
             # chassis attitude and velocity in the heading (yaw-only) frame
-            R00, R01, R02 = xmat[cb, 0], xmat[cb, 1], xmat[cb, 2]
-            R10, R11, R12 = xmat[cb, 3], xmat[cb, 4], xmat[cb, 5]
+            R00, R10 = xmat[cb, 0], xmat[cb, 3]
             R20, R21, R22 = xmat[cb, 6], xmat[cb, 7], xmat[cb, 8]
             psi = math.atan2(R10, R00)
             cps, sps = math.cos(psi), math.sin(psi)
-            vwx, vwy, vwz = qvel[fd], qvel[fd + 1], qvel[fd + 2]
+            vwx, vwy = qvel[fd], qvel[fd + 1]
             wl0, wl1, wl2 = qvel[fd + 3], qvel[fd + 4], qvel[fd + 5]
             r = R20 * wl0 + R21 * wl1 + R22 * wl2
             vx = cps * vwx + sps * vwy

@@ -5,7 +5,7 @@ import pandas as pd
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from estimator import KernelEstimator, evaluate
+from estimator import KernelEstimator
 from estimator.core import OUTPUT_COLUMNS
 from estimator.validation import cross_validate
 

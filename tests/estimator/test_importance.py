@@ -1,5 +1,4 @@
 import numpy as np
-import pytest
 
 from estimator.importance import importance, normalise, plot_importances
 
