@@ -89,3 +89,18 @@ def test_missing_log_and_bad_mu_exit_2(logged, tmp_path, capsys):
         main(["regen", str(logged), "--mu", "abc", "--out", str(tmp_path / "o")])
     assert exc.value.code == 2
     assert not (tmp_path / "o").exists()
+
+
+def test_sweep_with_an_unknown_vehicle_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--out", str(out), "--vehicle", "no_such_car", "--quiet"]) == 2
+    assert "no_such_car" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_every_command_has_help(capsys):
+    for cmd in ("regen", "sweep", "build-reference", "heal", "estimate", "compare", "demo", "vehicles"):
+        with pytest.raises(SystemExit) as exc:
+            main([cmd, "--help"])
+        assert exc.value.code == 0
+        assert "usage: velheal" in capsys.readouterr().out
