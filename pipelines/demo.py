@@ -1,7 +1,8 @@
 """``velheal demo``: the main job end to end on the shipped data.
 
 1. build the base reference store from the base maneuver library (``velheal build-reference``);
-2. regenerate the shipped lateral tests 3 and 4 (noisy logs: what a user has) at mu 0.3, 0.5, 0.7, 0.9 and heal;
+2. regenerate the shipped lateral tests 3 and 4 (noisy logs: what a user has) at mu 0.3, 0.5, 0.7, 0.9 and heal
+   (default mode, and the thesis's merged reduction for comparison);
 3. sweep the harsh-maneuver manifolds (flick, acceleration in turn) on the Chevrolet Equinox and heal;
 4. regenerate the real Stanford run (evaluation only: it is never put into a store) at mu 0.9, 1.0, 1.1 and heal;
 5. compare base and healed stores with NW, GPR and the Kalman-filter baseline on the shipped noisy logs and the
@@ -79,6 +80,7 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
                       {p.name.rsplit("_", 1)[-1].removesuffix(".parquet"): read_log(p).frame for p in paths},
                       figures / f"regen_{name}.png", f"{name}: logged (noisy) and regenerated (Figure 6.10)")
     heal(stores / "base", [out / "regen"], stores / "healed_regen")
+    heal(stores / "base", [out / "regen"], stores / "healed_regen_thesis", mode="thesis")  # the published merge
     _done(t0)
 
     t0 = _step(3, n, "harsh-maneuver manifolds (flick, acceleration in turn) on the Chevrolet Equinox, heal")
@@ -105,7 +107,7 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
 
     t0 = _step(5, n, "compare: lateral velocity, NW / GPR / kf, base and healed stores")
     lateral = [logs / f"{name}_noisy.parquet" for name in (LATERAL[2:] if quick else LATERAL)]
-    refs = [stores / s for s in ("base", "healed_regen", "healed_manifold")]
+    refs = [stores / s for s in ("base", "healed_regen", "healed_regen_thesis", "healed_manifold")]
     vy = compare(load_inputs(lateral, refs, "vy"), ("nw", "gpr", "kf"), "vy", out / "compare_vy")
     print(format_table(vy))
     real = compare(load_inputs([stanford], [stores / "base", stores / "healed_stanford"], "vy"),
