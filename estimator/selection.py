@@ -305,7 +305,7 @@ class EllipsoidSelector:
         self.scale = 1.0 / (span(lo, hi) * np.asarray(r, dtype=float))
         self.Z = np.ascontiguousarray((X - self.lo) * self.scale)
         self.n = len(X)
-        self.tree = cKDTree(self.Z)
+        self.tree = cKDTree(self.Z, leafsize=32)  # 32 measured fastest for 401-NN queries in ~15 dimensions
         self._kdtree = None
 
     def scaled(self, x: np.ndarray) -> np.ndarray:
