@@ -434,35 +434,28 @@ class StreamSelector:
         self._short = n_ell < k
         return d, idx, n_ell
 
-    def select(self, z: np.ndarray, k_min: int, k_max: int, exact_count: bool = False
-               ) -> tuple[np.ndarray, np.ndarray, int]:
-        """As :meth:`EllipsoidSelector.select`."""
+    def _query(self, z: np.ndarray, mode: int, k: int, k_max: int, exact_count: bool, fallback):
         self.queries += 1
         if self._index is not None:
             z = np.ascontiguousarray(z, dtype=float)
-            got = self._answer(z, MODE_SELECT, k_min, k_max)
+            got = self._answer(z, mode, k, k_max)
             if got is not None:
                 d, i, n_ell = got
                 if exact_count and n_ell > k_max:
                     n_ell = self.selector.count(z)
                 return d, i, n_ell
         self.fallbacks += 1
-        return self.selector.select(z, k_min, k_max, exact_count)
+        return fallback(z, k, k_max, exact_count)
+
+    def select(self, z: np.ndarray, k_min: int, k_max: int, exact_count: bool = False
+               ) -> tuple[np.ndarray, np.ndarray, int]:
+        """As :meth:`EllipsoidSelector.select`."""
+        return self._query(z, MODE_SELECT, k_min, k_max, exact_count, self.selector.select)
 
     def neighbours(self, z: np.ndarray, k: int, k_max: int, exact_count: bool = False
                    ) -> tuple[np.ndarray, np.ndarray, int]:
         """As :meth:`EllipsoidSelector.neighbours`."""
-        self.queries += 1
-        if self._index is not None:
-            z = np.ascontiguousarray(z, dtype=float)
-            got = self._answer(z, MODE_NEIGHBOURS, k, k_max)
-            if got is not None:
-                d, i, n_ell = got
-                if exact_count and n_ell > k_max:
-                    n_ell = self.selector.count(z)
-                return d, i, n_ell
-        self.fallbacks += 1
-        return self.selector.neighbours(z, k, k_max, exact_count)
+        return self._query(z, MODE_NEIGHBOURS, k, k_max, exact_count, self.selector.neighbours)
 
 
 def auto_r0(X: np.ndarray, lo: np.ndarray, hi: np.ndarray, shape: np.ndarray, count: int, probes: int,

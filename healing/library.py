@@ -49,36 +49,41 @@ def library_runs(spec: LibrarySpec = LibrarySpec()) -> list[Run]:
     """Every run of the base library, in a fixed order with stable names."""
     rng = np.random.default_rng(spec.seed)
     runs: list[Run] = []
-    stops = StopConditions()
     for key in spec.vehicles:
         v = load_vehicle(key)
         for mu in spec.frictions:
             road = Road.uniform(mu)
-
-            def add(name: str, man: M.Maneuver) -> None:
-                runs.append(Run(v, man, road, stops, name=f"{key}_mu{mu:g}_{name}"))
-
-            # longitudinal: acceleration and braking, gentle to firm (within the friction available)
-            for i, (lo, hi) in enumerate(((10, 60), (30, 110), (20, 140))):
-                acc = min(2.5, 0.4 * mu * G)
-                brk = min(6.0, 0.6 * mu * G)
-                add(f"accbrake{i}", M.accel_brake(lo, hi, acc, brk))
-            for level in spec.lateral_levels:
-                ay = level * mu * G
-                tag = f"l{int(round(level * 100)):02d}"
-                for kph in (50, 90):
-                    add(f"dlc{kph}_{tag}", M.lane_change(kph, _clip_swa(swa_for_ay_deg(v, kph, ay)), True,
-                                                         period_s=2.5))
-                add(f"slc65_{tag}", M.lane_change(65, _clip_swa(swa_for_ay_deg(v, 65, ay)), False, 2.5))
-                for kph in (40, 100):
-                    add(f"step{kph}_{tag}", M.step_steer(kph, _clip_swa(swa_for_ay_deg(v, kph, ay)), 7.0))
-                freq = float(rng.choice([0.3, 0.5, 0.7]))
-                add(f"sine60_{tag}", M.sine_steer(60, _clip_swa(swa_for_ay_deg(v, 60, ay)), freq, 3))
-                add(f"slalom45_{tag}", M.slalom(45, _clip_swa(swa_for_ay_deg(v, 45, ay)), 0.5, 3))
-            # moderate acceleration in turn: a gentle radius, stopped by the thesis's conditions
-            swa = _clip_swa(swa_for_ay_deg(v, 50, 0.3 * mu * G))
-            add("ait_gentle", M.acceleration_in_turn(swa, 1.0, 10.0, 70.0))
+            runs += [Run(v, man, road, StopConditions(), name=f"{key}_mu{mu:g}_{name}")
+                     for name, man in _maneuvers(v, mu, spec.lateral_levels, rng)]
     return runs
+
+
+def _maneuvers(v: Vehicle, mu: float, levels: tuple[float, ...], rng: np.random.Generator
+               ) -> list[tuple[str, M.Maneuver]]:
+    """The library's maneuvers of one vehicle on one road, in a fixed order (``rng`` picks sine frequencies)."""
+
+    def swa(kph: float, ay: float) -> float:
+        return _clip_swa(swa_for_ay_deg(v, kph, ay))
+
+    out: list[tuple[str, M.Maneuver]] = []
+    # longitudinal: acceleration and braking, gentle to firm (within the friction available)
+    acc, brk = min(2.5, 0.4 * mu * G), min(6.0, 0.6 * mu * G)
+    for i, (lo, hi) in enumerate(((10, 60), (30, 110), (20, 140))):
+        out.append((f"accbrake{i}", M.accel_brake(lo, hi, acc, brk)))
+    for level in levels:
+        ay = level * mu * G
+        tag = f"l{int(round(level * 100)):02d}"
+        for kph in (50, 90):
+            out.append((f"dlc{kph}_{tag}", M.lane_change(kph, swa(kph, ay), True, period_s=2.5)))
+        out.append((f"slc65_{tag}", M.lane_change(65, swa(65, ay), False, 2.5)))
+        for kph in (40, 100):
+            out.append((f"step{kph}_{tag}", M.step_steer(kph, swa(kph, ay), 7.0)))
+        freq = float(rng.choice([0.3, 0.5, 0.7]))
+        out.append((f"sine60_{tag}", M.sine_steer(60, swa(60, ay), freq, 3)))
+        out.append((f"slalom45_{tag}", M.slalom(45, swa(45, ay), 0.5, 3)))
+    # moderate acceleration in turn: a gentle radius, stopped by the thesis's conditions
+    out.append(("ait_gentle", M.acceleration_in_turn(swa(50, 0.3 * mu * G), 1.0, 10.0, 70.0)))
+    return out
 
 
 __all__ = ["LibrarySpec", "library_runs", "swa_for_ay_deg", "FRICTIONS"]

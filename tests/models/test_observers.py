@@ -9,21 +9,10 @@ from models import observers as ob
 from models import planar
 from models.logio import load_vehicle
 
+from profiles import dlc
+
 KPH = 1 / 3.6
 T = np.arange(0, 10, 0.025)  # 40 Hz
-
-
-def dlc(t, amp, t0=1.0, period=2.5, hold=1.0):
-    s = np.zeros_like(t)
-    for start, sign in ((t0, 1.0), (t0 + period + hold, -1.0)):
-        m = (t >= start) & (t < start + period)
-        s[m] = sign * amp * np.sin(2 * np.pi * (t[m] - start) / period)
-    return s
-
-
-@pytest.fixture(scope="module")
-def equinox():
-    return load_vehicle("chevrolet_equinox")
 
 
 @pytest.fixture(scope="module")

@@ -5,25 +5,11 @@ import pytest
 
 from models import bicycle as bi
 from models import planar
-from models.logio import load_vehicle
 from models.vehicle import G
+from profiles import dlc
 
 KPH = 1 / 3.6
 DT = 0.025
-
-
-def dlc(t, amp, t0=1.0, period=2.5, hold=1.0):
-    """Double lane change steering (rad swa): one sine period, a hold, the opposite sine period."""
-    s = np.zeros_like(t)
-    for start, sign in ((t0, 1.0), (t0 + period + hold, -1.0)):
-        m = (t >= start) & (t < start + period)
-        s[m] = sign * amp * np.sin(2 * np.pi * (t[m] - start) / period)
-    return s
-
-
-@pytest.fixture(scope="module")
-def equinox():
-    return load_vehicle("chevrolet_equinox")
 
 
 def test_straight_line_stays_straight_and_wheels_roll_at_vx(equinox):

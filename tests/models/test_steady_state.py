@@ -27,7 +27,7 @@ def test_small_steer_matches_the_linear_bicycle_within_2_percent(name, mu):
     v = load_vehicle(name)
     u = 80 * KPH
     delta = 0.05 * mu * G / (u * bi.steady_state_yaw_gain(v, u))  # a_y of about 0.05 mu g
-    beta, r, ay = ss.steady_state(v, u, mu, delta)
+    _beta, r, ay = ss.steady_state(v, u, mu, delta)
     r_lin = bi.steady_state_yaw_gain(v, u) * delta
     assert r == pytest.approx(r_lin, rel=0.02)
     assert ay == pytest.approx(u * r_lin, rel=0.02)
@@ -84,7 +84,7 @@ def test_limit_steer_grows_with_friction_and_falls_with_speed():
 def test_nullclines_cross_at_the_steady_state():
     v = load_vehicle("chevrolet_equinox")
     u, mu, delta = 60 * KPH, 0.8, 0.03
-    beta_ss, r_ss, _ = ss.steady_state(v, u, mu, delta)
+    beta_ss, _r_ss, _ = ss.steady_state(v, u, mu, delta)
     beta_grid = np.linspace(-0.3, 0.3, 121)
     r_grid = np.linspace(-0.8, 0.8, 161)
     nc = ss.nullclines(v, u, mu, delta, beta_grid, r_grid)

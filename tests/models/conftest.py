@@ -1,0 +1,10 @@
+"""Shared fixtures of the model tests."""
+
+import pytest
+
+from models.logio import load_vehicle
+
+
+@pytest.fixture(scope="module")
+def equinox():
+    return load_vehicle("chevrolet_equinox")
