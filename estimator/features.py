@@ -89,7 +89,7 @@ class FeatureSet:
         if not self.features or len(set(self.features)) != len(self.features):
             raise ValueError(f"feature set {self.name!r}: features must be non-empty and distinct")
         for feat in self.features:
-            quantity, lag = split_lag(feat)
+            quantity, _lag = split_lag(feat)
             if quantity not in QUANTITIES:
                 raise ValueError(f"feature set {self.name!r}: unknown quantity {quantity!r} in {feat!r}")
         if self.wheel_clip is not None and self.wheel_clip[0] not in ("absolute", "relative"):

@@ -151,7 +151,7 @@ def _nlml_grad(D2s: np.ndarray, ys: np.ndarray, p: np.ndarray, want_grad: bool) 
         D2 = D2s[m]
         y = ys[m]
         n = y.shape[0]
-        Kf, L, ok, a1, beta, alpha = _factor(D2, y, p)
+        Kf, L, ok, _a1, beta, alpha = _factor(D2, y, p)
         if not ok:
             return np.inf, g
         nl = 0.5 * ((y - beta) @ alpha) + 0.5 * n * _LOG2PI
@@ -256,7 +256,7 @@ def gpr_predict(Z: np.ndarray, y: np.ndarray, zq: np.ndarray, p: np.ndarray, fit
         D2s = D2.reshape((1, k, k))
         ys = y.reshape((1, k))
         p = _minimise(D2s, ys, p0, lo, hi, max_iter)
-    Kf, L, ok, a1, beta, alpha = _factor(D2, y, p)
+    _Kf, L, ok, a1, beta, alpha = _factor(D2, y, p)
     if not ok:
         return y.mean(), y.var(), p
     ell2 = math.exp(2.0 * p[0])
@@ -280,7 +280,7 @@ def fit_global_hyperparameters(Zs: np.ndarray, ys: np.ndarray, max_iter: int = 1
 
     Zs: (m, k, d) neighbourhoods already centred; ys: (m, k).
     """
-    m, k, _ = Zs.shape
+    m, _k, _ = Zs.shape
     D2s = np.stack([_sqdist(np.ascontiguousarray(Zs[i])) for i in range(m)])
     yc = ys - ys.mean(axis=1, keepdims=True)
     p0s = [initial_hyperparameters(np.ascontiguousarray(Zs[i]), np.ascontiguousarray(ys[i])) for i in range(m)]

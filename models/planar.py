@@ -126,7 +126,7 @@ class _Model:
         return sum_fx, sum_fy, mz, ax, ay, fz
 
     def rhs(self, vx, vy, r, delta):
-        _, sum_fy, mz, ax, ay, _ = self.forces(vx, vy, r, delta)
+        _, _sum_fy, mz, ax, ay, _ = self.forces(vx, vy, r, delta)
         vx_dot = ax + vy * r  # = 0 when holding speed
         return np.array([vx_dot, ay - vx * r, mz / self.p.iz]), ax, ay
 

@@ -23,7 +23,7 @@ def test_ellipsoid_and_knn_selection_equal_brute_force(r0, rule):
     sel = EllipsoidSelector(X, lo, hi, r)
     Xn = (X - lo) / (hi - lo)
     for q in rng.normal(size=(60, 5)) * np.array([1.0, 10.0, 0.1, 3.0, 1.0]):
-        d, idx, n_ell = sel.select(sel.scaled(q), 20, 400, exact_count=True)
+        _d, idx, n_ell = sel.select(sel.scaled(q), 20, 400, exact_count=True)
         ref_idx, ref_n = select_brute_force(Xn, (q - lo) / (hi - lo), r, 20, 400)
         assert n_ell == ref_n
         assert np.array_equal(idx, ref_idx)

@@ -34,7 +34,7 @@ def test_stream_selection_equals_tree_and_brute_force_on_a_random_walk(seed, r0,
         assert _same(got, sel.select(z, k_min, k_max))
         assert _same(got, sel.exhaustive(z, MODE_SELECT, k_min, k_max))
         x = z / sel.scale + lo
-        ref_idx, ref_n = select_brute_force(Xn, (x - lo) / (hi - lo), r, k_min, k_max)
+        _ref_idx, ref_n = select_brute_force(Xn, (x - lo) / (hi - lo), r, k_min, k_max)
         if not np.isclose(np.sort(((sel.Z - z) ** 2).sum(axis=1))[:k_max + 2], 1.0, rtol=1e-9).any():
             assert min(ref_n, k_max + 1) == got[2]
         k = min(k_min + 5, k_max)

@@ -60,7 +60,7 @@ def test_quasi_static_loads_keep_the_weight_and_shift_outward_by_the_roll_share(
     assert fz.sum() == pytest.approx(m * G, rel=1e-12)
     assert fz[1] > fz[0] and fz[3] > fz[2]  # left turn: the right wheels carry more
     # the front axle carries roll_stiffness_front_share of the lateral transfer m a_y h / T
-    fz_f, fz_r = equinox.static_wheel_load_n
+    _fz_f, _fz_r = equinox.static_wheel_load_n
     front_transfer, rear_transfer = (fz[1] - fz[0]) / 2, (fz[3] - fz[2]) / 2
     share = front_transfer / (front_transfer + rear_transfer)
     assert share == pytest.approx(equinox.roll_stiffness_front_share, rel=1e-9)
