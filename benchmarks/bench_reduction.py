@@ -24,7 +24,7 @@ def main(n_rows: int = 300_000) -> dict:
     dense = ((frame.vy.abs() < 1 / 3.6) & (frame.delta.abs() < np.radians(1.0))).to_numpy()
     kept = np.zeros(n_rows, dtype=bool)
     kept[keep] = True
-    result = {"rows_before": n_rows, "rows_after": int(len(keep)), "features": x.shape[1],
+    result = {"rows_before": n_rows, "rows_after": len(keep), "features": x.shape[1],
               "seconds": round(elapsed_s, 2), "dense_region_kept_share": round(float(kept[dense].mean()), 4),
               "target_s": TARGET_S, "ok": elapsed_s <= TARGET_S}
     print(f"reduction: {n_rows} -> {len(keep)} rows x {x.shape[1]} features in {elapsed_s:.1f} s "

@@ -13,17 +13,17 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 warnings.simplefilter("ignore")
 
-from pathlib import Path  # noqa: E402
+from pathlib import Path
 
-import pandas as pd  # noqa: E402
+import pandas as pd
 
-from estimator import KernelEstimator, ReferenceStore, evaluate  # noqa: E402
-from healing.reference import vehicle_constants  # noqa: E402
-from healing.sweep import limit_swa_deg  # noqa: E402
-from models.logio import load_vehicle  # noqa: E402
-from models.sensors import SensorNoise  # noqa: E402
-from sim import maneuvers as M  # noqa: E402
-from sim.simulator import Road, Run, StopConditions, simulate  # noqa: E402
+from estimator import KernelEstimator, ReferenceStore, evaluate
+from healing.reference import vehicle_constants
+from healing.sweep import limit_swa_deg
+from models.logio import load_vehicle
+from models.sensors import SensorNoise
+from sim import maneuvers as M
+from sim.simulator import Road, Run, StopConditions, simulate
 
 demo = Path(sys.argv[1] if len(sys.argv) > 1 else "out/demo")
 stores = {name: ReferenceStore.load(demo / "stores" / name) for name in ("base", "healed_manifold")}

@@ -26,15 +26,15 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "disable")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import pandas as pd  # noqa: E402
+import pandas as pd
 
-from estimator import KernelEstimator, ReferenceStore, evaluate  # noqa: E402
-from healing.library import LibrarySpec, library_runs  # noqa: E402
-from healing.reduction import ReductionSettings  # noqa: E402
-from healing.reference import reduce_rows, rows_of_frame, vehicle_constants  # noqa: E402
-from models.logio import load_vehicle  # noqa: E402
-from models.sensors import SensorNoise, apply_sensor_noise  # noqa: E402
-from sim.simulator import simulate  # noqa: E402
+from estimator import KernelEstimator, ReferenceStore, evaluate
+from healing.library import LibrarySpec, library_runs
+from healing.reduction import ReductionSettings
+from healing.reference import reduce_rows, rows_of_frame, vehicle_constants
+from models.logio import load_vehicle
+from models.sensors import SensorNoise, apply_sensor_noise
+from sim.simulator import simulate
 
 BATCH = 8
 RESULTS = Path(__file__).resolve().parent / "results"

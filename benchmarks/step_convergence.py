@@ -10,12 +10,12 @@ import sys
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from models.logio import data_root, load_vehicle, read_log  # noqa: E402
-from sim import maneuvers as M  # noqa: E402
-from sim.regen import regen_runs  # noqa: E402
-from sim.simulator import Road, Run, simulate  # noqa: E402
+from models.logio import data_root, load_vehicle, read_log
+from sim import maneuvers as M
+from sim.regen import regen_runs
+from sim.simulator import Road, Run, simulate
 
 
 def rms(a, b):

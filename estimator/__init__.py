@@ -12,7 +12,20 @@ from .selection import SelectionSettings
 from .store import ReferenceStore, StoreError
 
 __all__ = [
-    "KernelEstimator", "EstimatorStream", "EstimatorSettings", "StepResult", "preset",
-    "VehicleConstants", "FeatureSet", "FEATURE_SETS", "compute_features", "get_feature_set",
-    "SelectionSettings", "NWSettings", "GPRSettings", "ReferenceStore", "StoreError", "evaluate",
+    "FEATURE_SETS",
+    "EstimatorSettings",
+    "EstimatorStream",
+    "FeatureSet",
+    "GPRSettings",
+    "KernelEstimator",
+    "NWSettings",
+    "ReferenceStore",
+    "SelectionSettings",
+    "StepResult",
+    "StoreError",
+    "VehicleConstants",
+    "compute_features",
+    "evaluate",
+    "get_feature_set",
+    "preset",
 ]

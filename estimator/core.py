@@ -22,7 +22,7 @@ import pandas as pd
 from .features import DEFAULT_SETS, DT_S, THESIS_SETS, FeatureStream, VehicleConstants, get_feature_set
 from .gpr import Z95, GPRSettings, between_group_variance, fit_global_hyperparameters, gpr_predict
 from .nw import NWSettings, bandwidth, nw_from_distances
-from .selection import EllipsoidSelector, StreamSelector, SelectionSettings, auto_r0, radii
+from .selection import EllipsoidSelector, SelectionSettings, StreamSelector, auto_r0, radii
 from .store import ReferenceStore
 
 METHODS = ("nw", "gpr")
@@ -293,7 +293,7 @@ class EstimatorStream:
             lower, upper = value - half, value + half
         if not math.isfinite(value):
             raise FloatingPointError("non-finite estimate")
-        return StepResult(t, float(value), lower, upper, int(n_ell), int(len(idx)), True, extrapolating)
+        return StepResult(t, float(value), lower, upper, int(n_ell), len(idx), True, extrapolating)
 
     def _feed(self, value: float) -> None:
         if not self._guard:
@@ -313,5 +313,13 @@ def _interval_inflation(est: KernelEstimator, d: np.ndarray, idx: np.ndarray, va
     return sparse * sparse + between_group_variance(yk, est.groups_[idx])
 
 
-__all__ = ["KernelEstimator", "EstimatorStream", "EstimatorSettings", "StepResult", "preset", "OUTPUT_COLUMNS",
-           "METHODS", "CONFIGS"]
+__all__ = [
+    "CONFIGS",
+    "METHODS",
+    "OUTPUT_COLUMNS",
+    "EstimatorSettings",
+    "EstimatorStream",
+    "KernelEstimator",
+    "StepResult",
+    "preset",
+]

@@ -64,4 +64,4 @@ def causal_derivative_weights(bandwidth_s: float, window_steps: int, dt_s: float
     return w[::-1].copy()
 
 
-__all__ = ["gasser_muller", "gasser_muller_weights", "causal_derivative_weights"]
+__all__ = ["causal_derivative_weights", "gasser_muller", "gasser_muller_weights"]

@@ -411,7 +411,19 @@ def store_columns(feature_sets) -> list[str]:
 
 
 __all__ = [
-    "VehicleConstants", "FeatureSet", "FeatureStream", "FEATURE_SETS", "DEFAULT_SETS", "THESIS_SETS",
-    "QUANTITIES", "register", "get_feature_set", "compute_features", "store_columns", "split_lag",
-    "rdot_weights", "G_MPS2", "DT_S",
+    "DEFAULT_SETS",
+    "DT_S",
+    "FEATURE_SETS",
+    "G_MPS2",
+    "QUANTITIES",
+    "THESIS_SETS",
+    "FeatureSet",
+    "FeatureStream",
+    "VehicleConstants",
+    "compute_features",
+    "get_feature_set",
+    "rdot_weights",
+    "register",
+    "split_lag",
+    "store_columns",
 ]

@@ -313,5 +313,13 @@ def between_group_variance(y: np.ndarray, groups: np.ndarray) -> float:
     return total / n
 
 
-__all__ = ["GPRSettings", "gpr_predict", "fit_global_hyperparameters", "between_group_variance",
-           "initial_hyperparameters", "Z95", "HYPERPARAMETER_MODES", "INTERVALS"]
+__all__ = [
+    "HYPERPARAMETER_MODES",
+    "INTERVALS",
+    "Z95",
+    "GPRSettings",
+    "between_group_variance",
+    "fit_global_hyperparameters",
+    "gpr_predict",
+    "initial_hyperparameters",
+]

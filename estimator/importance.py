@@ -96,5 +96,13 @@ def plot_importances(names: Sequence[str], scores: np.ndarray, *, title: str = "
     return fig
 
 
-__all__ = ["VARIANTS", "minmax_bounds", "normalise", "span", "pearson", "correlation", "importance",
-           "plot_importances"]
+__all__ = [
+    "VARIANTS",
+    "correlation",
+    "importance",
+    "minmax_bounds",
+    "normalise",
+    "pearson",
+    "plot_importances",
+    "span",
+]

@@ -59,4 +59,4 @@ def nw_estimate(d: np.ndarray, y: np.ndarray, settings: NWSettings) -> float:
     return nw_from_distances(d, y, bandwidth(d, settings))
 
 
-__all__ = ["NWSettings", "BANDWIDTH_RULES", "nw_from_distances", "bandwidth", "nw_estimate"]
+__all__ = ["BANDWIDTH_RULES", "NWSettings", "bandwidth", "nw_estimate", "nw_from_distances"]

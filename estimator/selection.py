@@ -23,9 +23,8 @@ the M nearest grows only as M^(1/15); its hit rate was 40 % at M = 1536.)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -159,7 +158,7 @@ def _choose(d2: np.ndarray, idx: np.ndarray, rho: float, mode: int, k_a: int, k_
     else:
         return empty_i, empty_d, 0, False, -1.0
     if mode == 0:
-        k = k_max if capped else (n_in if n_in >= k_a else k_a)
+        k = k_max if capped else (max(n_in, k_a))
     else:
         k = k_a
     if k > m or k < 1:
@@ -371,7 +370,7 @@ class StreamSelector:
     (more than one per query when the first radius could not certify the answer), ``candidates`` exact
     distances computed, ``fallbacks`` answers left to the scipy tree (``search='tree'``, non-finite input)."""
 
-    def __init__(self, selector: EllipsoidSelector, search: str = "radius") -> None:  # noqa: D107
+    def __init__(self, selector: EllipsoidSelector, search: str = "radius") -> None:
         if search not in STREAM_SEARCHES:
             raise ValueError(f"StreamSelector: search must be one of {STREAM_SEARCHES}, got {search!r}")
         self.selector = selector
@@ -479,5 +478,14 @@ def select_brute_force(Xn: np.ndarray, xn: np.ndarray, r: np.ndarray, k_min: int
     return order, n_ell
 
 
-__all__ = ["SelectionSettings", "RADIUS_RULES", "radii", "auto_r0", "EllipsoidSelector", "StreamSelector",
-           "select_brute_force", "sqdist", "build_kdtree"]
+__all__ = [
+    "RADIUS_RULES",
+    "EllipsoidSelector",
+    "SelectionSettings",
+    "StreamSelector",
+    "auto_r0",
+    "build_kdtree",
+    "radii",
+    "select_brute_force",
+    "sqdist",
+]

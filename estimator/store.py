@@ -160,7 +160,7 @@ class ReferenceStore:
             "schema_version": SCHEMA_VERSION,
             "inputs": inputs,
             "rows_before_reduction": int(rows_before),
-            "rows_after_reduction": int(len(self.table)),
+            "rows_after_reduction": len(self.table),
             "rows_by_source": {str(k): int(v) for k, v in self.table["source"].value_counts().items()},
             "feature_sets": {n: fs.to_dict() for n, fs in self.feature_sets.items()},
             "columns": {"features": list(self.columns), "targets": list(TARGETS), "provenance": list(PROVENANCE)},
@@ -301,4 +301,4 @@ def _json_safe(obj):
     return obj
 
 
-__all__ = ["ReferenceStore", "StoreError", "SCHEMA_VERSION", "DEFAULT_STORE_SETS", "SOURCES", "file_sha256"]
+__all__ = ["DEFAULT_STORE_SETS", "SCHEMA_VERSION", "SOURCES", "ReferenceStore", "StoreError", "file_sha256"]

@@ -91,7 +91,7 @@ def simulate(vehicle: VehicleConstants, swa: np.ndarray, u0_mps: float, ax_cmd_m
     v, r, u, vdot, udot, delta = out.T
     half = 0.5 * vehicle.track_m
     slip = 1.0 + np.clip(udot / (15.0 * G_MPS2), -0.05, 0.05)
-    front_along = lambda lat: ((u + lat) * np.cos(delta) + (v + a * r) * np.sin(delta))  # noqa: E731
+    front_along = lambda lat: ((u + lat) * np.cos(delta) + (v + a * r) * np.sin(delta))
     df = pd.DataFrame({
         "t": np.arange(n) * DT_S,
         "swa": swa,
@@ -132,4 +132,4 @@ def maneuver_library(vehicle: VehicleConstants, *, speeds_mps=(10.0, 20.0, 30.0)
     return logs
 
 
-__all__ = ["THESIS_VEHICLES", "MANEUVERS", "steering", "simulate", "maneuver_library"]
+__all__ = ["MANEUVERS", "THESIS_VEHICLES", "maneuver_library", "simulate", "steering"]

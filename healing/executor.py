@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 
 @contextmanager

@@ -12,16 +12,15 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
 
-from pipelines.figures import _save, plt
-
 from models.envelope import boundary, envelope, lines
 from models.vehicle import Vehicle
+from pipelines.figures import _save, plt
 
 DEG = 180.0 / math.pi
 KPH_PER_MPS = 3.6
@@ -133,4 +132,4 @@ def acceleration_in_turn_figure(out_dir: str | Path, runs: pd.DataFrame, vehicle
     return _save(fig, Path(path))
 
 
-__all__ = ["reduction_figure", "phase_plane_figure", "acceleration_in_turn_figure"]
+__all__ = ["acceleration_in_turn_figure", "phase_plane_figure", "reduction_figure"]

@@ -86,4 +86,4 @@ def _maneuvers(v: Vehicle, mu: float, levels: tuple[float, ...], rng: np.random.
     return out
 
 
-__all__ = ["LibrarySpec", "library_runs", "swa_for_ay_deg", "FRICTIONS"]
+__all__ = ["FRICTIONS", "LibrarySpec", "library_runs", "swa_for_ay_deg"]

@@ -22,8 +22,8 @@ Rules (``ReductionSettings``):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -123,7 +123,7 @@ def reduce_frame(frame: pd.DataFrame, columns: Sequence[str],
     return frame.iloc[reduce(x, settings)]
 
 
-__all__ = ["ReductionSettings", "reduce", "reduce_frame", "normalise"]
+__all__ = ["ReductionSettings", "normalise", "reduce", "reduce_frame"]
 
 
 SYNTHETIC_COLUMNS = ("vx", "vy", "delta", "swa", "ay", "ax", "yaw_rate", "yaw_accel", "omega_fl", "omega_fr",
@@ -168,4 +168,4 @@ def synthetic_features(n_rows: int, seed: int = 0) -> pd.DataFrame:
     return pd.DataFrame({c: cols[c] for c in SYNTHETIC_COLUMNS})
 
 
-__all__ += ["synthetic_features", "SYNTHETIC_COLUMNS"]
+__all__ += ["SYNTHETIC_COLUMNS", "synthetic_features"]

@@ -12,17 +12,17 @@ published rule, and ``reduce_again`` is the thesis's second reduction of an alre
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import pandas as pd
 
 from estimator.features import VehicleConstants
 from estimator.store import TARGETS, ReferenceStore, file_sha256
-from models.logio import LoggedTest, LogError, read_log, read_sidecar, sidecar_path
+from models.logio import LogError, LoggedTest, read_log, read_sidecar, sidecar_path
 from models.vehicle import Vehicle
 from sim.simulator import Run, simulate
 
@@ -212,5 +212,13 @@ def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate"
     return store
 
 
-__all__ = ["build_reference", "heal", "reduce_rows", "rows_of_frame", "vehicle_constants", "addition_rows",
-           "HEAL_MODES", "BuildReport"]
+__all__ = [
+    "HEAL_MODES",
+    "BuildReport",
+    "addition_rows",
+    "build_reference",
+    "heal",
+    "reduce_rows",
+    "rows_of_frame",
+    "vehicle_constants",
+]

@@ -27,9 +27,10 @@ import math
 import os
 import tempfile
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -368,6 +369,20 @@ def lost_control_table(runs: pd.DataFrame) -> pd.DataFrame:
                          "share_lost_control": g.mean()}).reset_index()
 
 
-__all__ = ["SweepSpec", "RunSpec", "grid", "batches", "limit_swa_deg", "envelope_labels", "simulate_batch",
-           "run_sweep", "runs_table", "write_runs_csv", "envelope_share_table", "lost_control_table",
-           "RUNS_COLUMNS", "FLICK", "AIT"]
+__all__ = [
+    "AIT",
+    "FLICK",
+    "RUNS_COLUMNS",
+    "RunSpec",
+    "SweepSpec",
+    "batches",
+    "envelope_labels",
+    "envelope_share_table",
+    "grid",
+    "limit_swa_deg",
+    "lost_control_table",
+    "run_sweep",
+    "runs_table",
+    "simulate_batch",
+    "write_runs_csv",
+]

@@ -47,7 +47,7 @@ class BicycleParams:
         return self.m / self.wheelbase * (self.b / self.c_f - self.a / self.c_r)
 
     @classmethod
-    def of(cls, vehicle: "Vehicle | BicycleParams") -> "BicycleParams":
+    def of(cls, vehicle: Vehicle | BicycleParams) -> BicycleParams:
         if isinstance(vehicle, BicycleParams):
             return vehicle
         c_f, c_r = vehicle.axle_cornering_stiffness
@@ -62,7 +62,7 @@ def _speed(u) -> np.ndarray:
     return u
 
 
-def state_matrices(vehicle: "Vehicle | BicycleParams", u) -> tuple[np.ndarray, np.ndarray]:
+def state_matrices(vehicle: Vehicle | BicycleParams, u) -> tuple[np.ndarray, np.ndarray]:
     """(A, B) of eq. 4.4: ``[v_dot, r_dot] = A [v, r] + B delta`` at speed ``u`` (m/s)."""
     p = BicycleParams.of(vehicle)
     u = _speed(u)
@@ -78,14 +78,14 @@ def state_matrices(vehicle: "Vehicle | BicycleParams", u) -> tuple[np.ndarray, n
     return A, B
 
 
-def steady_state_yaw_gain(vehicle: "Vehicle | BicycleParams", u) -> np.ndarray:
+def steady_state_yaw_gain(vehicle: Vehicle | BicycleParams, u) -> np.ndarray:
     """Steady-state yaw-rate gain r/delta = u / (L + K_us u^2) (1/s)."""
     p = BicycleParams.of(vehicle)
     u = _speed(u)
     return u / (p.wheelbase + p.k_us * u * u)
 
 
-def steady_state_vy(vehicle: "Vehicle | BicycleParams", u, delta) -> np.ndarray:
+def steady_state_vy(vehicle: Vehicle | BicycleParams, u, delta) -> np.ndarray:
     """Steady-state lateral velocity v (m/s) for road-wheel angle ``delta`` (rad): zero of eq. 4.4.
 
     From the rear axle: alpha_r = (b r - v)/u = m a u r / (L C_r), so v = r (b - m a u^2 / (L C_r)).
@@ -96,7 +96,7 @@ def steady_state_vy(vehicle: "Vehicle | BicycleParams", u, delta) -> np.ndarray:
     return r * (p.b - p.m * p.a * u * u / (p.wheelbase * p.c_r))
 
 
-def slip_angles(vehicle: "Vehicle | BicycleParams", u, v, r, delta) -> tuple[np.ndarray, np.ndarray]:
+def slip_angles(vehicle: Vehicle | BicycleParams, u, v, r, delta) -> tuple[np.ndarray, np.ndarray]:
     """Axle slip angles (alpha_f, alpha_r) in rad of eq. 4.3 (small-angle form, thesis sign)."""
     p = BicycleParams.of(vehicle)
     u = _speed(u)
@@ -106,7 +106,7 @@ def slip_angles(vehicle: "Vehicle | BicycleParams", u, v, r, delta) -> tuple[np.
     return alpha_f, alpha_r
 
 
-def derivatives(vehicle: "Vehicle | BicycleParams", u, v, r, delta) -> tuple[np.ndarray, np.ndarray]:
+def derivatives(vehicle: Vehicle | BicycleParams, u, v, r, delta) -> tuple[np.ndarray, np.ndarray]:
     """(v_dot, r_dot) of eq. 4.2 with linear axle forces F_y = C_alpha alpha (eq. 4.4 written out)."""
     p = BicycleParams.of(vehicle)
     alpha_f, alpha_r = slip_angles(p, u, v, r, delta)
@@ -116,12 +116,19 @@ def derivatives(vehicle: "Vehicle | BicycleParams", u, v, r, delta) -> tuple[np.
     return v_dot, r_dot
 
 
-def lateral_acceleration(vehicle: "Vehicle | BicycleParams", u, v, r, delta) -> np.ndarray:
+def lateral_acceleration(vehicle: Vehicle | BicycleParams, u, v, r, delta) -> np.ndarray:
     """Accelerometer a_y = v_dot + u r = (F_yf + F_yr) / m (m/s^2)."""
     p = BicycleParams.of(vehicle)
     alpha_f, alpha_r = slip_angles(p, u, v, r, delta)
     return (p.c_f * alpha_f + p.c_r * alpha_r) / p.m
 
 
-__all__ = ["BicycleParams", "state_matrices", "steady_state_yaw_gain", "steady_state_vy", "slip_angles",
-           "derivatives", "lateral_acceleration"]
+__all__ = [
+    "BicycleParams",
+    "derivatives",
+    "lateral_acceleration",
+    "slip_angles",
+    "state_matrices",
+    "steady_state_vy",
+    "steady_state_yaw_gain",
+]

@@ -106,4 +106,4 @@ def lines(env: Envelope, delta: float = 0.0, r_extent: float | None = None) -> d
     }
 
 
-__all__ = ["Envelope", "envelope", "inside", "exceedance", "boundary", "lines"]
+__all__ = ["Envelope", "boundary", "envelope", "exceedance", "inside", "lines"]

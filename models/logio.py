@@ -11,10 +11,11 @@ import os
 import tempfile
 import tomllib
 import warnings
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -267,7 +268,22 @@ def load_vehicle(name_or_path: str | os.PathLike) -> Vehicle:
 
 
 __all__ = [
-    "LogError", "LoggedTest", "read_log", "write_log", "read_sidecar", "sidecar_path", "validate_frame",
-    "resample_40hz", "load_vehicle", "preset_names", "data_root", "DT", "SAMPLE_RATE_HZ", "WHEELS",
-    "OMEGA_COLUMNS", "ESTIMATION_COLUMNS", "REGEN_COLUMNS", "LOG_COLUMNS",
+    "DT",
+    "ESTIMATION_COLUMNS",
+    "LOG_COLUMNS",
+    "OMEGA_COLUMNS",
+    "REGEN_COLUMNS",
+    "SAMPLE_RATE_HZ",
+    "WHEELS",
+    "LogError",
+    "LoggedTest",
+    "data_root",
+    "load_vehicle",
+    "preset_names",
+    "read_log",
+    "read_sidecar",
+    "resample_40hz",
+    "sidecar_path",
+    "validate_frame",
+    "write_log",
 ]

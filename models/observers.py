@@ -26,8 +26,9 @@ used: vy = b r, the kinematic value with zero rear slip, and the filter restarts
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -194,5 +195,11 @@ def kalman_vy(frame: pd.DataFrame, vehicle: Vehicle, tuning: KalmanTuning = Kalm
     return BicycleKalmanFilter(vehicle, tuning).run(frame)
 
 
-__all__ = ["KalmanTuning", "WheelSpeedVx", "wheel_speed_vx", "BicycleKalmanFilter", "kalman_vy",
-           "AX_DEAD_BAND_MPS2"]
+__all__ = [
+    "AX_DEAD_BAND_MPS2",
+    "BicycleKalmanFilter",
+    "KalmanTuning",
+    "WheelSpeedVx",
+    "kalman_vy",
+    "wheel_speed_vx",
+]

@@ -65,7 +65,7 @@ class PlanarParams:
     c_alpha: tuple[float, float, float, float]
 
     @classmethod
-    def of(cls, vehicle: Vehicle) -> "PlanarParams":
+    def of(cls, vehicle: Vehicle) -> PlanarParams:
         fz_f, fz_r = vehicle.static_wheel_load_n
         fz = (fz_f, fz_f, fz_r, fz_r)
         pos = vehicle.corner_positions_m

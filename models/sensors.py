@@ -84,7 +84,7 @@ class SensorNoise:
             raise ValueError("SensorNoise.wheel_stop_timeout_s must be > 0")
 
     @classmethod
-    def none(cls) -> "SensorNoise":
+    def none(cls) -> SensorNoise:
         """No bias, no white noise, perfect encoder teeth, no jitter, no quantisation of swa or CAN."""
         return cls(accel_noise_density_ug_per_rthz=0.0, accel_bias_std_mps2=0.0, accel_vibration_std_mps2=0.0,
                    gyro_noise_density_dps_per_rthz=0.0, gyro_bias_std_dps=0.0, wheel_pitch_error_std_frac=0.0,
@@ -220,4 +220,4 @@ def apply_sensor_noise(frame: pd.DataFrame, noise: SensorNoise, seed: int,
     return out
 
 
-__all__ = ["SensorNoise", "apply_sensor_noise", "encoder_wheel_speed", "MEASURED_COLUMNS", "WHEEL_COLUMNS"]
+__all__ = ["MEASURED_COLUMNS", "WHEEL_COLUMNS", "SensorNoise", "apply_sensor_noise", "encoder_wheel_speed"]

@@ -56,7 +56,7 @@ class SteadyParams:
     fz_r: float
 
     @classmethod
-    def of(cls, vehicle: Vehicle) -> "SteadyParams":
+    def of(cls, vehicle: Vehicle) -> SteadyParams:
         c_f, c_r = vehicle.axle_cornering_stiffness
         fz_f, fz_r = (2.0 * f for f in vehicle.static_wheel_load_n)
         return cls(m=vehicle.mass_kg, iz=vehicle.yaw_inertia_kgm2, a=vehicle.cg_to_front_m,
@@ -276,5 +276,16 @@ def max_lateral_accel(vehicle: Vehicle, vx: float, mu: float, load_transfer: boo
     return limit_state(vehicle, vx, mu, load_transfer).ay
 
 
-__all__ = ["SteadyParams", "SteadyState", "Limit", "Nullclines", "steady_state", "limit_state", "limit_steer",
-           "max_lateral_accel", "derivatives", "nullclines", "G"]
+__all__ = [
+    "G",
+    "Limit",
+    "Nullclines",
+    "SteadyParams",
+    "SteadyState",
+    "derivatives",
+    "limit_state",
+    "limit_steer",
+    "max_lateral_accel",
+    "nullclines",
+    "steady_state",
+]

@@ -89,4 +89,4 @@ def fiala_combined(kappa, alpha, fz, mu, c_kappa, c_alpha):
     return fx, fy
 
 
-__all__ = ["TireParams", "V_REG_MPS", "alpha_sl", "fiala_lateral", "fiala_combined", "slips"]
+__all__ = ["V_REG_MPS", "TireParams", "alpha_sl", "fiala_combined", "fiala_lateral", "slips"]

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 G = 9.81  # m/s^2
 
@@ -104,7 +105,7 @@ class Vehicle:
         if self.drivetrain not in DRIVETRAINS:
             raise VehicleError(f"vehicle field 'drivetrain' must be one of {DRIVETRAINS}, got "
                                f"{self.drivetrain!r}", "drivetrain")
-        set_ = lambda k, v: object.__setattr__(self, k, float(v))  # noqa: E731 (frozen dataclass)
+        set_ = lambda k, v: object.__setattr__(self, k, float(v))
         m, L = self.mass_kg, self.wheelbase_m
         if self.cg_height_m is None:
             set_("cg_height_m", self.track_m / (2 * 1.35))
@@ -241,7 +242,7 @@ class Vehicle:
         return self.max_brake_decel_g * self.mass_kg * G * self.wheel_radius_m
 
     # --- construction ---------------------------------------------------------------------
-    def replace(self, **changes: Any) -> "Vehicle":
+    def replace(self, **changes: Any) -> Vehicle:
         """A copy with ``changes``; derived fields not named in ``changes`` are derived anew."""
         base = {f: getattr(self, f) for f in ("name",) + SIDECAR_FIELDS}
         return Vehicle.from_mapping({**base, **self._overrides, **changes})
@@ -251,7 +252,7 @@ class Vehicle:
         return dict(self.__dict__.get("_explicit", {}))
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any]) -> "Vehicle":
+    def from_mapping(cls, data: Mapping[str, Any]) -> Vehicle:
         """Build from a sidecar-like mapping: the eight numbers plus optional simulator overrides."""
         for f in SIDECAR_FIELDS:
             if f not in data:
@@ -296,4 +297,4 @@ def cornering_stiffness(fz, fz0):
     return float(out) if np.ndim(out) == 0 else out
 
 
-__all__ = ["Vehicle", "VehicleError", "SIDECAR_FIELDS", "cornering_stiffness", "G", "DRIVETRAINS"]
+__all__ = ["DRIVETRAINS", "SIDECAR_FIELDS", "G", "Vehicle", "VehicleError", "cornering_stiffness"]

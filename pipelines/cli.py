@@ -10,8 +10,8 @@ import argparse
 import os
 import sys
 import warnings
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 

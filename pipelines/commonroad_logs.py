@@ -44,9 +44,10 @@ import math
 import sys
 import time
 import zlib
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -84,10 +85,10 @@ class MissingExtraError(RuntimeError):
 
 def _vehiclemodels():
     try:
+        import vehiclemodels
         from vehiclemodels.init_mb import init_mb
         from vehiclemodels.vehicle_dynamics_mb import vehicle_dynamics_mb
         from vehiclemodels.vehicle_parameters import setup_vehicle_parameters
-        import vehiclemodels
     except ImportError as exc:
         raise MissingExtraError(
             "the log generator needs the optional package 'commonroad-vehicle-models' "
@@ -352,7 +353,7 @@ def simulate_with_diagnostics(m: Maneuver) -> tuple[pd.DataFrame, dict[str, Any]
         raise ValueError(f"{m.name}: speed target below 1 m/s (the model turns kinematic below 0.1 m/s)")
 
     x = np.array(init_mb([0.0, 0.0, float(delta_ref[0]), float(v_ref[0]), 0.0, 0.0, 0.0], p), dtype=float)
-    f = lambda xs, u: np.array(dynamics(xs.tolist(), u, p), dtype=float)  # noqa: E731 (tolist: a copy)
+    f = lambda xs, u: np.array(dynamics(xs.tolist(), u, p), dtype=float)
     front_driven, rear_driven = float(p.T_se) > 0.0, float(p.T_se) < 1.0
     peak_slip = PEAK_SLIP_AT_MU1 * m.mu
     integ = 0.0

@@ -11,9 +11,9 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -161,4 +161,4 @@ figure{{display:inline-block;margin:1em}} img{{max-width:900px}}</style></head>
 """
 
 
-__all__ = ["compare", "load_inputs", "format_table", "report_html", "METRIC_COLUMNS"]
+__all__ = ["METRIC_COLUMNS", "compare", "format_table", "load_inputs", "report_html"]

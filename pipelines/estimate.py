@@ -92,5 +92,13 @@ def write_estimate(path: Path, estimation: Estimation) -> Path:
 
 REQUIRED = ESTIMATION_COLUMNS
 
-__all__ = ["run_estimation", "metrics_of", "write_estimate", "fitted_estimator", "Estimation", "METHODS",
-           "TARGETS", "REQUIRED"]
+__all__ = [
+    "METHODS",
+    "REQUIRED",
+    "TARGETS",
+    "Estimation",
+    "fitted_estimator",
+    "metrics_of",
+    "run_estimation",
+    "write_estimate",
+]

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 from estimator.store import file_sha256
 from models.logio import REGEN_COLUMNS, read_log, write_log

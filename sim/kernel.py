@@ -275,10 +275,8 @@ def run(mp, dp, n_steps, k_sample, dt, dt_in, xpos, xmat, xipos, cvel, subtree_c
                 fz = 0.0
                 if pen > 0.0:
                     fz = vp[v, P_KT] * pen - vp[v, P_CT] * vzc
-                    if fz < 0.0:
-                        fz = 0.0
-                if fz < min_fz:
-                    min_fz = fz
+                    fz = max(fz, 0.0)
+                min_fz = min(min_fz, fz)
                 sd = idx[v, I_SPIN_DOF + c]
                 omega = qvel[sd]
                 den = max(abs(vxc), V_REG_MPS)

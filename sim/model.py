@@ -197,4 +197,4 @@ def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float
     return model, layout, model.dof_damping.copy()
 
 
-__all__ = ["build", "vehicle_part", "VehicleLayout", "CORNERS", "unloaded_radius_m"]
+__all__ = ["CORNERS", "VehicleLayout", "build", "unloaded_radius_m", "vehicle_part"]

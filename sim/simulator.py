@@ -10,8 +10,8 @@ angles and ratios, per-wheel F_z, F_x, F_y, mu, and the stop reason.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -42,15 +42,15 @@ class Road:
                 raise ValueError(f"road schedule row {row}: needs (t, 4 friction values in (0, 2])")
 
     @classmethod
-    def uniform(cls, mu: float) -> "Road":
+    def uniform(cls, mu: float) -> Road:
         return cls(((0.0, mu, mu, mu, mu),))
 
     @classmethod
-    def split(cls, mu_left: float, mu_right: float) -> "Road":
+    def split(cls, mu_left: float, mu_right: float) -> Road:
         return cls(((0.0, mu_left, mu_right, mu_left, mu_right),))
 
     @classmethod
-    def change(cls, t_s: float, mu_before: float, mu_after: float) -> "Road":
+    def change(cls, t_s: float, mu_before: float, mu_after: float) -> Road:
         return cls(((0.0,) + (mu_before,) * 4, (t_s,) + (mu_after,) * 4))
 
     def mu(self, t) -> np.ndarray:
@@ -76,7 +76,7 @@ class StopConditions:
     wheel_lift: bool = True
 
     @classmethod
-    def none(cls) -> "StopConditions":
+    def none(cls) -> StopConditions:
         return cls(None, None, None, False)
 
 
@@ -277,4 +277,4 @@ def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S) -> list[SimRes
     return results[0] if single else results
 
 
-__all__ = ["Road", "StopConditions", "DriverSettings", "Run", "SimResult", "simulate", "PHYSICS_DT_S"]
+__all__ = ["PHYSICS_DT_S", "DriverSettings", "Road", "Run", "SimResult", "StopConditions", "simulate"]

@@ -4,7 +4,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-from hypothesis import settings  # noqa: E402
+from hypothesis import settings
 
 # The machine is noisy and first calls compile numba kernels: no per-example deadline. Derandomised so that
 # the same suite gives the same examples everywhere.

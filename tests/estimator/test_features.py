@@ -5,7 +5,14 @@ import pandas as pd
 import pytest
 
 from estimator.features import (
-    DT_S, FEATURE_SETS, FeatureSet, FeatureStream, G_MPS2, VehicleConstants, compute_features, get_feature_set,
+    DT_S,
+    FEATURE_SETS,
+    G_MPS2,
+    FeatureSet,
+    FeatureStream,
+    VehicleConstants,
+    compute_features,
+    get_feature_set,
 )
 from estimator.synthetic import THESIS_VEHICLES, simulate, steering
 

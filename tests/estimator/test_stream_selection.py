@@ -2,11 +2,18 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from estimator import KernelEstimator
-from estimator.selection import (MODE_NEIGHBOURS, MODE_SELECT, EllipsoidSelector, StreamSelector, radii,
-                                 select_brute_force)
+from estimator.selection import (
+    MODE_NEIGHBOURS,
+    MODE_SELECT,
+    EllipsoidSelector,
+    StreamSelector,
+    radii,
+    select_brute_force,
+)
 
 
 def _same(a, b):

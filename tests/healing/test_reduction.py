@@ -4,8 +4,14 @@ import numpy as np
 import pytest
 from sklearn.neighbors import NearestNeighbors
 
-from healing.reduction import (SYNTHETIC_COLUMNS, ReductionSettings, normalise, reduce, reduce_frame,
-                               synthetic_features)
+from healing.reduction import (
+    SYNTHETIC_COLUMNS,
+    ReductionSettings,
+    normalise,
+    reduce,
+    reduce_frame,
+    synthetic_features,
+)
 
 N_ROWS = 20_000  # above 2000: the thesis's k = 50 rule
 

@@ -10,8 +10,19 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from healing.sweep import (AIT, FLICK, RUNS_COLUMNS, SweepSpec, envelope_labels, envelope_share_table, grid,
-                           limit_swa_deg, lost_control_table, run_sweep, simulate_batch)
+from healing.sweep import (
+    AIT,
+    FLICK,
+    RUNS_COLUMNS,
+    SweepSpec,
+    envelope_labels,
+    envelope_share_table,
+    grid,
+    limit_swa_deg,
+    lost_control_table,
+    run_sweep,
+    simulate_batch,
+)
 from models.envelope import envelope, exceedance
 
 # a small grid: 2 flicks + 1 acceleration in turn per friction, 6 runs in 3 batches of 2

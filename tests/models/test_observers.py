@@ -3,13 +3,12 @@
 import numpy as np
 import pandas as pd
 import pytest
+from profiles import dlc
 from scipy.linalg import expm
 
 from models import observers as ob
 from models import planar
 from models.logio import load_vehicle
-
-from profiles import dlc
 
 KPH = 1 / 3.6
 T = np.arange(0, 10, 0.025)  # 40 Hz

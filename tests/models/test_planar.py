@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+from profiles import dlc
 
 from models import bicycle as bi
 from models import planar
 from models.vehicle import G
-from profiles import dlc
 
 KPH = 1 / 3.6
 DT = 0.025
