@@ -4,9 +4,14 @@
 selector; ``predict(df, vehicle)`` runs a fresh :class:`EstimatorStream` over the rows, so batch and
 streaming results are the same floating-point numbers.
 
-Recursion guard (``guard='clip_rate'``): the previous-v_y value fed back as a feature is the estimate clipped
-to the store's target range and rate-limited to ``guard_rate_mps2 * dt`` per step (|v_dot| of a car stays far
-below 15 m/s^2 outside a crash); the reported estimate itself is not altered.
+Recursion guards; the reported estimate itself is never altered, only the previous-v_y value fed back as a
+feature. ``clip_rate``: the estimate clipped to the store's target range and rate-limited to
+``guard_rate_mps2 * dt`` per step (|v_dot| of a car stays far below 15 m/s^2 outside a crash).
+``nw_feedback`` (default): as ``clip_rate``, and for GPR the value fed back is the Nadaraya–Watson mean of the
+same neighbours instead of the GPR mean. A GP mean can leave the range of its neighbours' targets, and fed
+back it walks further out (demo: a low-speed harsh-steer test drifted to 0.26 m/s RMSE, 1.4 m/s on a smaller
+store); the NW mean is a convex combination of reference targets and cannot run away. For NW both guards
+are the same.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ METHODS = ("nw", "gpr")
 CONFIGS = ("default", "thesis")
 SPEED_SOURCES = ("estimate", "log")
 PREV_MODES = ("recursive", "teacher")
-GUARDS = ("clip_rate", "none")
+GUARDS = ("nw_feedback", "clip_rate", "none")
 OUTPUT_COLUMNS = ("t", "estimate", "lower", "upper", "n_ellipsoid", "n_used", "valid", "extrapolating")
 SAMPLE_COLUMNS = ("swa", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "ax", "ay", "yaw_rate")
 
@@ -44,7 +49,7 @@ class EstimatorSettings:
     feature_set: str
     speed: str = "estimate"
     prev_mode: str = "recursive"
-    guard: str = "clip_rate"
+    guard: str = "nw_feedback"
     guard_rate_mps2: float = 15.0
     initial_prev: float = 0.0
 
@@ -226,7 +231,9 @@ class EstimatorStream:
         self._needs_vx = self._uses_u and est.settings.speed == "log"
         self._lo, self._hi = est.lo_, est.hi_
         self.selector = StreamSelector(est.selector_, est.selection.stream_search)
-        self._guard = est.settings.guard == "clip_rate"
+        self._guard = est.settings.guard != "none"
+        self._nw_feedback = est.settings.guard == "nw_feedback" and est.method == "gpr"
+        self._feedback = math.nan
         self._max_delta = est.settings.guard_rate_mps2 * DT_S
         self._fed = float(est.settings.initial_prev)
         self._last_true: float | None = None
@@ -285,8 +292,11 @@ class EstimatorStream:
         else:
             d, idx, n_ell = self.selector.neighbours(z, est.gpr.n_neighbours, est.selection.k_max,
                                                      est.selection.exact_count)
-            value, var, _theta = gpr_predict(est.selector_.Z[idx], est.y_[idx], z, est.theta_,
+            yk = est.y_[idx]
+            value, var, _theta = gpr_predict(est.selector_.Z[idx], yk, z, est.theta_,
                                              est.gpr.hyperparameters == "per_estimate", est.gpr.max_iter)
+            if self._nw_feedback:
+                self._feedback = nw_from_distances(d, yk, bandwidth(d, est.nw))
             if est.gpr.interval == "honest":
                 var += _interval_inflation(est, d, idx, var)
             half = Z95 * math.sqrt(var)
@@ -299,6 +309,8 @@ class EstimatorStream:
         if not self._guard:
             self._fed = value
             return
+        if self._nw_feedback:
+            value = self._feedback
         lo, hi = self.est.y_range_
         v = min(max(value, lo), hi)
         self._fed = min(max(v, self._fed - self._max_delta), self._fed + self._max_delta)

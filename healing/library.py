@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.logio import load_vehicle, preset_names
+from models.sensors import SensorNoise
 from models.vehicle import G, Vehicle
 from sim import maneuvers as M
 from sim.simulator import Road, Run, StopConditions
@@ -32,6 +33,7 @@ class LibrarySpec:
     frictions: tuple[float, ...] = FRICTIONS
     lateral_levels: tuple[float, ...] = (0.2, 0.35, 0.55)  # steady ay / (mu g)
     seed: int = 0
+    sensor_noise: SensorNoise | None = None  # corrupts the store rows' measured channels (see rows_of_frame)
 
 
 def swa_for_ay_deg(vehicle: Vehicle, speed_kph: float, ay_mps2: float) -> float:

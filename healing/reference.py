@@ -15,6 +15,7 @@ import hashlib
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ import pandas as pd
 from estimator.features import VehicleConstants
 from estimator.store import TARGETS, ReferenceStore, file_sha256
 from models.logio import LogError, LoggedTest, read_log, read_sidecar, sidecar_path
+from models.sensors import SensorNoise, apply_sensor_noise
 from models.vehicle import Vehicle
 from sim.simulator import Run, simulate
 
@@ -38,16 +40,28 @@ def vehicle_constants(vehicle: Vehicle) -> VehicleConstants:
     return VehicleConstants.from_mapping(vehicle.sidecar())
 
 
-def rows_of_frame(frame: pd.DataFrame, vehicle: Vehicle, test: str, source: str, mu: float | None) -> pd.DataFrame:
+def noise_seed(test: str, seed: int) -> int:
+    """Seed of one test's sensor noise: a stable function of its name and the build's seed."""
+    return int.from_bytes(hashlib.sha256(f"{seed}:{test}".encode()).digest()[:4], "little")
+
+
+def rows_of_frame(frame: pd.DataFrame, vehicle: Vehicle, test: str, source: str, mu: float | None,
+                  noise: SensorNoise | None = None, seed: int = 0) -> pd.DataFrame:
+    """Store rows of one logged test. ``noise``: the measured channels are corrupted first (seeded by the
+    test's name, :func:`noise_seed`), so the features see what a car's sensors give while the targets and the
+    previous-v_y feature stay the truth."""
+    if noise is not None and len(frame) >= 2:
+        frame = apply_sensor_noise(frame, noise, noise_seed(test, seed), wheel_radius_m=vehicle.wheel_radius_m)
     return ReferenceStore.rows_of(frame, vehicle_constants(vehicle), test=test, source=source, mu=mu)
 
 
-def _simulate_rows(runs: Sequence[Run]) -> list[pd.DataFrame]:
+def _simulate_rows(runs: Sequence[Run], noise: SensorNoise | None = None, seed: int = 0) -> list[pd.DataFrame]:
     out = []
     for res in simulate(list(runs)):
         if res.failed or len(res.frame) < 8:
             continue
-        out.append(rows_of_frame(res.frame, res.run.vehicle, res.run.name, "original", res.run.road.nominal_mu))
+        out.append(rows_of_frame(res.frame, res.run.vehicle, res.run.name, "original", res.run.road.nominal_mu,
+                                 noise, seed))
     return out
 
 
@@ -104,8 +118,8 @@ def build_reference(out: Path, spec: LibrarySpec = LibrarySpec(), reduction: Red
     ``figure``: also draw the reduction (original vs reduced vy over road-wheel angle, thesis Figure 3.1)."""
     runs = library_runs(spec)
     batches = [runs[i:i + BATCH] for i in range(0, len(runs), BATCH)]
-    parts = [p for chunk in _map_batches(_simulate_rows, batches, workers, progress, "base library")
-             for p in chunk]
+    fn = partial(_simulate_rows, noise=spec.sensor_noise, seed=spec.seed)
+    parts = [p for chunk in _map_batches(fn, batches, workers, progress, "base library") for p in chunk]
     rows = pd.concat(parts, ignore_index=True)
     reduced = reduce_rows(rows, reduction)
     if figure is not None:
@@ -141,8 +155,10 @@ def _source_of(test: LoggedTest) -> str:
     return src if src in ("regen", "manifold") else "regen"
 
 
-def addition_rows(folders: Iterable[Path]) -> tuple[pd.DataFrame, list[dict]]:
-    """Store rows of every logged test in ``folders`` (each validated first) and their input records."""
+def addition_rows(folders: Iterable[Path], noise: SensorNoise | None = None, seed: int = 0
+                  ) -> tuple[pd.DataFrame, list[dict]]:
+    """Store rows of every logged test in ``folders`` (each validated first) and their input records;
+    ``noise`` as in :func:`rows_of_frame`."""
     tests = []
     for folder in folders:
         for path in addition_logs(Path(folder)):
@@ -154,7 +170,7 @@ def addition_rows(folders: Iterable[Path]) -> tuple[pd.DataFrame, list[dict]]:
     for t in tests:
         if len(t.frame) < 8:
             continue
-        parts.append(rows_of_frame(t.frame, t.vehicle, t.name, _source_of(t), t.mu))
+        parts.append(rows_of_frame(t.frame, t.vehicle, t.name, _source_of(t), t.mu, noise, seed))
         inputs.append({"path": str(t.path), "sha256": file_sha256(t.path), "rows": len(t.frame)})
     if not parts:
         raise LogError(", ".join(map(str, folders)), "no usable logged tests to add")
@@ -182,17 +198,21 @@ def cap_additions(added: pd.DataFrame, n_base: int, share: float, seed: int) -> 
 
 def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate", reduce_again: bool = False,
          reduction: ReductionSettings = ReductionSettings(),
-         max_added_share: float = MAX_ADDED_SHARE) -> ReferenceStore:
+         max_added_share: float = MAX_ADDED_SHARE, sensor_noise: SensorNoise | None = None,
+         seed: int = 0) -> ReferenceStore:
     """Write a healed store at ``out``: the base rows plus the additions' rows; the inputs are never modified.
 
     ``separate`` (default): the additions are reduced on their own and capped at ``max_added_share`` of the
     base rows (``cap_additions``), then appended to the base unchanged. ``thesis``: base and additions are
     merged and the merged set is reduced. ``reduce_again``: one more reduction of the result (thesis).
+    ``sensor_noise``: the additions' measured channels are corrupted (seeded, :func:`rows_of_frame`).
+    Measured in the demo setting: noise on the base library and the additions changed NW by -0.01..+0.12 m/s
+    and made recursive GPR worse on several tests, so it is off by default.
     """
     if mode not in HEAL_MODES:
         raise ValueError(f"heal mode must be one of {HEAL_MODES}, got {mode!r}")
     base = ReferenceStore.load(reference)
-    added, inputs = addition_rows(add)
+    added, inputs = addition_rows(add, sensor_noise, seed)
     base_rows = base.table
     rows_before = int(base.manifest.get("rows_before_reduction", len(base_rows))) + len(added)
     if mode == "thesis":
@@ -207,7 +227,9 @@ def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate"
     store = ReferenceStore.from_rows(merged, rows_before=rows_before,
                                      inputs=[base_input, *inputs,
                                              {"heal_mode": mode, "reduce_again": bool(reduce_again),
-                                              "max_added_share": max_added_share}])
+                                              "max_added_share": max_added_share,
+                                              "sensor_noise": None if sensor_noise is None else
+                                              {"seed": seed, **sensor_noise.as_dict()}}])
     store.write(out)
     return store
 

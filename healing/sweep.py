@@ -5,7 +5,11 @@ The grid (``SweepSpec`` -> ``grid``): flicks at constant speed x friction x stee
 ``models.steady_state.limit_steer`` (levels 0.6-1.6: from just below the limit to well past it), the counter-steer
 1.5 times larger; acceleration in turn (vx ramped 10 -> 150 kph) at constant steering, each level the limit
 steering angle of a *crossing speed* (30-120 kph), so that every ramp crosses the steady-state limit on its way
-up, x ramp slopes x the same frictions. The default grid has 160 + 160 = 320 runs.
+up, x ramp slopes x the same frictions. The default grid has 215 + 160 = 375 runs (a flick level clipped at
+``max_swa_deg`` like the level before it is left out: the same run). Flicks start at 20 kph:
+without the 20 and 30 kph rows the manifold does not reach low-speed harsh steering (demo, lateral test 5 at
+25-35 kph: NW 0.141 -> 0.160 m/s after healing with flicks from 40 kph, 0.132 with them; lateral test 3 at
+25 kph: 0.327 -> 0.396, and 0.046).
 
 Drivetrain and driver: the Equinox preset is all-wheel drive. Measured on this simulator over the default
 160 acceleration-in-turn runs, the share that lost control (|vy|, |r| or wheel-lift stop) at mu 0.4/0.6/0.8/0.9:
@@ -62,7 +66,7 @@ class SweepSpec:
     drivetrain: str | None = "rwd"  # override of the preset's drivetrain; None keeps it (see module docstring)
     traction_control: bool = False
     mus: tuple[float, ...] = (0.4, 0.6, 0.8, 0.9)
-    flick_speeds_kph: tuple[float, ...] = (40.0, 60.0, 80.0, 100.0)
+    flick_speeds_kph: tuple[float, ...] = (20.0, 30.0, 40.0, 60.0, 80.0, 100.0)
     flick_limit_ratios: tuple[float, ...] = (0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.45, 1.6)
     flick_counter_ratio: float = 1.5
     flick_hold_s: float = 0.8
@@ -130,9 +134,14 @@ def grid(spec: SweepSpec = SweepSpec()) -> list[RunSpec]:
     for v in spec.flick_speeds_kph:
         for mu in spec.mus:
             lim = limit_swa_deg(vehicle, v, mu)
+            cap = math.floor(1e3 * spec.max_swa_deg / max(1.0, spec.flick_counter_ratio)) / 1e3
+            last = None
             for lvl, ratio in enumerate(spec.flick_limit_ratios):
-                swa = min(ratio * lim, spec.max_swa_deg / max(1.0, spec.flick_counter_ratio))
-                runs.append(RunSpec(f"flick_v{v:03.0f}_mu{mu:g}_l{lvl}", FLICK, mu, round(swa, 3), lvl, v,
+                swa = min(round(ratio * lim, 3), cap)
+                if swa == last:
+                    continue  # clipped at max_swa_deg like the level before: the same run
+                last = swa
+                runs.append(RunSpec(f"flick_v{v:03.0f}_mu{mu:g}_l{lvl}", FLICK, mu, swa, lvl, v,
                                     round(lim, 3), limit_ratio=ratio, counter_ratio=spec.flick_counter_ratio,
                                     hold_s=spec.flick_hold_s, duration_s=spec.flick_duration_s))
     for mu in spec.mus:

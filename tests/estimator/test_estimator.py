@@ -90,6 +90,30 @@ def test_recursion_guard_keeps_the_fed_back_value_in_the_store_range(fitted, hel
     assert stream._fed == pytest.approx(hi - est.settings.guard_rate_mps2 * 0.025)
 
 
+def test_nw_feedback_feeds_gpr_the_nw_mean_of_its_own_neighbours(fitted, held_out_logs):
+    est = fitted[1]  # default GPR (guard nw_feedback), fast hyperparameters
+    _, df, v = held_out_logs[0]
+    stream = est.stream(v)
+    for row in df.iloc[:40].to_dict("records"):
+        before = stream._fed
+        result = stream.step(row)
+        x = stream.last_features
+        d, idx, _ = est.selector_.neighbours(est.selector_.scaled(x), est.gpr.n_neighbours, est.selection.k_max)
+        yk = est.y_[idx]
+        w = np.exp(-0.5 * (d**2 - d[0] ** 2) / d[len(d) // 2] ** 2)
+        nw = float(w @ yk / w.sum())
+        step = est.settings.guard_rate_mps2 * 0.025
+        assert stream._fed == pytest.approx(min(max(nw, before - step), before + step), abs=1e-12)
+        assert result.estimate != stream._fed  # the reported value stays the GPR mean
+
+
+def test_nw_feedback_and_clip_rate_are_the_same_guard_for_nw(store, held_out_logs):
+    _, df, v = held_out_logs[0]
+    a = KernelEstimator("vy", "nw", guard="nw_feedback").fit(store).predict(df.iloc[:60], v)
+    b = KernelEstimator("vy", "nw", guard="clip_rate").fit(store).predict(df.iloc[:60], v)
+    assert np.array_equal(a["estimate"].to_numpy(), b["estimate"].to_numpy())
+
+
 def test_configs_select_the_thesis_or_the_default_feature_sets():
     assert KernelEstimator("vy", "nw", "thesis").feature_set.name == "thesis_vy"
     assert KernelEstimator("vy", "gpr").feature_set.name == "kinematic_vy"

@@ -31,3 +31,28 @@ def test_cap_is_seeded():
 def test_zero_share_means_no_cap():
     added = pd.DataFrame({"i": np.arange(10)})
     assert len(cap_additions(added, 1, 0.0, seed=0)) == 10
+
+
+def _clean_log():
+    from models.logio import data_root, read_log
+
+    return read_log(data_root() / "logs" / "lat2_step_steer_70kph.parquet")
+
+
+def test_sensor_noise_on_store_rows_corrupts_the_features_not_the_truth():
+    from healing.reference import rows_of_frame
+    from models.sensors import SensorNoise
+
+    test = _clean_log()
+    frame = test.frame.iloc[:200]
+    clean = rows_of_frame(frame, test.vehicle, "a", "regen", 0.9)
+    noisy = rows_of_frame(frame, test.vehicle, "a", "regen", 0.9, noise=SensorNoise(), seed=1)
+    for col in ("vx", "vy", "prev", "u"):  # truth: targets, previous v_y, u from the logged vx
+        np.testing.assert_array_equal(clean[col].to_numpy(), noisy[col].to_numpy())
+    feature = "ay_g"
+    error = noisy[feature].to_numpy() - clean[feature].to_numpy()
+    assert 0.0 < np.std(error) < 0.05  # of g: automotive-grade accelerometer noise and bias
+    pd.testing.assert_frame_equal(noisy, rows_of_frame(frame, test.vehicle, "a", "regen", 0.9,
+                                                       noise=SensorNoise(), seed=1))
+    other = rows_of_frame(frame, test.vehicle, "b", "regen", 0.9, noise=SensorNoise(), seed=1)
+    assert not np.array_equal(other[feature].to_numpy(), noisy[feature].to_numpy())  # seeded per test name
