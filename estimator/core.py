@@ -144,6 +144,7 @@ class KernelEstimator:
         self.selector_ = EllipsoidSelector(X, self.lo_, self.hi_, self.radii_)
         self.groups_ = store.codes("vehicle")
         self.y_range_ = (float(self.y_.min()), float(self.y_.max()))
+        self.y_cap_var_ = (0.5 * (self.y_range_[1] - self.y_range_[0])) ** 2
         self.store_name_ = store.name
         self.theta_ = np.zeros(3)
         self.density_ref_ = 1.0
@@ -317,12 +318,19 @@ class EstimatorStream:
 
 
 def _interval_inflation(est: KernelEstimator, d: np.ndarray, idx: np.ndarray, var: float) -> float:
-    """Extra variance (m/s)^2 for a sparse neighbourhood and for neighbours from vehicles that disagree."""
+    """Extra variance (m/s)^2 for a sparse neighbourhood and for neighbours from vehicles that disagree.
+
+    The total standard deviation is capped at half the store's target range (with no neighbour near, all that is
+    known is that v_y lies in the range the reference covers), unless the GP's own is larger: on noisy foreign
+    logs the neighbours lie 40-700 typical distances away and the uncapped interval reached +-200 m/s. (A cap at
+    the store's target standard deviation, 0.12 m/s on the base store, cut the coverage on the demo's harsh
+    tests from 0.12-0.69 to 0.05-0.43.)"""
     rho = float(d.mean()) / est.density_ref_
     yk = est.y_[idx]
     spread = float(yk.std()) + math.sqrt(var)
     sparse = est.gpr.density_gain * max(rho - 1.0, 0.0) * spread
-    return sparse * sparse + between_group_variance(yk, est.groups_[idx])
+    extra = sparse * sparse + between_group_variance(yk, est.groups_[idx])
+    return min(extra, max(est.y_cap_var_ - var, 0.0))
 
 
 __all__ = [

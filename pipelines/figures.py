@@ -65,6 +65,12 @@ def estimation_panels(test, estimation, path: Path, title: str = "") -> Path:
     axes[1].plot(t, f["estimate"], color="tab:orange", lw=1.0, label="estimate")
     axes[1].set_ylabel(f"{estimation.target} (m/s)")
     axes[1].legend(fontsize=8, loc="upper right")
+    lines = np.concatenate([f["estimate"].to_numpy(float), [] if truth is None else np.asarray(truth, float)])
+    lines = lines[np.isfinite(lines)]
+    if lines.size:  # the band may be far wider than the signals (no reference near): keep the signals readable
+        a, b = float(lines.min()), float(lines.max())
+        pad = 0.5 * max(b - a, 0.1)
+        axes[1].set_ylim(a - pad, b + pad)
     if truth is not None:
         axes[2].plot(t, f["estimate"].to_numpy(float) - truth, color="tab:red", lw=0.8)
     axes[2].set_ylabel("error (m/s)")

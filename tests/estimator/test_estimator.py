@@ -114,6 +114,19 @@ def test_nw_feedback_and_clip_rate_are_the_same_guard_for_nw(store, held_out_log
     assert np.array_equal(a["estimate"].to_numpy(), b["estimate"].to_numpy())
 
 
+def test_honest_interval_far_from_the_store_is_capped_at_half_the_target_range(fitted):
+    from estimator.core import _interval_inflation
+
+    est = fitted[1]
+    cap = (0.5 * (est.y_range_[1] - est.y_range_[0])) ** 2
+    assert est.y_cap_var_ == pytest.approx(cap)
+    idx = np.arange(30)
+    near = _interval_inflation(est, np.full(30, 0.5 * est.density_ref_), idx, 1e-4)
+    far = _interval_inflation(est, np.full(30, 1e6 * est.density_ref_), idx, 1e-4)
+    assert near <= far and far + 1e-4 == pytest.approx(cap)  # grows with distance, up to the cap
+    assert _interval_inflation(est, np.full(30, 1e6 * est.density_ref_), idx, 2 * cap) == 0.0  # GP wider: kept
+
+
 def test_configs_select_the_thesis_or_the_default_feature_sets():
     assert KernelEstimator("vy", "nw", "thesis").feature_set.name == "thesis_vy"
     assert KernelEstimator("vy", "gpr").feature_set.name == "kinematic_vy"
