@@ -1,7 +1,8 @@
 """Issue 4, acceptance 1: held-out simulator flicks near the limit of vehicles not in the sweep (not the
 Equinox), NW/GPR vy RMSE with the base store and with the manifold-healed store.
 
-Run after `velheal demo` (it reads out/demo/stores/base and healed_manifold), or pass DEMO_DIR.
+Run after `velheal demo`: `python benchmarks/heal_flick.py [DEMO_DIR]` (default out/demo; it reads its
+stores/base and stores/healed_manifold).
 Writes benchmarks/results/heal_flick.md.
 """
 
