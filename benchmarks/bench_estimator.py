@@ -46,22 +46,33 @@ def build_store() -> tuple[ReferenceStore, pd.DataFrame, object]:
 LAST_STATS: dict = {}
 
 
+REPEATS = 3  # every timing is the best of this many passes over the same samples (as timeit), ours and naive
+
+
 def per_estimate_ms(est: KernelEstimator, df: pd.DataFrame, vehicle, n: int) -> float:
+    """Mean time of one ``step`` over the first n samples of a fresh stream, best of :data:`REPEATS` passes."""
     rows = df.iloc[:n].to_dict("records")
     stream = est.stream(vehicle)
     for row in rows[:5]:
         stream.step(row)  # numba compilation and caches
-    stream = est.stream(vehicle)
-    started = time.perf_counter()
-    for row in rows:
-        stream.step(row)
+    best = float("inf")
+    for _ in range(REPEATS):
+        stream = est.stream(vehicle)
+        started = time.perf_counter()
+        for row in rows:
+            stream.step(row)
+        best = min(best, time.perf_counter() - started)
     sel = stream.selector
     LAST_STATS.update(queries=sel.queries, searches=sel.searches, candidates=sel.candidates, fallbacks=sel.fallbacks)
-    return 1e3 * (time.perf_counter() - started) / len(rows)
+    return 1e3 * best / len(rows)
+
+
+def best_of(fn) -> float:
+    return min(fn() for _ in range(REPEATS))
 
 
 def stream_rows(store, test, vehicle) -> list[tuple]:
-    """Streaming NW (u from the log) with the scipy-tree and the warm-started radius search, same samples."""
+    """Streaming NW (u from the log) with the rotated-tree and the warm-started radius search, same samples."""
     out = []
     for search in ("tree", "radius"):
         est = KernelEstimator("vy", "nw", speed="log", stream_search=search).fit(store)
@@ -124,18 +135,20 @@ def main() -> None:
     gpr_full = KernelEstimator("vy", "gpr", speed="log").fit(store)
     Zq = naive_queries(nw, test, vehicle)
     rows = [
-        ("NW streaming (u from log)", per_estimate_ms(nw, test, vehicle, 400), naive_nw_ms(nw, Zq), 0.1),
-        ("NW streaming (u from NW vx estimator)", per_estimate_ms(nw_chain, test, vehicle, 400), 2 * naive_nw_ms(nw, Zq),
-         None),
+        ("NW streaming (u from log)", per_estimate_ms(nw, test, vehicle, 400), best_of(lambda: naive_nw_ms(nw, Zq)),
+         0.1),
+        ("NW streaming (u from NW vx estimator)", per_estimate_ms(nw_chain, test, vehicle, 400),
+         2 * best_of(lambda: naive_nw_ms(nw, Zq)), None),
         ("GPR fast (hyperparameters per store)", per_estimate_ms(gpr_fast, test, vehicle, 400),
-         naive_gpr_ms(gpr_fast, Zq[:100], optimise=False), 0.5),
+         best_of(lambda: naive_gpr_ms(gpr_fast, Zq[:100], optimise=False)), 0.5),
         ("GPR hyperparameters per estimate", per_estimate_ms(gpr_full, test, vehicle, 200),
-         naive_gpr_ms(gpr_full, Zq[:60], optimise=True), 5.0),
+         best_of(lambda: naive_gpr_ms(gpr_full, Zq[:60], optimise=True)), 5.0),
     ]
     print(f"\n{'estimator':42s} {'ms/estimate':>11s} {'naive ms':>9s} {'speed-up':>8s} {'target ms':>9s}")
     for name, ms, naive, target in rows:
         print(f"{name:42s} {ms:11.3f} {naive:9.3f} {naive / ms:8.1f} {'' if target is None else target:>9}")
-    print("\nstreaming NW selection, same run (exact: both give identical estimates):")
+    print("\nstreaming NW selection, same run (exact: both give identical estimates; tree = the rotated k-d tree "
+          "of estimator.selection.RotatedTree, radius = the warm-started numba radius search):")
     print(f"{'stream_search':14s} {'ms/estimate':>11s} {'answered by 1st search':>22s} {'candidates/search':>17s}")
     for search, ms, first, cand in stream_rows(store, test, vehicle):
         print(f"{search:14s} {ms:11.3f} {first:22.2f} {cand:17.0f}")

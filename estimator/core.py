@@ -26,7 +26,7 @@ import pandas as pd
 
 from .features import DEFAULT_SETS, DT_S, THESIS_SETS, FeatureStream, VehicleConstants, get_feature_set
 from .gpr import Z95, GPRSettings, between_group_variance, fit_global_hyperparameters, gpr_predict
-from .nw import NWSettings, bandwidth, nw_from_distances
+from .nw import NWSettings, bandwidth, nw_from_distances, nw_tree_step
 from .selection import EllipsoidSelector, SelectionSettings, StreamSelector, auto_r0, radii
 from .store import ReferenceStore
 
@@ -232,6 +232,12 @@ class EstimatorStream:
         self._needs_vx = self._uses_u and est.settings.speed == "log"
         self._lo, self._hi = est.lo_, est.hi_
         self.selector = StreamSelector(est.selector_, est.selection.stream_search)
+        self._nw_fast = None  # the arguments of the one-call NW step (nw_tree_step) when it applies
+        tree = est.selector_.rotated() if est.method == "nw" and self.selector.search == "tree" else None
+        if tree is not None:
+            self._nw_fast = (np.ascontiguousarray(self._lo, dtype=float), np.ascontiguousarray(self._hi, dtype=float),
+                             est.selector_.lo, est.selector_.scale, tree.arrays, est.y_, int(est.selection.k_min),
+                             int(est.selection.k_max))
         self._guard = est.settings.guard != "none"
         self._nw_feedback = est.settings.guard == "nw_feedback" and est.method == "gpr"
         self._feedback = math.nan
@@ -248,7 +254,7 @@ class EstimatorStream:
             raw = [float(sample[c]) for c in SAMPLE_COLUMNS]
             vx = float(sample["vx"]) if self._needs_vx else 0.0
             truth = float(sample[self.est.target]) if self._teacher else 0.0
-            ok = all(math.isfinite(v) for v in raw) and math.isfinite(vx) and math.isfinite(truth)
+            ok = all(map(math.isfinite, raw)) and math.isfinite(vx) and math.isfinite(truth)
         except (KeyError, TypeError, ValueError, AttributeError):
             ok = False
         if ok:
@@ -261,11 +267,15 @@ class EstimatorStream:
 
     def _step(self, t: float, raw: list, vx: float, truth: float) -> StepResult:
         if self._uses_u:
-            if self._speed is not None:
-                sub = self._speed.step({"t": t, **dict(zip(SAMPLE_COLUMNS, raw))})
+            speed = self._speed
+            if speed is not None:
+                if speed._needs_vx or speed._teacher:
+                    sub = speed.step({"t": t, **dict(zip(SAMPLE_COLUMNS, raw))})
+                    if not sub.valid:
+                        raise FloatingPointError("speed estimate invalid")
+                else:  # what speed.step does with a sample already checked, failures raising here
+                    sub = speed._step(t, raw, 0.0, 0.0)
                 u = sub.estimate
-                if not sub.valid:
-                    raise FloatingPointError("speed estimate invalid")
             else:
                 u = vx
         else:
@@ -284,6 +294,20 @@ class EstimatorStream:
 
     def _estimate(self, x: np.ndarray, t: float) -> StepResult:
         est = self.est
+        fast = self._nw_fast
+        if fast is not None:  # nw_tree_step: the same floats as the path below, in one call
+            stream = self.selector
+            value, n_ell, n_used, extrapolating, dcap2, finite = nw_tree_step(
+                x, *fast, stream.next_guess(), est.nw.bandwidth_rule == "median", float(est.nw.bandwidth_factor))
+            stream.queries += 1
+            if not finite:
+                raise ValueError("selection: the query point must be finite")
+            stream.record(n_ell, dcap2, est.selection.k_min)
+            if est.selection.exact_count and n_ell > est.selection.k_max:
+                n_ell = est.selector_.count(est.selector_.scaled(x))
+            if not math.isfinite(value):
+                raise FloatingPointError("non-finite estimate")
+            return StepResult(t, value, math.nan, math.nan, n_ell, n_used, True, extrapolating)
         extrapolating = bool((x < self._lo).any() or (x > self._hi).any())
         z = est.selector_.scaled(x)
         lower = upper = math.nan

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from .selection import MODE_SELECT, _tree_query
+
 BANDWIDTH_RULES = ("median", "fixed")
 H_FLOOR = 1e-9
 
@@ -59,4 +61,37 @@ def nw_estimate(d: np.ndarray, y: np.ndarray, settings: NWSettings) -> float:
     return nw_from_distances(d, y, bandwidth(d, settings))
 
 
-__all__ = ["BANDWIDTH_RULES", "NWSettings", "bandwidth", "nw_estimate", "nw_from_distances"]
+@numba.njit(cache=True)
+def nw_tree_step(x, lo, hi, slo, scale, tree, y, k_min, k_max, guess, median, factor):
+    """One streaming NW estimate in a single call, the same floats as the step by step path: extrapolation
+    flag (x outside [lo, hi]), scaled z = (x - slo) * scale, the section 3.6.2 selection by
+    :func:`estimator.selection._tree_query` (``tree``: :attr:`RotatedTree.arrays`, ``guess`` as there),
+    :func:`bandwidth` (``median`` rule or fixed, times ``factor``) and :func:`nw_from_distances`.
+    Returns (estimate, ellipsoid count capped at k_max + 1, points used, extrapolating, squared (k_max + 1)-th
+    distance or -1, z finite); a non-finite z returns NaN and False without a search."""
+    d = x.shape[0]
+    extrapolating = False
+    finite = True
+    z = np.empty(d)
+    for i in range(d):
+        if x[i] < lo[i] or x[i] > hi[i]:
+            extrapolating = True
+        z[i] = (x[i] - slo[i]) * scale[i]
+        if not math.isfinite(z[i]):
+            finite = False
+    if not finite:
+        return math.nan, 0, 0, extrapolating, -1.0, False
+    blocks, perm, child, start, end, box, c, V, tol = tree
+    idx, d2, n_ell, dcap2 = _tree_query(blocks, perm, child, start, end, box, c, V, tol, z, MODE_SELECT, k_min,
+                                        k_max, guess)
+    k = idx.shape[0]
+    dist = np.sqrt(d2)
+    h = factor * dist[k // 2] if median else factor
+    h = max(h, H_FLOOR)
+    yk = np.empty(k)
+    for j in range(k):
+        yk[j] = y[idx[j]]
+    return nw_from_distances(dist, yk, h), n_ell, k, extrapolating, dcap2, True
+
+
+__all__ = ["BANDWIDTH_RULES", "NWSettings", "bandwidth", "nw_estimate", "nw_from_distances", "nw_tree_step"]

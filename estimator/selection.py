@@ -7,14 +7,20 @@ ball, so membership and nearest neighbours are k-d tree queries in the scaled co
 
 Selection semantics (the reference every path reproduces exactly): squared distances as scipy's cKDTree
 computes them (:func:`sqdist`), a point is inside when its squared distance is below ``UPPER**2`` (cKDTree's
-strict ``distance_upper_bound``), neighbours are ordered by (distance, index). The tree gives that order except
-for exactly equal distances; when it returns any, :class:`EllipsoidSelector` answers by exhaustive search.
+strict ``distance_upper_bound``), neighbours are ordered by (distance, index). :class:`EllipsoidSelector`
+answers with :class:`RotatedTree`, a numba k-d tree in the principal axes of the scaled points, searched best
+first (a heap of nodes by box distance, :func:`_knn`). Its leaves are blocks of 16 points stored
+coordinate-major, whose distances are computed across the block with :func:`_sqdist1`'s operations in the
+original coordinates (the same floats); the rotation only prunes (widened by a rounding bound), so its answers
+equal the exhaustive search's, ties included. scipy's tree remains for :meth:`~EllipsoidSelector.count`,
+:meth:`~EllipsoidSelector.nearest` and stores with non-finite values. :func:`estimator.nw.nw_tree_step` runs a
+whole streaming NW estimate (scaling, this query, the kernel mean) in one numba call.
 
 :class:`StreamSelector` is an optional streaming path (``stream_search='radius'``; same answers, to the last
-bit; on the 40 000-row benchmark store it is not faster than the scipy tree, so the tree stays the default):
-a radius search in a numba k-d tree (:func:`build_kdtree`, :func:`_radius`) that returns every point closer
-than rho, then :func:`_choose`. rho is first guessed from the previous query's k-th distance (any rho gives
-the exact answer when the points found inside it certify it), then the triangle-inequality bound
+bit; on the 40 000-row benchmark store it is slower than the rotated tree, which stays the default):
+a radius search in a numba k-d tree in the original axes (:func:`build_kdtree`, :func:`_radius`) that returns
+every point closer than rho, then :func:`_choose`. rho is first guessed from the previous query's k-th distance
+(any rho gives the exact answer when the points found inside it certify it), then the triangle-inequality bound
 d_k(previous) + |z - z_previous| (which holds at least k points), the unit ball, or doubled.
 (A candidate cache around an earlier query point, certified by the same inequality, was measured first and
 lost: 40 Hz samples move about half an ellipsoid radius per step in 15 scaled dimensions, while the radius of
@@ -45,7 +51,7 @@ class SelectionSettings:
     :mod:`estimator.importance`. Fewer than ``k_min`` points inside -> the ``k_min`` nearest; more than ``k_max``
     -> the ``k_max`` nearest. ``n_ellipsoid`` is exact up to ``k_max``; above it is reported as ``k_max + 1``
     ("more than k_max") unless ``exact_count`` (one more tree query, slow for large ellipsoids). ``stream_search``:
-    ``tree`` (every estimate queries the scipy k-d tree; faster on the benchmark) or ``radius`` (the
+    ``tree`` (every estimate queries the :class:`RotatedTree`; faster on the benchmark) or ``radius`` (the
     warm-started numba radius search of :class:`StreamSelector`);
     it changes speed only, never a result."""
 
@@ -288,6 +294,323 @@ def _radius(Zp, perm, child, start, end, box_lo, box_hi, z, rho):
     return out_i[:c], out_d[:c]
 
 
+TREE_LEAF = 16  # points per leaf block of the rotated tree; 8 measured 30 % slower, 16-32 equal
+ROT_TOL = 1e-12  # |rotated - original distance| <= ROT_TOL (1 + |z - c| + max_j |Z_j - c|); ~1e-14 in practice
+NO_GUESS = -1.0
+TREE_GUESS = 1.2  # first radius of a tree query / previous (k_max + 1)-th distance; speed only, 1.2 measured best
+
+
+class RotatedTree:
+    """Exact k-nearest search of :class:`EllipsoidSelector`: a k-d tree in the principal axes of the scaled
+    points (distances are rotation invariant; the axes of correlated history lags make its boxes tight),
+    searched best first (:func:`_knn`).
+
+    The rotation only prunes: every distance it reports is :func:`_sqdist1`'s arithmetic in the original
+    scaled coordinates (:func:`_leaf_sqdist`, one leaf at a time), and a node is skipped only when its box,
+    widened by the rotation's rounding bound (:data:`ROT_TOL`), is farther than the current k-th distance.
+    Splits fall on multiples of ``leaf`` so that every leaf but the last is one full block of
+    ``blocks[b, axis, lane]`` (coordinate-major, ``leaf`` lanes; the last block's unused lanes are zeros
+    whose distances are never read), so a leaf's distances are computed across the block."""
+
+    def __init__(self, Z: np.ndarray, leaf: int = TREE_LEAF) -> None:
+        n, d = Z.shape
+        c = Z.mean(axis=0)
+        V = np.eye(d)
+        if n > d:
+            w, U = np.linalg.eigh(np.cov((Z - c).T))
+            if np.isfinite(w).all():
+                V = np.ascontiguousarray(U[:, ::-1])
+        Zr = (Z - c) @ V
+        perm = np.arange(n, dtype=np.int64)
+        start, end, child = [0], [n], [-1]
+        q = 0
+        while q < len(start):
+            s0, e0 = start[q], end[q]
+            if e0 - s0 > leaf:
+                pts = Zr[perm[s0:e0]]
+                width = pts.max(axis=0) - pts.min(axis=0)
+                if (width > 0).any():
+                    ax = int(np.argmax(width))
+                    blocks = -(-(e0 - s0) // leaf)
+                    mid = leaf * -(-blocks // 2)  # the left child: half the blocks, rounded up
+                    perm[s0:e0] = perm[s0:e0][np.argpartition(pts[:, ax], mid)]
+                    child[q] = len(start)
+                    start += [s0, s0 + mid]
+                    end += [s0 + mid, e0]
+                    child += [-1, -1]
+            q += 1
+        dp = -(-d // 8) * 8  # boxes padded to whole SIMD registers
+        box = np.zeros((len(start), 2 * dp))
+        for i in range(len(start)):
+            P = Zr[perm[start[i]:end[i]]]
+            box[i, :d] = P.min(axis=0)
+            box[i, dp:dp + d] = P.max(axis=0)
+        nb = -(-n // leaf)
+        blocks = np.zeros((nb * leaf, d))
+        blocks[:n] = Z[perm]
+        blocks = np.ascontiguousarray(blocks.reshape(nb, leaf, d).transpose(0, 2, 1))
+        self.c, self.V = c, V
+        self.radius = float(np.sqrt((Zr * Zr).sum(axis=1)).max()) if n else 0.0
+        self.arrays = (blocks, perm, np.asarray(child, dtype=np.int64), np.asarray(start, dtype=np.int64),
+                       np.asarray(end, dtype=np.int64), box, c, V, ROT_TOL * (1.0 + self.radius))
+
+
+@numba.njit(inline="always")
+def _before(da: float, ia: int, db: float, ib: int) -> bool:
+    return da < db or (da == db and ia < ib)
+
+
+@numba.njit(inline="always")
+def _offer(hd, hi, m, cap, d2, i):
+    """Offer (d2, i) to the max-heap (hd, hi) of size m <= cap ordered by (distance, index); new size."""
+    if m < cap:
+        j = m
+        while j > 0:
+            p = (j - 1) >> 1
+            if _before(d2, i, hd[p], hi[p]):
+                break
+            hd[j] = hd[p]
+            hi[j] = hi[p]
+            j = p
+        hd[j] = d2
+        hi[j] = i
+        return m + 1
+    if not _before(d2, i, hd[0], hi[0]):
+        return m
+    j = 0
+    while True:
+        ch = 2 * j + 1
+        if ch >= m:
+            break
+        if ch + 1 < m and _before(hd[ch], hi[ch], hd[ch + 1], hi[ch + 1]):
+            ch += 1
+        if _before(d2, i, hd[ch], hi[ch]):
+            hd[j] = hd[ch]
+            hi[j] = hi[ch]
+            j = ch
+        else:
+            break
+    hd[j] = d2
+    hi[j] = i
+    return m
+
+
+@numba.njit(inline="always")
+def _heapsort(hd, hi, m):
+    """Sort the max-heap (hd[:m], hi[:m]) in place into ascending (distance, index) order."""
+    for e in range(m - 1, 0, -1):
+        d2, i = hd[e], hi[e]
+        hd[e], hi[e] = hd[0], hi[0]
+        j = 0
+        while True:
+            ch = 2 * j + 1
+            if ch >= e:
+                break
+            if ch + 1 < e and _before(hd[ch], hi[ch], hd[ch + 1], hi[ch + 1]):
+                ch += 1
+            if _before(d2, i, hd[ch], hi[ch]):
+                hd[j] = hd[ch]
+                hi[j] = hi[ch]
+                j = ch
+            else:
+                break
+        hd[j] = d2
+        hi[j] = i
+
+
+@numba.njit(inline="always")
+def _box_sqdist(box, node, zr) -> float:
+    """Squared distance (rotated coordinates; a bound only) of zr to a node's box ``box[node] = (lo, hi)``."""
+    h = box.shape[1] // 2
+    s = 0.0
+    for a in range(h):
+        u = box[node, a] - zr[a]
+        w = zr[a] - box[node, h + a]
+        t = max(u, w)
+        if t > 0.0:
+            s += t * t
+    return s
+
+
+@numba.njit(inline="always")
+def _leaf_sqdist(blocks, b, z, acc, out) -> None:
+    """:func:`_sqdist1` of the ``leaf`` lanes of block b to z into out, the same operations in the same order
+    per lane (so the same floats), computed across lanes (acc: scratch, shape (4, leaf))."""
+    d = blocks.shape[1]
+    L = blocks.shape[2]
+    for q in range(L):
+        acc[0, q] = 0.0
+        acc[1, q] = 0.0
+        acc[2, q] = 0.0
+        acc[3, q] = 0.0
+    i = 0
+    while i + 4 <= d:
+        for j in range(4):
+            zj = z[i + j]
+            for q in range(L):
+                t = zj - blocks[b, i + j, q]
+                acc[j, q] += t * t
+        i += 4
+    for q in range(L):
+        out[q] = acc[0, q] + acc[1, q] + acc[2, q] + acc[3, q]
+    while i < d:
+        zi = z[i]
+        for q in range(L):
+            t = zi - blocks[b, i, q]
+            out[q] += t * t
+        i += 1
+
+
+@numba.njit(inline="always")
+def _push(hb, hn, size, b, node):
+    """Push (b, node) onto the min-heap (hb, hn) of size ``size``; new size."""
+    j = size
+    while j > 0:
+        p = (j - 1) >> 1
+        if hb[p] <= b:
+            break
+        hb[j] = hb[p]
+        hn[j] = hn[p]
+        j = p
+    hb[j] = b
+    hn[j] = node
+    return size + 1
+
+
+@numba.njit(inline="always")
+def _pop(hb, hn, size):
+    """Remove the root of the min-heap (hb, hn); new size."""
+    size -= 1
+    b = hb[size]
+    node = hn[size]
+    j = 0
+    while True:
+        ch = 2 * j + 1
+        if ch >= size:
+            break
+        if ch + 1 < size and hb[ch + 1] < hb[ch]:
+            ch += 1
+        if hb[ch] < b:
+            hb[j] = hb[ch]
+            hn[j] = hn[ch]
+            j = ch
+        else:
+            break
+    hb[j] = b
+    hn[j] = node
+    return size
+
+
+@numba.njit(inline="always")
+def _limit(thr: float, delta: float) -> float:
+    """Squared box distance beyond which a node holds no point within squared distance thr."""
+    if thr == math.inf:
+        return math.inf
+    r = math.sqrt(thr) + delta
+    return r * r * (1.0 + 1e-12)
+
+
+@numba.njit(cache=True)
+def _knn(blocks, perm, child, start, end, box, z, zr, delta, K, thr, hd, hi, hb, hn, acc, dist):
+    """The K first points in (distance, index) order among those with squared distance below thr (or equal
+    to it once K are found) into the max-heap (hd, hi); returns how many were found (<= K). Best first: the
+    node heap (hb, hn) yields nodes by box distance; each is followed down to a leaf, the farther children
+    queued; the search ends when the nearest queued box is beyond the current K-th distance."""
+    m = 0
+    lim = _limit(thr, delta)
+    L = blocks.shape[2]
+    b0 = _box_sqdist(box, 0, zr)
+    if b0 > lim:
+        return 0
+    size = _push(hb, hn, 0, b0, 0)
+    while size > 0:
+        if hb[0] > lim:
+            break
+        node = hn[0]
+        size = _pop(hb, hn, size)
+        ch = child[node]
+        while ch >= 0:
+            bl = _box_sqdist(box, ch, zr)
+            br = _box_sqdist(box, ch + 1, zr)
+            if bl <= br:
+                node, bn, other, bo = ch, bl, ch + 1, br
+            else:
+                node, bn, other, bo = ch + 1, br, ch, bl
+            if bo <= lim:
+                size = _push(hb, hn, size, bo, other)
+            if bn > lim:
+                node = -1
+                break
+            ch = child[node]
+        if node < 0:
+            continue
+        s0 = start[node]
+        _leaf_sqdist(blocks, s0 // L, z, acc, dist)
+        for q in range(end[node] - s0):
+            d2 = dist[q]
+            if d2 < thr or (d2 == thr and m == K):
+                m = _offer(hd, hi, m, K, d2, perm[s0 + q])
+                if m == K and hd[0] < thr:
+                    thr = hd[0]
+                    lim = _limit(thr, delta)
+    return m
+
+
+@numba.njit(cache=True)
+def _tree_query(blocks, perm, child, start, end, box, c, V, tol, z, mode, k_a, k_max, guess):
+    """Section 3.6.2 (``mode`` 0, k_a = k_min) or the k_a nearest (1) by :func:`_knn`: (indices in
+    (distance, index) order, their squared distances, ellipsoid count capped at k_max + 1, squared distance
+    of the (k_max + 1)-th point when more than k_max are inside, else -1). ``guess``: a squared radius to try
+    first for the (k_max + 1)-th point, ``inf`` to search the k_a nearest first (fewer than k_a inside
+    expected), < 0 none; any value gives the same answer."""
+    d = blocks.shape[1]
+    zr = np.zeros(max(d, box.shape[1] // 2))
+    nz = 0.0
+    for a in range(d):
+        s = 0.0
+        for b in range(d):
+            s += (z[b] - c[b]) * V[b, a]
+        zr[a] = s
+        nz += s * s
+    delta = tol + ROT_TOL * math.sqrt(nz)
+    n = perm.shape[0]
+    k_a = min(k_a, n)
+    K = max(k_max + 1, k_a) if mode == 1 else k_max + 1
+    hd = np.empty(max(K, k_a))
+    hi = np.empty(max(K, k_a), dtype=np.int64)
+    hb = np.empty(child.shape[0])
+    hn = np.empty(child.shape[0], dtype=np.int64)
+    L = blocks.shape[2]
+    acc = np.empty((4, L))
+    dist = np.empty(L)
+    if guess == math.inf:
+        k = _knn(blocks, perm, child, start, end, box, z, zr, delta, k_a, math.inf, hd, hi, hb, hn, acc, dist)
+        if k == k_a and hd[0] >= UPPER2:
+            n_in = 0
+            for j in range(k):
+                if hd[j] < UPPER2:
+                    n_in += 1
+            _heapsort(hd, hi, k)
+            return hi[:k].copy(), hd[:k].copy(), n_in, -1.0
+    m = -1
+    if 0.0 <= guess < UPPER2:
+        m = _knn(blocks, perm, child, start, end, box, z, zr, delta, K, guess, hd, hi, hb, hn, acc, dist)
+        if m < K:
+            m = -1
+    if m < 0:
+        m = _knn(blocks, perm, child, start, end, box, z, zr, delta, K, UPPER2, hd, hi, hb, hn, acc, dist)
+    n_ell = min(m, k_max + 1)
+    if m < k_a:
+        k = _knn(blocks, perm, child, start, end, box, z, zr, delta, k_a, math.inf, hd, hi, hb, hn, acc, dist)
+    elif mode == 1:
+        k = k_a
+    else:
+        k = min(m, k_max)
+    _heapsort(hd, hi, m if m >= k_a else k)
+    dcap2 = hd[k_max] if m > k_max else -1.0
+    return hi[:k].copy(), hd[:k].copy(), n_ell, dcap2
+
+
 def _has_ties(d: np.ndarray, upto: int) -> bool:
     """Equal finite distances among the first ``upto`` entries of an ascending tree answer."""
     d = d[:upto]
@@ -306,6 +629,7 @@ class EllipsoidSelector:
         self.n = len(X)
         self.tree = cKDTree(self.Z, leafsize=32)  # 32 measured fastest for 401-NN queries in ~15 dimensions
         self._kdtree = None
+        self._rotated: RotatedTree | bool | None = None
 
     def scaled(self, x: np.ndarray) -> np.ndarray:
         """Scaled coordinates of raw feature vectors x (shape (..., d))."""
@@ -329,9 +653,43 @@ class EllipsoidSelector:
                                        k_max)
         return np.sqrt(d2), idx, n_ell
 
+    def rotated(self) -> RotatedTree | None:
+        """The :class:`RotatedTree` of the queries (built once, on demand; None for non-finite data)."""
+        if self._rotated is None:
+            self._rotated = RotatedTree(self.Z) if self.n and np.isfinite(self.Z).all() else False
+        return self._rotated or None
+
+    def query(self, z: np.ndarray, mode: int, k: int, k_max: int, exact_count: bool = False,
+              guess: float = NO_GUESS) -> tuple[np.ndarray, np.ndarray, int, float]:
+        """:meth:`select` (``mode`` MODE_SELECT, k = k_min) or :meth:`neighbours` (MODE_NEIGHBOURS), and the
+        squared distance of the (k_max + 1)-th point when more than k_max are inside (else -1). ``guess``: a
+        squared radius to try first for that point (speed only). A non-finite z raises ValueError."""
+        tree = self.rotated()
+        z = np.asarray(z, dtype=float)
+        if not np.isfinite(z).all():
+            raise ValueError("selection: the query point must be finite")
+        if tree is None or z.shape != (self.Z.shape[1],):
+            d, i, n_ell = (self._select_scipy if mode == MODE_SELECT else self._neighbours_scipy)(z, k, k_max,
+                                                                                                  exact_count)
+            return d, i, n_ell, -1.0
+        i, d2, n_ell, dcap2 = _tree_query(*tree.arrays, np.ascontiguousarray(z), mode, k, k_max, guess)
+        if exact_count and n_ell > k_max:
+            n_ell = self.count(z)
+        return np.sqrt(d2), i, n_ell, dcap2
+
     def select(self, z: np.ndarray, k_min: int, k_max: int, exact_count: bool = False
                ) -> tuple[np.ndarray, np.ndarray, int]:
         """Section 3.6.2: distances, indices (ascending) of the points used, and the count inside the ellipsoid."""
+        return self.query(z, MODE_SELECT, k_min, k_max, exact_count)[:3]
+
+    def neighbours(self, z: np.ndarray, k: int, k_max: int, exact_count: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray, int]:
+        """The k nearest (GPR) and the ellipsoid count, capped at k_max + 1 as in :meth:`select`."""
+        return self.query(z, MODE_NEIGHBOURS, k, k_max, exact_count)[:3]
+
+    def _select_scipy(self, z: np.ndarray, k_min: int, k_max: int, exact_count: bool = False
+                      ) -> tuple[np.ndarray, np.ndarray, int]:
+        """:meth:`select` by scipy's tree (a store with non-finite values)."""
         d, i = self.tree.query(z, k_max + 1, distance_upper_bound=UPPER)
         n_in = int(np.searchsorted(d, np.inf))
         if n_in < k_min:
@@ -345,9 +703,9 @@ class EllipsoidSelector:
             return d[:n_in], i[:n_in], n_in
         return d[:k_max], i[:k_max], (self.count(z) if exact_count else k_max + 1)
 
-    def neighbours(self, z: np.ndarray, k: int, k_max: int, exact_count: bool = False
-                   ) -> tuple[np.ndarray, np.ndarray, int]:
-        """The k nearest (GPR) and the ellipsoid count, capped at k_max + 1 as in :meth:`select`."""
+    def _neighbours_scipy(self, z: np.ndarray, k: int, k_max: int, exact_count: bool = False
+                          ) -> tuple[np.ndarray, np.ndarray, int]:
+        """:meth:`neighbours` by scipy's tree (a store with non-finite values)."""
         d, i = self.tree.query(z, max(k + 1, k_max + 1), distance_upper_bound=UPPER)
         n_in = int(np.searchsorted(d, np.inf))
         n_ell = self.count(z) if exact_count and n_in > k_max else min(n_in, k_max + 1)
@@ -368,7 +726,9 @@ class StreamSelector:
     """Streaming twin of an :class:`EllipsoidSelector` (same answers to the last bit), warm-started by the
     previous query; see the module docstring. Counters: ``queries`` answers, ``searches`` radius searches
     (more than one per query when the first radius could not certify the answer), ``candidates`` exact
-    distances computed, ``fallbacks`` answers left to the scipy tree (``search='tree'``, non-finite input)."""
+    distances computed (radius search), ``fallbacks`` radius-search answers left to
+    :meth:`EllipsoidSelector.query` (non-finite input). ``search='tree'`` queries the :class:`RotatedTree`,
+    trying ``TREE_GUESS`` times the previous (k_max + 1)-th distance first."""
 
     def __init__(self, selector: EllipsoidSelector, search: str = "radius") -> None:
         if search not in STREAM_SEARCHES:
@@ -385,6 +745,7 @@ class StreamSelector:
         self._dk = math.nan  # previous query: distance of its k_a-th nearest ...
         self._dcap = math.nan  # ... of its (k_max + 1)-th when more than k_max were inside, else NaN
         self._short = False  # ... fewer than k_a inside the ellipsoid
+        self._cap2 = -1.0  # search='tree': previous squared (k_max + 1)-th distance when capped, else -1
 
     def _search(self, z: np.ndarray, rho: float, mode: int, k: int, k_max: int):
         idx, d2 = _radius(*self._index, z, rho)
@@ -443,8 +804,24 @@ class StreamSelector:
                 if exact_count and n_ell > k_max:
                     n_ell = self.selector.count(z)
                 return d, i, n_ell
-        self.fallbacks += 1
-        return fallback(z, k, k_max, exact_count)
+            self.fallbacks += 1
+            return fallback(z, k, k_max, exact_count)
+        d, i, n_ell, dcap2 = self.selector.query(z, mode, k, k_max, exact_count, self.next_guess())
+        self.record(n_ell, dcap2, k)
+        return d, i, n_ell
+
+    def next_guess(self) -> float:
+        """``search='tree'``: the ``guess`` of the next :func:`_tree_query` (speed only)."""
+        return (TREE_GUESS * TREE_GUESS * self._cap2 if self._cap2 > 0.0
+                else math.inf if self._short else NO_GUESS)
+
+    def record(self, n_ell: int, dcap2: float, k: int) -> None:
+        """``search='tree'``: remember a tree answer (count, squared (k_max + 1)-th distance or -1) for the next
+        guess; ``k``: k_min or the neighbour count asked for (counts a search; callers outside
+        :meth:`select`/:meth:`neighbours` count ``queries`` themselves)."""
+        self._cap2 = dcap2
+        self._short = n_ell < k
+        self.searches += 1
 
     def select(self, z: np.ndarray, k_min: int, k_max: int, exact_count: bool = False
                ) -> tuple[np.ndarray, np.ndarray, int]:

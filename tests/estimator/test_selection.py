@@ -44,3 +44,104 @@ def test_selection_equals_brute_force_for_any_data(seed, r0, k_min, k_max):
     ref_idx, ref_n = select_brute_force((X - X.min(axis=0)) / (X.max(axis=0) - X.min(axis=0)),
                                         (q - X.min(axis=0)) / (X.max(axis=0) - X.min(axis=0)), r, k_min, k_max)
     assert n_ell == ref_n and np.array_equal(idx, ref_idx)
+
+
+def _exhaustive_order(Z, z):
+    d2 = ((Z - z) ** 2).sum(axis=1)
+    return np.lexsort((np.arange(len(Z)), d2)), d2
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_rotated_tree_equals_exhaustive_with_duplicates_and_near_ties(seed):
+    """Correlated columns (a rotated tree's case), exact duplicates and points 1 ulp apart in distance."""
+    from estimator.selection import MODE_NEIGHBOURS, MODE_SELECT, StreamSelector
+
+    rng = np.random.default_rng(seed)
+    base = rng.normal(size=(3000, 3))
+    X = np.c_[base, base @ rng.normal(size=(3, 5)) + 1e-3 * rng.normal(size=(3000, 5))]
+    X[rng.integers(0, 3000, 200)] = X[rng.integers(0, 3000, 200)]
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    sel = EllipsoidSelector(X, lo, hi, radii(rng.uniform(0.1, 0.6, size=8), float(rng.uniform(0.02, 0.3))))
+    queries = [sel.Z[int(rng.integers(3000))] + rng.normal(size=8) * s for s in (0.0, 0.01, 0.1, 1.0)]
+    z0 = sel.Z[int(rng.integers(3000))]
+    far = np.array([np.nextafter(1.0, 2.0), 1.0, np.nextafter(1.0, 0.0)])
+    for j in range(3):  # points on, just inside and just outside the unit sphere around z0
+        e = np.zeros(8)
+        e[j] = far[j]
+        sel.Z[j] = z0 + e
+    sel._rotated = None
+    queries.append(z0)
+    stream = StreamSelector(sel, "tree")
+    for z in queries:
+        for k_min, k_max in ((1, 3), (5, 40), (20, 400), (60, 80)):
+            got = sel.select(z, k_min, k_max)
+            ref = sel.exhaustive(z, MODE_SELECT, k_min, k_max)
+            assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1]) and got[2] == ref[2]
+            s = stream.select(z, k_min, k_max)
+            assert np.array_equal(s[1], ref[1]) and np.array_equal(s[0], ref[0]) and s[2] == ref[2]
+            order, _ = _exhaustive_order(sel.Z, z)
+            assert np.array_equal(got[1], order[:len(got[1])])
+            g = sel.neighbours(z, k_min, k_max)
+            gref = sel.exhaustive(z, MODE_NEIGHBOURS, k_min, k_max)
+            assert np.array_equal(g[1], gref[1]) and np.array_equal(g[0], gref[0]) and g[2] == gref[2]
+
+
+def test_rotated_tree_guess_does_not_change_the_answer():
+    from estimator.selection import MODE_SELECT
+
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(4000, 6)) @ rng.normal(size=(6, 6))
+    sel = EllipsoidSelector(X, X.min(axis=0), X.max(axis=0), np.full(6, 0.2))
+    for z in sel.Z[rng.integers(0, 4000, 20)] + 0.05:
+        ref = sel.query(z, MODE_SELECT, 20, 100)
+        for guess in (-1.0, 0.0, 1e-6, 0.01, 0.5, 0.999, float("inf")):
+            got = sel.query(z, MODE_SELECT, 20, 100, guess=guess)
+            assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1]) and got[2:] == ref[2:]
+
+
+def test_non_finite_query_raises_value_error():
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(200, 3))
+    sel = EllipsoidSelector(X, X.min(axis=0), X.max(axis=0), np.full(3, 0.3))
+    with pytest.raises(ValueError):
+        sel.select(np.array([np.nan, 0.0, 0.0]), 5, 20)
+
+
+@pytest.mark.parametrize("n,d", [(1, 1), (7, 3), (16, 4), (17, 5), (33, 2), (250, 8), (1000, 15)])
+def test_rotated_tree_blocks_equal_exhaustive_for_any_shape(n, d):
+    """Partial last leaf block, a single block, fewer than four axes (no vectorised group of four)."""
+    from estimator.selection import MODE_NEIGHBOURS, MODE_SELECT
+
+    rng = np.random.default_rng(n * 100 + d)
+    X = rng.normal(size=(n, d)) @ rng.normal(size=(d, d))
+    sel = EllipsoidSelector(X, X.min(axis=0), X.max(axis=0), np.full(d, 0.3))
+    for z in list(sel.Z[rng.integers(0, n, 5)] + 0.05 * rng.normal(size=(5, d))) + [sel.Z[0] + 3.0]:
+        for k_min, k_max in ((1, 3), (5, 12), (20, 60)):
+            for mode in (MODE_SELECT, MODE_NEIGHBOURS):
+                got = sel.query(z, mode, k_min, k_max)
+                ref = sel.exhaustive(z, mode, k_min, k_max)
+                assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1]) and got[2] == ref[2]
+
+
+@pytest.mark.parametrize("rule,factor", [("median", 1.0), ("median", 0.7), ("fixed", 0.3)])
+def test_one_call_nw_step_equals_the_step_by_step_path(rule, factor):
+    from estimator.nw import NWSettings, bandwidth, nw_from_distances, nw_tree_step
+    from estimator.selection import NO_GUESS, UPPER2
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(3000, 6)) @ rng.normal(size=(6, 6))
+    y = rng.normal(size=3000)
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    sel = EllipsoidSelector(X, lo, hi, np.full(6, 0.15))
+    nw = NWSettings(rule, factor)
+    tree = sel.rotated().arrays
+    for x in list(X[rng.integers(0, 3000, 15)] + 0.1 * rng.normal(size=(15, 6))) + [hi + 1.0]:
+        z = sel.scaled(x)
+        d, idx, n_ell = sel.select(z, 20, 400)
+        want = nw_from_distances(d, y[idx], bandwidth(d, nw))
+        for guess in (NO_GUESS, 0.5 * UPPER2, float("inf")):
+            got = nw_tree_step(x, lo, hi, sel.lo, sel.scale, tree, y, 20, 400, guess, rule == "median", factor)
+            assert got[0] == want and got[1:3] == (n_ell, len(idx)) and got[5]
+            assert got[3] == bool((x < lo).any() or (x > hi).any())
+    bad = nw_tree_step(np.full(6, np.nan), lo, hi, sel.lo, sel.scale, tree, y, 20, 400, NO_GUESS, True, 1.0)
+    assert not bad[5]
