@@ -46,7 +46,7 @@ def build_store() -> tuple[ReferenceStore, pd.DataFrame, object]:
 LAST_STATS: dict = {}
 
 
-REPEATS = 3  # every timing is the best of this many passes over the same samples (as timeit), ours and naive
+REPEATS = 5  # every timing is the best of this many passes over the same samples (as timeit), ours and naive
 
 
 def per_estimate_ms(est: KernelEstimator, df: pd.DataFrame, vehicle, n: int) -> float:

@@ -294,10 +294,11 @@ def _radius(Zp, perm, child, start, end, box_lo, box_hi, z, rho):
     return out_i[:c], out_d[:c]
 
 
+SIDE = 4096  # side buffer of a guessed search (:func:`_knn`); on overflow it restarts unguessed
 TREE_LEAF = 16  # points per leaf block of the rotated tree; 8 measured 30 % slower, 16-32 equal
 ROT_TOL = 1e-12  # |rotated - original distance| <= ROT_TOL (1 + |z - c| + max_j |Z_j - c|); ~1e-14 in practice
 NO_GUESS = -1.0
-TREE_GUESS = 1.2  # first radius of a tree query / previous (k_max + 1)-th distance; speed only, 1.2 measured best
+TREE_GUESS = 1.2  # first radius of a tree query / previous (k_max + 1)-th distance; speed only, 1.0-1.3 equal
 
 
 class RotatedTree:
@@ -511,49 +512,75 @@ def _limit(thr: float, delta: float) -> float:
 
 
 @numba.njit(cache=True)
-def _knn(blocks, perm, child, start, end, box, z, zr, delta, K, thr, hd, hi, hb, hn, acc, dist):
-    """The K first points in (distance, index) order among those with squared distance below thr (or equal
-    to it once K are found) into the max-heap (hd, hi); returns how many were found (<= K). Best first: the
-    node heap (hb, hn) yields nodes by box distance; each is followed down to a leaf, the farther children
-    queued; the search ends when the nearest queued box is beyond the current K-th distance."""
+def _knn(blocks, perm, child, start, end, box, z, zr, delta, K, thr, thr2, hd, hi, hb, hn, acc, dist, sd, si):
+    """The K first points in (distance, index) order among those with squared distance below thr2 (or equal
+    to the K-th once K are found) into the max-heap (hd, hi); returns how many were found (<= K), -1 when
+    the side buffer (sd, si) overflowed. Best first: the node heap (hb, hn) yields nodes by box distance;
+    each is followed down to a leaf, the farther children queued; the search ends when the nearest queued box
+    is beyond the current K-th distance. While fewer than K are found the search first filters by the
+    smaller thr (a guess); points between thr and thr2 wait in the side buffer and nodes within thr2 stay
+    queued, so that when the guess holds fewer than K points the search resumes at thr2 where it stopped."""
     m = 0
     lim = _limit(thr, delta)
+    side = thr2 > thr
+    plim = _limit(thr2, delta) if side else lim
+    ns = 0
     L = blocks.shape[2]
     b0 = _box_sqdist(box, 0, zr)
-    if b0 > lim:
+    if b0 > plim:
         return 0
     size = _push(hb, hn, 0, b0, 0)
-    while size > 0:
-        if hb[0] > lim:
-            break
-        node = hn[0]
-        size = _pop(hb, hn, size)
-        ch = child[node]
-        while ch >= 0:
-            bl = _box_sqdist(box, ch, zr)
-            br = _box_sqdist(box, ch + 1, zr)
-            if bl <= br:
-                node, bn, other, bo = ch, bl, ch + 1, br
-            else:
-                node, bn, other, bo = ch + 1, br, ch, bl
-            if bo <= lim:
-                size = _push(hb, hn, size, bo, other)
-            if bn > lim:
-                node = -1
+    while True:
+        while size > 0:
+            if hb[0] > lim:
                 break
+            node = hn[0]
+            size = _pop(hb, hn, size)
             ch = child[node]
-        if node < 0:
-            continue
-        s0 = start[node]
-        _leaf_sqdist(blocks, s0 // L, z, acc, dist)
-        for q in range(end[node] - s0):
-            d2 = dist[q]
-            if d2 < thr or (d2 == thr and m == K):
-                m = _offer(hd, hi, m, K, d2, perm[s0 + q])
-                if m == K and hd[0] < thr:
-                    thr = hd[0]
-                    lim = _limit(thr, delta)
-    return m
+            while ch >= 0:
+                bl = _box_sqdist(box, ch, zr)
+                br = _box_sqdist(box, ch + 1, zr)
+                if bl <= br:
+                    node, bn, other, bo = ch, bl, ch + 1, br
+                else:
+                    node, bn, other, bo = ch + 1, br, ch, bl
+                if bo <= plim:
+                    size = _push(hb, hn, size, bo, other)
+                if bn > lim:
+                    if bn <= plim:
+                        size = _push(hb, hn, size, bn, node)
+                    node = -1
+                    break
+                ch = child[node]
+            if node < 0:
+                continue
+            s0 = start[node]
+            _leaf_sqdist(blocks, s0 // L, z, acc, dist)
+            for q in range(end[node] - s0):
+                d2 = dist[q]
+                if d2 < thr or (d2 == thr and m == K):
+                    m = _offer(hd, hi, m, K, d2, perm[s0 + q])
+                    if m == K:
+                        if hd[0] < thr:
+                            thr = hd[0]
+                            lim = _limit(thr, delta)
+                        if side:
+                            side = False
+                            plim = lim
+                elif side and d2 < thr2:
+                    if ns == sd.shape[0]:
+                        return -1
+                    sd[ns] = d2
+                    si[ns] = perm[s0 + q]
+                    ns += 1
+        if not side:
+            return m
+        side = False
+        for j in range(ns):
+            m = _offer(hd, hi, m, K, sd[j], si[j])
+        thr = hd[0] if m == K else thr2
+        lim = _limit(thr, delta)
+        plim = lim
 
 
 @numba.njit(cache=True)
@@ -561,8 +588,9 @@ def _tree_query(blocks, perm, child, start, end, box, c, V, tol, z, mode, k_a, k
     """Section 3.6.2 (``mode`` 0, k_a = k_min) or the k_a nearest (1) by :func:`_knn`: (indices in
     (distance, index) order, their squared distances, ellipsoid count capped at k_max + 1, squared distance
     of the (k_max + 1)-th point when more than k_max are inside, else -1). ``guess``: a squared radius to try
-    first for the (k_max + 1)-th point, ``inf`` to search the k_a nearest first (fewer than k_a inside
-    expected), < 0 none; any value gives the same answer."""
+    first for the (k_max + 1)-th point (one that holds fewer points resumes the search at the unit ball,
+    :func:`_knn`), ``inf`` to search the k_a nearest first (fewer than k_a inside expected), < 0 none; any
+    value gives the same answer."""
     d = blocks.shape[1]
     zr = np.zeros(max(d, box.shape[1] // 2))
     nz = 0.0
@@ -583,8 +611,11 @@ def _tree_query(blocks, perm, child, start, end, box, c, V, tol, z, mode, k_a, k
     L = blocks.shape[2]
     acc = np.empty((4, L))
     dist = np.empty(L)
+    sd = np.empty(SIDE)
+    si = np.empty(SIDE, dtype=np.int64)
     if guess == math.inf:
-        k = _knn(blocks, perm, child, start, end, box, z, zr, delta, k_a, math.inf, hd, hi, hb, hn, acc, dist)
+        k = _knn(blocks, perm, child, start, end, box, z, zr, delta, k_a, math.inf, math.inf, hd, hi, hb, hn, acc,
+                 dist, sd, si)
         if k == k_a and hd[0] >= UPPER2:
             n_in = 0
             for j in range(k):
@@ -594,14 +625,15 @@ def _tree_query(blocks, perm, child, start, end, box, c, V, tol, z, mode, k_a, k
             return hi[:k].copy(), hd[:k].copy(), n_in, -1.0
     m = -1
     if 0.0 <= guess < UPPER2:
-        m = _knn(blocks, perm, child, start, end, box, z, zr, delta, K, guess, hd, hi, hb, hn, acc, dist)
-        if m < K:
-            m = -1
+        m = _knn(blocks, perm, child, start, end, box, z, zr, delta, K, guess, UPPER2, hd, hi, hb, hn, acc, dist,
+                 sd, si)
     if m < 0:
-        m = _knn(blocks, perm, child, start, end, box, z, zr, delta, K, UPPER2, hd, hi, hb, hn, acc, dist)
+        m = _knn(blocks, perm, child, start, end, box, z, zr, delta, K, UPPER2, UPPER2, hd, hi, hb, hn, acc, dist,
+                 sd, si)
     n_ell = min(m, k_max + 1)
     if m < k_a:
-        k = _knn(blocks, perm, child, start, end, box, z, zr, delta, k_a, math.inf, hd, hi, hb, hn, acc, dist)
+        k = _knn(blocks, perm, child, start, end, box, z, zr, delta, k_a, math.inf, math.inf, hd, hi, hb, hn, acc,
+                 dist, sd, si)
     elif mode == 1:
         k = k_a
     else:

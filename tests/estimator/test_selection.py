@@ -145,3 +145,26 @@ def test_one_call_nw_step_equals_the_step_by_step_path(rule, factor):
             assert got[3] == bool((x < lo).any() or (x > hi).any())
     bad = nw_tree_step(np.full(6, np.nan), lo, hi, sel.lo, sel.scale, tree, y, 20, 400, NO_GUESS, True, 1.0)
     assert not bad[5]
+
+
+def test_guessed_tree_search_resumes_or_restarts_exactly():
+    """A guess that holds fewer than k_max + 1 points resumes the search at the unit ball; one whose side
+    buffer overflows restarts without the guess (the 12-D store makes _knn report the overflow)."""
+    from estimator.selection import MODE_SELECT, SIDE, UPPER2, _knn
+
+    rng = np.random.default_rng(7)
+    X = rng.uniform(size=(12000, 12))
+    sel = EllipsoidSelector(X, X.min(axis=0), X.max(axis=0), np.full(12, 1.5))
+    z = np.ascontiguousarray(sel.Z[0])
+    blocks, perm, child, start, end, box, c, V, tol = sel.rotated().arrays
+    zr = np.zeros(box.shape[1] // 2)
+    zr[:12] = (z - c) @ V
+    K = 12001
+    scratch = (np.empty(K), np.empty(K, dtype=np.int64), np.empty(len(child)), np.empty(len(child), dtype=np.int64),
+               np.empty((4, blocks.shape[2])), np.empty(blocks.shape[2]), np.empty(SIDE),
+               np.empty(SIDE, dtype=np.int64))
+    assert _knn(blocks, perm, child, start, end, box, z, zr, tol, K, 0.2, UPPER2, *scratch) == -1
+    for k_max, guess in ((12000, 0.2), (12000, 0.05), (300, 0.01), (300, 0.2), (40, 1e-4)):
+        ref = sel.exhaustive(z, MODE_SELECT, 20, k_max)
+        got = sel.query(z, MODE_SELECT, 20, k_max, guess=guess)
+        assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1]) and got[2] == ref[2]
