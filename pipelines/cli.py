@@ -76,7 +76,10 @@ def cmd_build_reference(args: argparse.Namespace) -> int:
     out = _new_store_path(Path(args.out))
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
-    rep = build_reference(out, LibrarySpec(seed=args.seed), workers=args.workers, progress=not args.quiet)
+    from models.sensors import SensorNoise
+
+    spec = LibrarySpec(seed=args.seed, sensor_noise=SensorNoise() if args.sensor_noise else None)
+    rep = build_reference(out, spec, workers=args.workers, progress=not args.quiet)
     print(f"{out}: {rep.runs} runs, {rep.rows_before} rows reduced to {rep.rows_after}")
     return 0
 
@@ -90,8 +93,13 @@ def cmd_heal(args: argparse.Namespace) -> int:
     addition_rows([Path(d) for d in args.add])  # every added log is validated before anything is written
     if not 0.0 <= args.max_added_share:
         raise UsageError(f"--max-added-share must be >= 0, got {args.max_added_share}")
+    from models.sensors import SensorNoise
+
+    if args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
     store = heal(Path(args.reference), [Path(d) for d in args.add], out, mode=args.mode,
-                 reduce_again=args.reduce_again, max_added_share=args.max_added_share)
+                 reduce_again=args.reduce_again, max_added_share=args.max_added_share,
+                 sensor_noise=SensorNoise() if args.sensor_noise else None, seed=args.seed)
     by = store.manifest.get("rows_by_source", {})
     print(f"{out}: {len(store)} rows ({', '.join(f'{k} {v}' for k, v in sorted(by.items()))})")
     return 0
@@ -220,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", required=True, help="new store folder")
     b.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
     b.add_argument("--seed", type=int, default=0, help="seed of the library's random choices and the reduction")
+    b.add_argument("--sensor-noise", action="store_true",
+                   help="corrupt the rows' measured channels with automotive-grade sensor noise (models.sensors "
+                        "defaults, seeded per run by --seed); truth kept. Off by default: measured not to help")
     b.add_argument("--quiet", action="store_true")
 
     h = sub.add_parser("heal", help="merge generated logged tests into a new, reduced reference store")
@@ -232,6 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "merged set")
     h.add_argument("--max-added-share", type=float, default=0.2,
                    help="separate mode: cap the added rows at this share of the base rows (0 = no cap)")
+    h.add_argument("--sensor-noise", action="store_true",
+                   help="corrupt the added rows' measured channels with automotive-grade sensor noise, seeded per "
+                        "test by --seed; truth kept")
+    h.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (with --sensor-noise)")
 
     e = sub.add_parser("estimate", help="estimate vx or vy of a logged test sample by sample")
     e.add_argument("log")

@@ -101,6 +101,25 @@ def test_heal_adds_rows_and_never_modifies_its_inputs(world, tmp_path):
     assert len(ReferenceStore.load(tmp_path / "healed_separate")) > base_n
 
 
+def test_heal_with_sensor_noise_corrupts_the_added_features_not_their_truth(world, tmp_path):
+    _, store, logs = world
+    regen_dir = tmp_path / "regen"
+    assert main(["regen", str(logs[1]), "--mu", "0.6", "--out", str(regen_dir), "--quiet"]) == 0
+    tables = {}
+    for name, extra in (("clean", []), ("noisy", ["--sensor-noise", "--seed", "3"])):
+        out = tmp_path / name
+        assert main(["heal", "--reference", str(store), "--add", str(regen_dir), "--out", str(out), *extra]) == 0
+        healed = ReferenceStore.load(out)
+        tables[name] = healed.table[healed.table["source"] == "regen"].reset_index(drop=True)
+        record = next(i for i in healed.manifest["inputs"] if "heal_mode" in i)
+        assert (record["sensor_noise"] is None) == (name == "clean")
+    clean, noisy = tables["clean"], tables["noisy"]  # each reduced on its own: different rows survive
+    truth = set(pd.read_parquet(next(regen_dir.glob("*.parquet")))["vy"])
+    assert set(noisy["vy"]) <= truth and set(clean["vy"]) <= truth  # targets are the simulated truth
+    assert not np.isin(noisy["ay_g"].to_numpy(), clean["ay_g"].to_numpy()).all()  # the measured channels differ
+    assert ReferenceStore.load(tmp_path / "noisy").manifest["inputs"][-1]["sensor_noise"]["seed"] == 3
+
+
 def _corrupt_store(tmp_path, store):
     import shutil
 
