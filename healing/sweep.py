@@ -5,11 +5,11 @@ The grid (``SweepSpec`` -> ``grid``): flicks at constant speed x friction x stee
 ``models.steady_state.limit_steer`` (levels 0.6-1.6: from just below the limit to well past it), the counter-steer
 1.5 times larger; acceleration in turn (vx ramped 10 -> 150 kph) at constant steering, each level the limit
 steering angle of a *crossing speed* (30-120 kph), so that every ramp crosses the steady-state limit on its way
-up, x ramp slopes x the same frictions. The default grid has 215 + 160 = 375 runs (a flick level clipped at
-``max_swa_deg`` like the level before it is left out: the same run). Flicks start at 20 kph:
-without the 20 and 30 kph rows the manifold does not reach low-speed harsh steering (demo, lateral test 5 at
-25-35 kph: NW 0.141 -> 0.160 m/s after healing with flicks from 40 kph, 0.132 with them; lateral test 3 at
-25 kph: 0.327 -> 0.396, and 0.046).
+up, x ramp slopes x the same frictions. The default grid has 160 + 160 = 320 runs (a flick level clipped at
+``max_swa_deg`` like the level before it is left out: the same run; none is at the default speeds).
+Flicks at 20 and 30 kph (``flick_speeds_kph=(20, 30, 40, 60, 80, 100)``, 375 runs) reach low-speed harsh
+steering; measured in the demo they moved lateral test 5 (25-35 kph) from 0.160 to 0.138 m/s for NW but a
+held-out D-class flick at 60 kph healed only to 0.77x instead of 0.18x, so the default keeps the thesis's speeds.
 
 Drivetrain and driver: the Equinox preset is all-wheel drive. Measured on this simulator over the default
 160 acceleration-in-turn runs, the share that lost control (|vy|, |r| or wheel-lift stop) at mu 0.4/0.6/0.8/0.9:
@@ -66,7 +66,7 @@ class SweepSpec:
     drivetrain: str | None = "rwd"  # override of the preset's drivetrain; None keeps it (see module docstring)
     traction_control: bool = False
     mus: tuple[float, ...] = (0.4, 0.6, 0.8, 0.9)
-    flick_speeds_kph: tuple[float, ...] = (20.0, 30.0, 40.0, 60.0, 80.0, 100.0)
+    flick_speeds_kph: tuple[float, ...] = (40.0, 60.0, 80.0, 100.0)
     flick_limit_ratios: tuple[float, ...] = (0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.45, 1.6)
     flick_counter_ratio: float = 1.5
     flick_hold_s: float = 0.8

@@ -41,19 +41,21 @@ def small_sweep(tmp_path_factory):
     return out, table
 
 
-def test_default_grid_has_375_runs_with_unique_stable_ids():
+def test_default_grid_has_320_runs_with_unique_stable_ids():
     runs = grid()
-    assert len(runs) == 375
-    assert sum(r.maneuver == FLICK for r in runs) == 215
+    assert len(runs) == 320
+    assert sum(r.maneuver == FLICK for r in runs) == 160
     ids = [r.id for r in runs]
     assert len(set(ids)) == len(ids) and ids == [r.id for r in grid()]
     assert "flick_v080_mu0.6_l3" in ids and "ait_a1.5_mu0.6_l3" in ids
 
 
 def test_steering_levels_are_relative_to_the_steady_state_limit():
-    spec = SweepSpec()
+    spec = SweepSpec(flick_speeds_kph=(20.0, 30.0, 40.0, 60.0, 80.0, 100.0))  # low speeds: clipped levels
     vehicle = spec.resolved_vehicle()
-    for r in grid(spec):
+    runs = grid(spec)
+    assert len(runs) == 375  # clipped levels equal to the one before are left out
+    for r in runs:
         assert abs(r.swa_deg) * (spec.flick_counter_ratio if r.maneuver == FLICK else 1.0) <= spec.max_swa_deg + 1e-6
         if r.maneuver == FLICK and r.swa_deg < spec.max_swa_deg / spec.flick_counter_ratio - 1e-3:  # not clipped
             assert r.swa_deg == pytest.approx(r.limit_ratio * r.limit_swa_deg, abs=2e-3)
