@@ -378,6 +378,13 @@ def _offer(hd, hi, m, cap, d2, i):
         return m + 1
     if not _before(d2, i, hd[0], hi[0]):
         return m
+    _replace_top(hd, hi, m, d2, i)
+    return m
+
+
+@numba.njit(inline="always")
+def _replace_top(hd, hi, m, d2, i):
+    """Put (d2, i) at the root of the max-heap (hd[:m], hi[:m]) and sift it down."""
     j = 0
     while True:
         ch = 2 * j + 1
@@ -393,7 +400,6 @@ def _offer(hd, hi, m, cap, d2, i):
             break
     hd[j] = d2
     hi[j] = i
-    return m
 
 
 @numba.njit(inline="always")
@@ -402,21 +408,7 @@ def _heapsort(hd, hi, m):
     for e in range(m - 1, 0, -1):
         d2, i = hd[e], hi[e]
         hd[e], hi[e] = hd[0], hi[0]
-        j = 0
-        while True:
-            ch = 2 * j + 1
-            if ch >= e:
-                break
-            if ch + 1 < e and _before(hd[ch], hi[ch], hd[ch + 1], hi[ch + 1]):
-                ch += 1
-            if _before(d2, i, hd[ch], hi[ch]):
-                hd[j] = hd[ch]
-                hi[j] = hi[ch]
-                j = ch
-            else:
-                break
-        hd[j] = d2
-        hi[j] = i
+        _replace_top(hd, hi, e, d2, i)
 
 
 @numba.njit(inline="always")
