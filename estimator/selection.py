@@ -295,7 +295,7 @@ def _radius(Zp, perm, child, start, end, box_lo, box_hi, z, rho):
 
 
 SIDE = 4096  # side buffer of a guessed search (:func:`_knn`); on overflow it restarts unguessed
-TREE_LEAF = 16  # points per leaf block of the rotated tree; 8 measured 30 % slower, 16-32 equal
+TREE_LEAF = 32  # points per leaf block of the rotated tree; measured against 32: 8 0.86x, 12 0.9x, 16 0.93x, 24 0.97x, 48 0.96x
 ROT_TOL = 1e-12  # |rotated - original distance| <= ROT_TOL (1 + |z - c| + max_j |Z_j - c|); ~1e-14 in practice
 NO_GUESS = -1.0
 TREE_GUESS = 1.2  # first radius of a tree query / previous (k_max + 1)-th distance; speed only, 1.0-1.3 equal
@@ -329,11 +329,16 @@ class RotatedTree:
             s0, e0 = start[q], end[q]
             if e0 - s0 > leaf:
                 pts = Zr[perm[s0:e0]]
-                width = pts.max(axis=0) - pts.min(axis=0)
-                if (width > 0).any():
-                    ax = int(np.argmax(width))
+                spread = pts.var(axis=0)
+                if (spread > 0).any():
+                    # The axis of largest variance, cut near the middle of its range (snapped to whole blocks,
+                    # each child at least a quarter): boxes hug the manoeuvre trajectories the store is made
+                    # of. Against the widest axis cut at the median it visits fewer leaves: 1.5x faster.
+                    ax = int(np.argmax(spread))
                     blocks = -(-(e0 - s0) // leaf)
-                    mid = leaf * -(-blocks // 2)  # the left child: half the blocks, rounded up
+                    below = int((pts[:, ax] < 0.5 * (pts[:, ax].min() + pts[:, ax].max())).sum())
+                    least = max(1, (blocks + 3) // 4)
+                    mid = leaf * min(max(int(round(below / leaf)), least), blocks - least)
                     perm[s0:e0] = perm[s0:e0][np.argpartition(pts[:, ax], mid)]
                     child[q] = len(start)
                     start += [s0, s0 + mid]
@@ -409,6 +414,65 @@ def _heapsort(hd, hi, m):
         d2, i = hd[e], hi[e]
         hd[e], hi[e] = hd[0], hi[0]
         _replace_top(hd, hi, e, d2, i)
+
+
+RADIX_MIN = 64  # below this many points :func:`_sort_pairs` heapsorts (the radix passes' fixed cost dominates)
+
+
+@numba.njit(cache=True)
+def _sort_pairs(hd, hi, m):
+    """Sort the max-heap (hd[:m], hi[:m]) into ascending (distance, index) order.
+
+    Heapsort is bound by the latency of one dependent load per level: 27 us for the 401 of a dense query.
+    An LSD radix sort on the bits of the squared distances (non-negative floats sort as their bit patterns),
+    one pass per byte that varies, takes 9 us; it is stable, so runs of equal distances are then put in index
+    order (rare: duplicates or exact ties)."""
+    if m < RADIX_MIN:
+        _heapsort(hd, hi, m)
+        return
+    ka = hd[:m].view(np.uint64)
+    ia = hi[:m]
+    kb = np.empty(m, dtype=np.uint64)
+    ib = np.empty(m, dtype=np.int64)
+    cnt = np.zeros((8, 256), dtype=np.int64)
+    for j in range(m):
+        k = ka[j]
+        for p in range(8):
+            cnt[p, (k >> np.uint64(8 * p)) & np.uint64(255)] += 1
+    src_k, src_i, dst_k, dst_i = ka, ia, kb, ib
+    passes = 0
+    for p in range(8):
+        sh = np.uint64(8 * p)
+        if cnt[p, (ka[0] >> sh) & np.uint64(255)] == m:
+            continue  # every key has this byte
+        tot = 0
+        for b in range(256):
+            c = cnt[p, b]
+            cnt[p, b] = tot
+            tot += c
+        for j in range(m):
+            k = src_k[j]
+            b = (k >> sh) & np.uint64(255)
+            pos = cnt[p, b]
+            cnt[p, b] = pos + 1
+            dst_k[pos] = k
+            dst_i[pos] = src_i[j]
+        src_k, dst_k = dst_k, src_k
+        src_i, dst_i = dst_i, src_i
+        passes += 1
+    if passes % 2 == 1:
+        ka[:] = src_k
+        ia[:] = src_i
+    j = 0
+    while j < m - 1:
+        if hd[j + 1] != hd[j]:
+            j += 1
+            continue
+        e = j + 1
+        while e < m and hd[e] == hd[j]:
+            e += 1
+        ia[j:e] = np.sort(ia[j:e])
+        j = e
 
 
 @numba.njit(inline="always")
@@ -613,7 +677,7 @@ def _tree_query(blocks, perm, child, start, end, box, c, V, tol, z, mode, k_a, k
             for j in range(k):
                 if hd[j] < UPPER2:
                     n_in += 1
-            _heapsort(hd, hi, k)
+            _sort_pairs(hd, hi, k)
             return hi[:k].copy(), hd[:k].copy(), n_in, -1.0
     m = -1
     if 0.0 <= guess < UPPER2:
@@ -630,7 +694,7 @@ def _tree_query(blocks, perm, child, start, end, box, c, V, tol, z, mode, k_a, k
         k = k_a
     else:
         k = min(m, k_max)
-    _heapsort(hd, hi, m if m >= k_a else k)
+    _sort_pairs(hd, hi, m if m >= k_a else k)
     dcap2 = hd[k_max] if m > k_max else -1.0
     return hi[:k].copy(), hd[:k].copy(), n_ell, dcap2
 

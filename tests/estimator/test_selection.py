@@ -168,3 +168,20 @@ def test_guessed_tree_search_resumes_or_restarts_exactly():
         ref = sel.exhaustive(z, MODE_SELECT, 20, k_max)
         got = sel.query(z, MODE_SELECT, 20, k_max, guess=guess)
         assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1]) and got[2] == ref[2]
+
+
+@pytest.mark.parametrize("m", [1, 2, 63, 64, 65, 401, 1000])
+def test_sort_pairs_orders_by_distance_then_index_with_ties(m):
+    """Heapsort below RADIX_MIN, radix sort above: both give the (distance, index) order of np.lexsort."""
+    from estimator.selection import _offer, _sort_pairs
+
+    rng = np.random.default_rng(m)
+    for values in (rng.uniform(0.0, 2.0, m), rng.choice([0.0, 0.25, np.nextafter(0.25, 1.0), 1.0, 3e-300], m)):
+        idx = rng.permutation(10 * m)[:m].astype(np.int64)
+        hd, hi = np.empty(m), np.empty(m, dtype=np.int64)
+        size = 0
+        for d2, i in zip(values, idx):
+            size = _offer(hd, hi, size, m, d2, i)
+        _sort_pairs(hd, hi, m)
+        order = np.lexsort((idx, values))
+        assert np.array_equal(hd, values[order]) and np.array_equal(hi, idx[order])
