@@ -367,13 +367,14 @@ class FeatureStream:
         self._w = [float(x) for x in rdot_weights(self.fs)]
         self._plan = [split_lag(f) for f in self.fs.features]
         self._quantities = sorted({q for q, _ in self._plan})
+        self._fns = [QUANTITIES[q].fn for q in self._quantities]
+        self._slots = [(self._quantities.index(q), lag) for q, lag in self._plan]
         self._depth = self.fs.max_lag + 1
-        self._hist: dict[str, list[float]] = {}
-        self._r_hist: list[float] = []
+        self.reset()
 
     def reset(self) -> None:
-        self._hist.clear()
-        self._r_hist.clear()
+        self._hist: list[list[float]] = []  # per quantity (sorted names), newest first, depth max_lag + 1
+        self._r_hist: list[float] = []
 
     def push(self, swa, omega_fl, omega_fr, omega_rl, omega_rr, ax, ay, r, u, prev) -> np.ndarray:
         if not self._r_hist:
@@ -386,15 +387,14 @@ class FeatureStream:
             rdot = rdot + wj * rj
         s = {"swa": swa, "omega_fl": omega_fl, "omega_fr": omega_fr, "omega_rl": omega_rl, "omega_rr": omega_rr,
              "ax": ax, "ay": ay, "r": r, "u": u, "prev": prev, "rdot": rdot}
-        for q in self._quantities:
-            value = float(QUANTITIES[q].fn(s, self.vehicle, self.fs))
-            h = self._hist.get(q)
-            if h is None:
-                self._hist[q] = [value] * self._depth
-            else:
-                h.insert(0, value)
+        v, fs, hist = self.vehicle, self.fs, self._hist
+        if not hist:
+            hist += [[float(fn(s, v, fs))] * self._depth for fn in self._fns]
+        else:
+            for fn, h in zip(self._fns, hist):
+                h.insert(0, float(fn(s, v, fs)))
                 h.pop()
-        return np.array([self._hist[q][lag] for q, lag in self._plan])
+        return np.array([hist[i][lag] for i, lag in self._slots])
 
 
 def store_columns(feature_sets) -> list[str]:
