@@ -46,40 +46,52 @@ def build_store() -> tuple[ReferenceStore, pd.DataFrame, object]:
 LAST_STATS: dict = {}
 
 
-REPEATS = 5  # every timing is the best of this many passes over the same samples (as timeit), ours and naive
+REPEATS = 9  # every timing is the best of this many passes over the same samples (as timeit), ours and naive
 
 
-def per_estimate_ms(est: KernelEstimator, df: pd.DataFrame, vehicle, n: int) -> float:
-    """Mean time of one ``step`` over the first n samples of a fresh stream, best of :data:`REPEATS` passes."""
+def step_pass(est: KernelEstimator, df: pd.DataFrame, vehicle, n: int):
+    """A function timing one pass of ``step`` over the first n samples of a fresh stream (ms per estimate)."""
     rows = df.iloc[:n].to_dict("records")
     stream = est.stream(vehicle)
     for row in rows[:5]:
         stream.step(row)  # numba compilation and caches
-    best = float("inf")
-    for _ in range(REPEATS):
+
+    def one() -> float:
         stream = est.stream(vehicle)
         started = time.perf_counter()
         for row in rows:
             stream.step(row)
-        best = min(best, time.perf_counter() - started)
-    sel = stream.selector
-    LAST_STATS.update(queries=sel.queries, searches=sel.searches, candidates=sel.candidates, fallbacks=sel.fallbacks)
-    return 1e3 * best / len(rows)
+        sel = stream.selector
+        LAST_STATS.update(queries=sel.queries, searches=sel.searches, candidates=sel.candidates,
+                          fallbacks=sel.fallbacks)
+        return 1e3 * (time.perf_counter() - started) / len(rows)
+    return one
 
 
-def best_of(fn) -> float:
-    return min(fn() for _ in range(REPEATS))
+def paired(ours, naive) -> tuple[float, float]:
+    """Best of :data:`REPEATS` passes of each, alternated so that both see the same phases of a shared host
+    (its speed drifts by up to 2x over seconds; the ratio is the figure that carries over)."""
+    a, b = [], []
+    for _ in range(REPEATS):
+        a.append(ours())
+        b.append(naive())
+    return min(a), min(b)
 
 
 def stream_rows(store, test, vehicle) -> list[tuple]:
-    """Streaming NW (u from the log) with the rotated-tree and the warm-started radius search, same samples."""
-    out = []
+    """Streaming NW (u from the log) with the rotated-tree and the warm-started radius search, same samples,
+    passes alternated."""
+    passes, stats = {}, {}
     for search in ("tree", "radius"):
         est = KernelEstimator("vy", "nw", speed="log", stream_search=search).fit(store)
-        ms = per_estimate_ms(est, test, vehicle, 400)
-        st = dict(LAST_STATS)
+        passes[search] = step_pass(est, test, vehicle, 400)
+        passes[search]()
+        stats[search] = dict(LAST_STATS)
+    ms = dict(zip(passes, paired(passes["tree"], passes["radius"])))
+    out = []
+    for search, st in stats.items():
         first = (st["queries"] - st["fallbacks"]) / max(st["searches"], 1) if search == "radius" else float("nan")
-        out.append((search, ms, first, st["candidates"] / max(st["searches"], 1)))
+        out.append((search, ms[search], first, st["candidates"] / max(st["searches"], 1)))
     return out
 
 
@@ -134,15 +146,17 @@ def main() -> None:
     gpr_fast = KernelEstimator("vy", "gpr", speed="log", hyperparameters="fast").fit(store)
     gpr_full = KernelEstimator("vy", "gpr", speed="log").fit(store)
     Zq = naive_queries(nw, test, vehicle)
+    nw_naive = lambda: naive_nw_ms(nw, Zq)  # noqa: E731
     rows = [
-        ("NW streaming (u from log)", per_estimate_ms(nw, test, vehicle, 400), best_of(lambda: naive_nw_ms(nw, Zq)),
-         0.1),
-        ("NW streaming (u from NW vx estimator)", per_estimate_ms(nw_chain, test, vehicle, 400),
-         2 * best_of(lambda: naive_nw_ms(nw, Zq)), None),
-        ("GPR fast (hyperparameters per store)", per_estimate_ms(gpr_fast, test, vehicle, 400),
-         best_of(lambda: naive_gpr_ms(gpr_fast, Zq[:100], optimise=False)), 0.5),
-        ("GPR hyperparameters per estimate", per_estimate_ms(gpr_full, test, vehicle, 200),
-         best_of(lambda: naive_gpr_ms(gpr_full, Zq[:60], optimise=True)), 5.0),
+        ("NW streaming (u from log)", *paired(step_pass(nw, test, vehicle, 400), nw_naive), 0.1),
+        ("NW streaming (u from NW vx estimator)",
+         *paired(step_pass(nw_chain, test, vehicle, 400), lambda: 2 * nw_naive()), None),
+        ("GPR fast (hyperparameters per store)",
+         *paired(step_pass(gpr_fast, test, vehicle, 400), lambda: naive_gpr_ms(gpr_fast, Zq[:100], optimise=False)),
+         0.5),
+        ("GPR hyperparameters per estimate",
+         *paired(step_pass(gpr_full, test, vehicle, 200), lambda: naive_gpr_ms(gpr_full, Zq[:60], optimise=True)),
+         5.0),
     ]
     print(f"\n{'estimator':42s} {'ms/estimate':>11s} {'naive ms':>9s} {'speed-up':>8s} {'target ms':>9s}")
     for name, ms, naive, target in rows:

@@ -9,10 +9,11 @@ Selection semantics (the reference every path reproduces exactly): squared dista
 computes them (:func:`sqdist`), a point is inside when its squared distance is below ``UPPER**2`` (cKDTree's
 strict ``distance_upper_bound``), neighbours are ordered by (distance, index). :class:`EllipsoidSelector`
 answers with :class:`RotatedTree`, a numba k-d tree in the principal axes of the scaled points, searched best
-first (a heap of nodes by box distance, :func:`_knn`). Its leaves are blocks of 16 points stored
-coordinate-major, whose distances are computed across the block with :func:`_sqdist1`'s operations in the
-original coordinates (the same floats); the rotation only prunes (widened by a rounding bound), so its answers
-equal the exhaustive search's, ties included. scipy's tree remains for :meth:`~EllipsoidSelector.count`,
+first (a heap of nodes by box distance, :func:`_knn`); nodes split along their axis of largest variance near
+the middle of its range. Its leaves are blocks of 32 points stored coordinate-major, whose distances are
+computed across the block with :func:`_sqdist1`'s operations in the original coordinates (the same floats); the
+rotation only prunes (widened by a rounding bound), so its answers equal the exhaustive search's, ties
+included; the final 401 are radix sorted (:func:`_sort_pairs`). scipy's tree remains for :meth:`~EllipsoidSelector.count`,
 :meth:`~EllipsoidSelector.nearest` and stores with non-finite values. :func:`estimator.nw.nw_tree_step` runs a
 whole streaming NW estimate (scaling, this query, the kernel mean) in one numba call.
 
