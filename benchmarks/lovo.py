@@ -181,7 +181,7 @@ def report(results: list[dict], sim_s: float, total_s: float) -> str:
         lines.append(f"| {rec.vehicle} | {rec.test} | "
                      f"{_fmt(rec.nw_default)} | {_fmt(rec.nw_thesis)} | {_fmt(rec.gpr_default)} | "
                      f"{_fmt(rec.gpr_coverage)} |")
-    r0 = ", ".join(f"{r['vehicle']} {r['r0_default']:.4f}" for r in results)
+    r0 = ", ".join(f"{r['vehicle']} {r['r0_default']:.3g}" for r in results)
     lines += ["", f"Default r0 ('auto') per store: {r0}.", "",
               f"Simulation {sim_s:.0f} s, total {total_s:.0f} s."]
     return "\n".join(lines) + "\n"
