@@ -146,7 +146,7 @@ def main() -> None:
     gpr_fast = KernelEstimator("vy", "gpr", speed="log", hyperparameters="fast").fit(store)
     gpr_full = KernelEstimator("vy", "gpr", speed="log").fit(store)
     Zq = naive_queries(nw, test, vehicle)
-    nw_naive = lambda: naive_nw_ms(nw, Zq)  # noqa: E731
+    nw_naive = lambda: naive_nw_ms(nw, Zq)
     rows = [
         ("NW streaming (u from log)", *paired(step_pass(nw, test, vehicle, 400), nw_naive), 0.1),
         ("NW streaming (u from NW vx estimator)",

@@ -339,7 +339,7 @@ class RotatedTree:
                     blocks = -(-(e0 - s0) // leaf)
                     below = int((pts[:, ax] < 0.5 * (pts[:, ax].min() + pts[:, ax].max())).sum())
                     least = max(1, (blocks + 3) // 4)
-                    mid = leaf * min(max(int(round(below / leaf)), least), blocks - least)
+                    mid = leaf * min(max(round(below / leaf), least), blocks - least)
                     perm[s0:e0] = perm[s0:e0][np.argpartition(pts[:, ax], mid)]
                     child[q] = len(start)
                     start += [s0, s0 + mid]
