@@ -13,9 +13,10 @@ first (a heap of nodes by box distance, :func:`_knn`); nodes split along their a
 the middle of its range. Its leaves are blocks of 32 points stored coordinate-major, whose distances are
 computed across the block with :func:`_sqdist1`'s operations in the original coordinates (the same floats); the
 rotation only prunes (widened by a rounding bound), so its answers equal the exhaustive search's, ties
-included; the final 401 are radix sorted (:func:`_sort_pairs`). scipy's tree remains for :meth:`~EllipsoidSelector.count`,
-:meth:`~EllipsoidSelector.nearest` and stores with non-finite values. :func:`estimator.nw.nw_tree_step` runs a
-whole streaming NW estimate (scaling, this query, the kernel mean) in one numba call.
+included; the final 401 are radix sorted (:func:`_sort_pairs`). scipy's tree remains for
+:meth:`~EllipsoidSelector.count`, :meth:`~EllipsoidSelector.nearest` and stores with non-finite values.
+:func:`estimator.nw.nw_tree_step` runs a whole streaming NW estimate (scaling, this query, the kernel mean) in
+one numba call.
 
 :class:`StreamSelector` is an optional streaming path (``stream_search='radius'``; same answers, to the last
 bit; on the 40 000-row benchmark store it is slower than the rotated tree, which stays the default):
@@ -296,7 +297,7 @@ def _radius(Zp, perm, child, start, end, box_lo, box_hi, z, rho):
 
 
 SIDE = 4096  # side buffer of a guessed search (:func:`_knn`); on overflow it restarts unguessed
-TREE_LEAF = 32  # points per leaf block of the rotated tree; measured against 32: 8 0.86x, 12 0.9x, 16 0.93x, 24 0.97x, 48 0.96x
+TREE_LEAF = 32  # points per leaf block of the rotated tree; speed against 32: 8 0.86x, 16 0.93x, 24 0.97x, 48 0.96x
 ROT_TOL = 1e-12  # |rotated - original distance| <= ROT_TOL (1 + |z - c| + max_j |Z_j - c|); ~1e-14 in practice
 NO_GUESS = -1.0
 TREE_GUESS = 1.2  # first radius of a tree query / previous (k_max + 1)-th distance; speed only, 1.0-1.3 equal
