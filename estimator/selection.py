@@ -332,20 +332,22 @@ class RotatedTree:
             if e0 - s0 > leaf:
                 pts = Zr[perm[s0:e0]]
                 spread = pts.var(axis=0)
+                blocks = -(-(e0 - s0) // leaf)
                 if (spread > 0).any():
                     # The axis of largest variance, cut near the middle of its range (snapped to whole blocks,
                     # each child at least a quarter): boxes hug the manoeuvre trajectories the store is made
                     # of. Against the widest axis cut at the median it visits fewer leaves: 1.5x faster.
                     ax = int(np.argmax(spread))
-                    blocks = -(-(e0 - s0) // leaf)
                     below = int((pts[:, ax] < 0.5 * (pts[:, ax].min() + pts[:, ax].max())).sum())
                     least = max(1, (blocks + 3) // 4)
                     mid = leaf * min(max(round(below / leaf), least), blocks - least)
                     perm[s0:e0] = perm[s0:e0][np.argpartition(pts[:, ax], mid)]
-                    child[q] = len(start)
-                    start += [s0, s0 + mid]
-                    end += [s0 + mid, e0]
-                    child += [-1, -1]
+                else:  # identical points: split anyway, a leaf is never more than one block
+                    mid = leaf * -(-blocks // 2)
+                child[q] = len(start)
+                start += [s0, s0 + mid]
+                end += [s0 + mid, e0]
+                child += [-1, -1]
             q += 1
         dp = -(-d // 8) * 8  # boxes padded to whole SIMD registers
         box = np.zeros((len(start), 2 * dp))

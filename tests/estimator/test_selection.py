@@ -185,3 +185,22 @@ def test_sort_pairs_orders_by_distance_then_index_with_ties(m):
         _sort_pairs(hd, hi, m)
         order = np.lexsort((idx, values))
         assert np.array_equal(hd, values[order]) and np.array_equal(hi, idx[order])
+
+
+@pytest.mark.parametrize("n_same,n_other", [(300, 0), (300, 50), (100, 3000)])
+def test_rotated_tree_splits_identical_points_into_blocks(n_same, n_other):
+    """Exactly identical rows have zero spread on every axis; their node must still be cut into one-block
+    leaves (a larger leaf was read past its block: wrong answers, then a crash)."""
+    from estimator.selection import MODE_NEIGHBOURS, MODE_SELECT, TREE_LEAF
+
+    rng = np.random.default_rng(n_same + n_other)
+    X = np.r_[np.full((n_same, 3), 0.5), rng.normal(size=(n_other, 3))]
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    sel = EllipsoidSelector(X, lo, hi, np.full(3, 0.3))
+    _, _, child, start, end, *_ = sel.rotated().arrays
+    assert ((end - start)[child < 0] <= TREE_LEAF).all()
+    for z in (sel.Z[0], sel.Z[-1], sel.Z[0] + 0.01):
+        for mode in (MODE_SELECT, MODE_NEIGHBOURS):
+            got = sel.query(z, mode, 20, 400)
+            ref = sel.exhaustive(z, mode, 20, 400)
+            assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1]) and got[2] == ref[2]
