@@ -10,8 +10,8 @@ from pathlib import Path
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from estimator import ReferenceStore
-from estimator.validation import cross_validate
+from velheal.estimator import ReferenceStore
+from velheal.estimator.validation import cross_validate
 
 store = ReferenceStore.load(sys.argv[1] if len(sys.argv) > 1 else "out/demo/stores/base")
 table = cross_validate(store, "vy", "nw", "default", grid={"bandwidth_factor": [0.25, 0.5, 1.0, 2.0, 4.0]},

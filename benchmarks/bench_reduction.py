@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from healing.reduction import SYNTHETIC_COLUMNS, ReductionSettings, normalise, reduce, synthetic_features
+from velheal.healing.reduction import SYNTHETIC_COLUMNS, ReductionSettings, normalise, reduce, synthetic_features
 
 TARGET_S = 30.0
 

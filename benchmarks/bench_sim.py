@@ -15,10 +15,10 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 
-from models.logio import load_vehicle, preset_names
-from models.planar import simulate_planar
-from sim import maneuvers as M
-from sim.simulator import PHYSICS_DT_S, Road, Run, StopConditions, simulate
+from velheal.models.logio import load_vehicle, preset_names
+from velheal.models.planar import simulate_planar
+from velheal.sim import maneuvers as M
+from velheal.sim.simulator import PHYSICS_DT_S, Road, Run, StopConditions, simulate
 
 BATCH = 8
 

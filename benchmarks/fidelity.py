@@ -8,8 +8,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import pandas as pd
 
-from models.logio import data_root, read_log
-from sim.regen import replay_fidelity
+from velheal.models.logio import data_root, read_log
+from velheal.sim.regen import replay_fidelity
 
 logs = sorted(p for p in (data_root() / "logs").glob("*.parquet") if not p.name.endswith("_noisy.parquet"))
 table = pd.DataFrame([replay_fidelity(read_log(p, require=["vx", "vy"])) for p in logs])

@@ -18,13 +18,13 @@ from pathlib import Path
 
 import pandas as pd
 
-from estimator import KernelEstimator, ReferenceStore, evaluate
-from healing.reference import vehicle_constants
-from healing.sweep import limit_swa_deg
-from models.logio import load_vehicle
-from models.sensors import SensorNoise
-from sim import maneuvers as M
-from sim.simulator import Road, Run, StopConditions, simulate
+from velheal.estimator import KernelEstimator, ReferenceStore, evaluate
+from velheal.healing.reference import vehicle_constants
+from velheal.healing.sweep import limit_swa_deg
+from velheal.models.logio import load_vehicle
+from velheal.models.sensors import SensorNoise
+from velheal.sim import maneuvers as M
+from velheal.sim.simulator import Road, Run, StopConditions, simulate
 
 demo = Path(sys.argv[1] if len(sys.argv) > 1 else "out/demo")
 stores = {name: ReferenceStore.load(demo / "stores" / name) for name in ("base", "healed_manifold")}

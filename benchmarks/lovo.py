@@ -28,13 +28,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pandas as pd
 
-from estimator import KernelEstimator, ReferenceStore, evaluate
-from healing.library import LibrarySpec, library_runs
-from healing.reduction import ReductionSettings
-from healing.reference import reduce_rows, rows_of_frame, vehicle_constants
-from models.logio import load_vehicle
-from models.sensors import SensorNoise, apply_sensor_noise
-from sim.simulator import simulate
+from velheal.estimator import KernelEstimator, ReferenceStore, evaluate
+from velheal.healing.library import LibrarySpec, library_runs
+from velheal.healing.reduction import ReductionSettings
+from velheal.healing.reference import reduce_rows, rows_of_frame, vehicle_constants
+from velheal.models.logio import load_vehicle
+from velheal.models.sensors import SensorNoise, apply_sensor_noise
+from velheal.sim.simulator import simulate
 
 BATCH = 8
 RESULTS = Path(__file__).resolve().parent / "results"

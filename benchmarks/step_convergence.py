@@ -12,10 +12,10 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np
 
-from models.logio import data_root, load_vehicle, read_log
-from sim import maneuvers as M
-from sim.regen import regen_runs
-from sim.simulator import Road, Run, simulate
+from velheal.models.logio import data_root, load_vehicle, read_log
+from velheal.sim import maneuvers as M
+from velheal.sim.regen import regen_runs
+from velheal.sim.simulator import Road, Run, simulate
 
 
 def rms(a, b):

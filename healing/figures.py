@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from models.envelope import boundary, envelope, lines
-from models.vehicle import Vehicle
-from pipelines.figures import _save, plt
+from velheal.models.envelope import boundary, envelope, lines
+from velheal.models.vehicle import Vehicle
+from velheal.pipelines.figures import _save, plt
 
 DEG = 180.0 / math.pi
 KPH_PER_MPS = 3.6
@@ -62,7 +62,7 @@ def _envelope_overlay(ax, vehicle: Vehicle, vx_mps: float, mu: float, nullclines
         bb, rr = ls[key]
         ax.plot(bb * DEG, rr * DEG, color="black", lw=1, ls="--", label="front slip (eq. 6.3)" if key == "front_max" else None)
     if nullclines:
-        from models.steady_state import nullclines as ncl
+        from velheal.models.steady_state import nullclines as ncl
 
         ext = 1.6 * env.r_max
         r_grid = np.linspace(-ext, ext, 121)

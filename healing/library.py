@@ -16,11 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.logio import load_vehicle, preset_names
-from models.sensors import SensorNoise
-from models.vehicle import G, Vehicle
-from sim import maneuvers as M
-from sim.simulator import Road, Run, StopConditions
+from velheal.models.logio import load_vehicle, preset_names
+from velheal.models.sensors import SensorNoise
+from velheal.models.vehicle import G, Vehicle
+from velheal.sim import maneuvers as M
+from velheal.sim.simulator import Road, Run, StopConditions
 
 FRICTIONS = (0.9, 0.6, 0.3)  # dry, wet, slippery
 

@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from estimator.features import VehicleConstants
-from estimator.store import TARGETS, ReferenceStore, file_sha256
-from models.logio import LogError, LoggedTest, read_log, read_sidecar, sidecar_path
-from models.sensors import SensorNoise, apply_sensor_noise
-from models.vehicle import Vehicle
-from sim.simulator import Run, simulate
+from velheal.estimator.features import VehicleConstants
+from velheal.estimator.store import TARGETS, ReferenceStore, file_sha256
+from velheal.models.logio import LogError, LoggedTest, read_log, read_sidecar, sidecar_path
+from velheal.models.sensors import SensorNoise, apply_sensor_noise
+from velheal.models.vehicle import Vehicle
+from velheal.sim.simulator import Run, simulate
 
 from .library import LibrarySpec, library_runs
 from .reduction import ReductionSettings, reduce
@@ -85,8 +85,8 @@ def _map_batches(fn: Callable, batches: list, workers: int, progress: bool, labe
 
 def reduction_columns(store_like: ReferenceStore | pd.DataFrame) -> list[str]:
     """The space the reduction clusters in: every feature column of the store and both targets."""
-    from estimator.features import store_columns
-    from estimator.store import DEFAULT_STORE_SETS
+    from velheal.estimator.features import store_columns
+    from velheal.estimator.store import DEFAULT_STORE_SETS
 
     return [*store_columns(DEFAULT_STORE_SETS), *TARGETS]
 

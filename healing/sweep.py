@@ -39,11 +39,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from models.envelope import envelope, exceedance
-from models.logio import LOG_COLUMNS, load_vehicle, sidecar_path, write_log
-from models.vehicle import Vehicle
-from sim.maneuvers import Maneuver, acceleration_in_turn, flick
-from sim.simulator import DriverSettings, Road, Run, StopConditions
+from velheal.models.envelope import envelope, exceedance
+from velheal.models.logio import LOG_COLUMNS, load_vehicle, sidecar_path, write_log
+from velheal.models.vehicle import Vehicle
+from velheal.sim.maneuvers import Maneuver, acceleration_in_turn, flick
+from velheal.sim.simulator import DriverSettings, Road, Run, StopConditions
 
 FLICK = "flick"
 AIT = "acceleration in turn"
@@ -121,7 +121,7 @@ class RunSpec:
 
 def limit_swa_deg(vehicle: Vehicle, speed_kph: float, mu: float) -> float:
     """Steady-state limit steering-wheel angle (deg) at a speed (kph) and friction (casadi, Fiala bicycle)."""
-    from models.steady_state import limit_steer
+    from velheal.models.steady_state import limit_steer
 
     return math.degrees(limit_steer(vehicle, speed_kph / 3.6, mu)) * vehicle.steering_ratio
 
@@ -219,7 +219,7 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
     """Simulate one batch in one MuJoCo model, label it, and write (atomically) the outputs named in
     ``write_ids``: ``<id>.parquet`` + ``<id>.vehicle.toml`` whose ``[test]`` table holds the run's parameters,
     envelope figures, status and stop reason. A run that cannot be built or raises is written as failed."""
-    from sim.simulator import simulate
+    from velheal.sim.simulator import simulate
 
     out = Path(out_dir)
     todo = set(write_ids)

@@ -246,8 +246,8 @@ def write_log(path: str | os.PathLike, frame: pd.DataFrame, vehicle: Vehicle,
 
 
 def data_root() -> Path:
-    """The shipped data folder (``data/`` in the repository, ``velheal_data`` once installed)."""
-    return Path(str(resources.files("velheal_data")))
+    """The shipped data folder (``data/`` in the repository, ``velheal.data`` once installed)."""
+    return Path(str(resources.files("velheal.data")))
 
 
 def preset_names() -> list[str]:

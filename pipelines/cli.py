@@ -21,12 +21,12 @@ class UsageError(ValueError):
 
 
 def _bad_input_types() -> tuple[type[BaseException], ...]:
-    from models.logio import LogError
-    from models.vehicle import VehicleError
+    from velheal.models.logio import LogError
+    from velheal.models.vehicle import VehicleError
 
     types: list[type[BaseException]] = [UsageError, LogError, VehicleError]
     try:
-        from estimator.store import StoreError
+        from velheal.estimator.store import StoreError
 
         types.append(StoreError)
     except ImportError:
@@ -52,7 +52,7 @@ def _ensure_output_dir(path: Path, flag: str = "--out") -> None:
 # --- commands ------------------------------------------------------------------------------
 
 def cmd_regen(args: argparse.Namespace) -> int:
-    from pipelines.regen import regenerate
+    from velheal.pipelines.regen import regenerate
 
     out = Path(args.out)
     _ensure_output_dir(out)
@@ -70,13 +70,13 @@ def _new_store_path(path: Path, flag: str = "--out") -> Path:
 
 
 def cmd_build_reference(args: argparse.Namespace) -> int:
-    from healing.library import LibrarySpec
-    from healing.reference import build_reference
+    from velheal.healing.library import LibrarySpec
+    from velheal.healing.reference import build_reference
 
     out = _new_store_path(Path(args.out))
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
-    from models.sensors import SensorNoise
+    from velheal.models.sensors import SensorNoise
 
     spec = LibrarySpec(seed=args.seed, sensor_noise=SensorNoise() if args.sensor_noise else None)
     rep = build_reference(out, spec, workers=args.workers, progress=not args.quiet)
@@ -85,15 +85,15 @@ def cmd_build_reference(args: argparse.Namespace) -> int:
 
 
 def cmd_heal(args: argparse.Namespace) -> int:
-    from estimator.store import ReferenceStore
-    from healing.reference import addition_rows, heal
+    from velheal.estimator.store import ReferenceStore
+    from velheal.healing.reference import addition_rows, heal
 
     out = _new_store_path(Path(args.out))
     ReferenceStore.load(args.reference)  # a bad store is bad input: exit 2 before any work
     addition_rows([Path(d) for d in args.add])  # every added log is validated before anything is written
     if not 0.0 <= args.max_added_share:
         raise UsageError(f"--max-added-share must be >= 0, got {args.max_added_share}")
-    from models.sensors import SensorNoise
+    from velheal.models.sensors import SensorNoise
 
     if args.seed < 0:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
@@ -106,9 +106,9 @@ def cmd_heal(args: argparse.Namespace) -> int:
 
 
 def cmd_estimate(args: argparse.Namespace) -> int:
-    from estimator.store import ReferenceStore
-    from models.logio import ESTIMATION_COLUMNS, read_log
-    from pipelines.estimate import fitted_estimator, metrics_of, run_estimation, write_estimate
+    from velheal.estimator.store import ReferenceStore
+    from velheal.models.logio import ESTIMATION_COLUMNS, read_log
+    from velheal.pipelines.estimate import fitted_estimator, metrics_of, run_estimation, write_estimate
 
     out = Path(args.out)
     if out.exists() and out.is_dir():
@@ -131,7 +131,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from pipelines.compare import compare, format_table, load_inputs
+    from velheal.pipelines.compare import compare, format_table, load_inputs
 
     out = Path(args.out)
     _ensure_output_dir(out)
@@ -151,8 +151,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
-    from models.logio import load_vehicle
+    from velheal.healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
+    from velheal.models.logio import load_vehicle
 
     out = Path(args.out)
     _ensure_output_dir(out)
@@ -170,7 +170,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_vehicles(args: argparse.Namespace) -> int:
-    from models.logio import load_vehicle, preset_names
+    from velheal.models.logio import load_vehicle, preset_names
 
     for key in preset_names():
         v = load_vehicle(key)
@@ -182,7 +182,7 @@ def cmd_vehicles(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from pipelines.demo import run_demo
+    from velheal.pipelines.demo import run_demo
 
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")

@@ -52,9 +52,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from models.logio import LOG_COLUMNS, write_log
-from models.sensors import SensorNoise, apply_sensor_noise
-from models.vehicle import Vehicle
+from velheal.models.logio import LOG_COLUMNS, write_log
+from velheal.models.sensors import SensorNoise, apply_sensor_noise
+from velheal.models.vehicle import Vehicle
 
 SAMPLE_RATE_HZ = 40.0
 STEP_S = 1e-3  # RK4 step

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from estimator import ReferenceStore
-from models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
+from velheal.estimator import ReferenceStore
+from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
 
 from .estimate import fitted_estimator, metrics_of, run_estimation, write_estimate
 from .figures import estimation_panels, worst_point_distribution

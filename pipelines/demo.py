@@ -21,8 +21,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from healing.reference import build_reference, heal
-from models.logio import data_root, read_log, write_log
+from velheal.healing.reference import build_reference, heal
+from velheal.models.logio import data_root, read_log, write_log
 
 from .compare import compare, format_table, load_inputs
 from .figures import regen_overlay
@@ -56,7 +56,7 @@ def stanford_eval_log(out: Path) -> Path:
 
 
 def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
-    from healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
+    from velheal.healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
 
     t_all = time.perf_counter()
     if out.exists():
@@ -128,8 +128,8 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
 
 def importance_figures(store_path: Path, figures: Path) -> None:
     """Pearson |rho| of each feature with its target in the base store (thesis Figures 4.1 and 4.4)."""
-    from estimator import ReferenceStore
-    from estimator.importance import plot_importances
+    from velheal.estimator import ReferenceStore
+    from velheal.estimator.importance import plot_importances
 
     store = ReferenceStore.load(store_path)
     for name in ("thesis_vx", "thesis_vy", "kinematic_vy"):
@@ -140,7 +140,7 @@ def importance_figures(store_path: Path, figures: Path) -> None:
 
 def sweep_figures(sweep_dir: Path, runs: pd.DataFrame, spec, figures: Path) -> None:
     """The beta-r phase plane of the 80 kph, mu 0.6 flicks (Figure 6.24) and acceleration in turn (6.26)."""
-    from healing.figures import acceleration_in_turn_figure, phase_plane_figure
+    from velheal.healing.figures import acceleration_in_turn_figure, phase_plane_figure
 
     vehicle = spec.resolved_vehicle()
     phase_plane_figure(sweep_dir, runs, vehicle, 80.0, 0.6, figures / "sweep_flick_80kph_mu0.6.png")

@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from estimator import KernelEstimator, ReferenceStore, evaluate
-from estimator.core import OUTPUT_COLUMNS
-from healing.reference import vehicle_constants
-from models.logio import ESTIMATION_COLUMNS, LoggedTest
-from models.observers import BicycleKalmanFilter, WheelSpeedVx
+from velheal.estimator import KernelEstimator, ReferenceStore, evaluate
+from velheal.estimator.core import OUTPUT_COLUMNS
+from velheal.healing.reference import vehicle_constants
+from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest
+from velheal.models.observers import BicycleKalmanFilter, WheelSpeedVx
 
 METHODS = ("nw", "gpr", "kf")
 TARGETS = ("vx", "vy")

@@ -86,7 +86,7 @@ def estimation_panels(test, estimation, path: Path, title: str = "") -> Path:
 def worst_point_distribution(test, estimation, estimator, store, path: Path) -> Path | None:
     """Box plots and histograms of the normalised features of the reference points selected for the estimate
     with the largest error (Figures 6.3 and 6.4); the test point is marked in red."""
-    from healing.reference import vehicle_constants
+    from velheal.healing.reference import vehicle_constants
 
     if estimation.target not in test.frame:
         return None

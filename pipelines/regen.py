@@ -5,10 +5,10 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
-from estimator.store import file_sha256
-from models.logio import REGEN_COLUMNS, read_log, write_log
-from sim.regen import regenerate as simulate_regen
-from sim.simulator import StopConditions
+from velheal.estimator.store import file_sha256
+from velheal.models.logio import REGEN_COLUMNS, read_log, write_log
+from velheal.sim.regen import regenerate as simulate_regen
+from velheal.sim.simulator import StopConditions
 
 
 def regen_name(stem: str, mu: float) -> str:

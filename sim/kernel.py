@@ -24,8 +24,8 @@ import llvmlite.binding as llvm
 import mujoco
 import numba
 
-from models.tire import V_REG_MPS
-from models.vehicle import PKY2
+from velheal.models.tire import V_REG_MPS
+from velheal.models.vehicle import PKY2
 
 # mj_step1 / mj_step2 are called from compiled code as external symbols of the MuJoCo library the Python
 # bindings loaded; declared (not ctypes objects) so that numba can cache the compiled loop on disk.

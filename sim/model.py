@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.vehicle import Vehicle
+from velheal.models.vehicle import Vehicle
 
 CORNERS = ("fl", "fr", "rl", "rr")
 STEER_SERVO_HZ = 25.0  # bandwidth of the steering position servo

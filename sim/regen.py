@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from models.logio import LoggedTest
+from velheal.models.logio import LoggedTest
 
 from .maneuvers import replay
 from .simulator import DriverSettings, Road, Run, SimResult, StopConditions, simulate
@@ -42,7 +42,7 @@ def replay_fidelity(test: LoggedTest, vehicle_from_eight_numbers: bool = True) -
     """
     import numpy as np
 
-    from models.vehicle import Vehicle
+    from velheal.models.vehicle import Vehicle
 
     vehicle = test.vehicle
     if vehicle_from_eight_numbers:

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from models.sensors import SensorNoise, apply_sensor_noise
-from models.vehicle import Vehicle
+from velheal.models.sensors import SensorNoise, apply_sensor_noise
+from velheal.models.vehicle import Vehicle
 
 from . import kernel as K
 from .maneuvers import KPH, Maneuver

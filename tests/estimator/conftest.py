@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from estimator import ReferenceStore
-from estimator.synthetic import THESIS_VEHICLES, simulate, steering
+from velheal.estimator import ReferenceStore
+from velheal.estimator.synthetic import THESIS_VEHICLES, simulate, steering
 
 REF_VEHICLES = ("D-class", "Chevrolet Equinox")
 HELD_OUT = "C-class"

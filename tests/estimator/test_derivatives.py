@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from estimator.derivatives import causal_derivative_weights, gasser_muller
+from velheal.estimator.derivatives import causal_derivative_weights, gasser_muller
 
 
 def test_gasser_muller_derivative_matches_the_analytic_derivative():

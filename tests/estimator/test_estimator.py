@@ -6,9 +6,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from estimator import KernelEstimator
-from estimator.core import OUTPUT_COLUMNS
-from estimator.validation import cross_validate
+from velheal.estimator import KernelEstimator
+from velheal.estimator.core import OUTPUT_COLUMNS
+from velheal.estimator.validation import cross_validate
 
 # target, method, config, overrides
 CASES = [("vy", "nw", "default", {}), ("vy", "gpr", "default", {"hyperparameters": "fast"}),
@@ -115,7 +115,7 @@ def test_nw_feedback_and_clip_rate_are_the_same_guard_for_nw(store, held_out_log
 
 
 def test_honest_interval_far_from_the_store_is_capped_at_half_the_target_range(fitted):
-    from estimator.core import _interval_inflation
+    from velheal.estimator.core import _interval_inflation
 
     est = fitted[1]
     cap = (0.5 * (est.y_range_[1] - est.y_range_[0])) ** 2

@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from estimator.features import (
+from velheal.estimator.features import (
     DT_S,
     FEATURE_SETS,
     G_MPS2,
@@ -14,7 +14,7 @@ from estimator.features import (
     compute_features,
     get_feature_set,
 )
-from estimator.synthetic import THESIS_VEHICLES, simulate, steering
+from velheal.estimator.synthetic import THESIS_VEHICLES, simulate, steering
 
 V = VehicleConstants(1500.0, 2500.0, 0.3, 1.2, 1.6, 1.5, 16.0, "test car")
 

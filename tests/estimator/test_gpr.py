@@ -4,7 +4,7 @@ from scipy.spatial import cKDTree
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
-from estimator.gpr import Z95, _nlml_grad, _sqdist, fit_global_hyperparameters, gpr_predict
+from velheal.estimator.gpr import Z95, _nlml_grad, _sqdist, fit_global_hyperparameters, gpr_predict
 
 
 def gp_draw(n, ell=0.3, sf=1.0, sn=0.1, seed=0):

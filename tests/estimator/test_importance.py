@@ -1,6 +1,6 @@
 import numpy as np
 
-from estimator.importance import importance, normalise, plot_importances
+from velheal.estimator.importance import importance, normalise, plot_importances
 
 
 def test_normalisation_maps_the_range_onto_unit_interval():

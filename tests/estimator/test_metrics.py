@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from estimator.metrics import evaluate
+from velheal.estimator.metrics import evaluate
 
 
 def test_evaluate_matches_hand_computed_figures():

@@ -1,7 +1,7 @@
 import numpy as np
 
-from estimator.nw import NWSettings, bandwidth, nw_from_distances
-from estimator.selection import EllipsoidSelector, radii
+from velheal.estimator.nw import NWSettings, bandwidth, nw_from_distances
+from velheal.estimator.selection import EllipsoidSelector, radii
 
 
 def smooth(X):

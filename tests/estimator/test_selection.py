@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from estimator.selection import EllipsoidSelector, radii, select_brute_force
+from velheal.estimator.selection import EllipsoidSelector, radii, select_brute_force
 
 
 def test_radius_rules_follow_their_formulas():
@@ -54,7 +54,7 @@ def _exhaustive_order(Z, z):
 @pytest.mark.parametrize("seed", range(4))
 def test_rotated_tree_equals_exhaustive_with_duplicates_and_near_ties(seed):
     """Correlated columns (a rotated tree's case), exact duplicates and points 1 ulp apart in distance."""
-    from estimator.selection import MODE_NEIGHBOURS, MODE_SELECT, StreamSelector
+    from velheal.estimator.selection import MODE_NEIGHBOURS, MODE_SELECT, StreamSelector
 
     rng = np.random.default_rng(seed)
     base = rng.normal(size=(3000, 3))
@@ -87,7 +87,7 @@ def test_rotated_tree_equals_exhaustive_with_duplicates_and_near_ties(seed):
 
 
 def test_rotated_tree_guess_does_not_change_the_answer():
-    from estimator.selection import MODE_SELECT
+    from velheal.estimator.selection import MODE_SELECT
 
     rng = np.random.default_rng(5)
     X = rng.normal(size=(4000, 6)) @ rng.normal(size=(6, 6))
@@ -110,7 +110,7 @@ def test_non_finite_query_raises_value_error():
 @pytest.mark.parametrize("n,d", [(1, 1), (7, 3), (16, 4), (17, 5), (33, 2), (250, 8), (1000, 15)])
 def test_rotated_tree_blocks_equal_exhaustive_for_any_shape(n, d):
     """Partial last leaf block, a single block, fewer than four axes (no vectorised group of four)."""
-    from estimator.selection import MODE_NEIGHBOURS, MODE_SELECT
+    from velheal.estimator.selection import MODE_NEIGHBOURS, MODE_SELECT
 
     rng = np.random.default_rng(n * 100 + d)
     X = rng.normal(size=(n, d)) @ rng.normal(size=(d, d))
@@ -125,8 +125,8 @@ def test_rotated_tree_blocks_equal_exhaustive_for_any_shape(n, d):
 
 @pytest.mark.parametrize("rule,factor", [("median", 1.0), ("median", 0.7), ("fixed", 0.3)])
 def test_one_call_nw_step_equals_the_step_by_step_path(rule, factor):
-    from estimator.nw import NWSettings, bandwidth, nw_from_distances, nw_tree_step
-    from estimator.selection import NO_GUESS, UPPER2
+    from velheal.estimator.nw import NWSettings, bandwidth, nw_from_distances, nw_tree_step
+    from velheal.estimator.selection import NO_GUESS, UPPER2
 
     rng = np.random.default_rng(3)
     X = rng.normal(size=(3000, 6)) @ rng.normal(size=(6, 6))
@@ -150,7 +150,7 @@ def test_one_call_nw_step_equals_the_step_by_step_path(rule, factor):
 def test_guessed_tree_search_resumes_or_restarts_exactly():
     """A guess that holds fewer than k_max + 1 points resumes the search at the unit ball; one whose side
     buffer overflows restarts without the guess (the 12-D store makes _knn report the overflow)."""
-    from estimator.selection import MODE_SELECT, SIDE, UPPER2, _knn
+    from velheal.estimator.selection import MODE_SELECT, SIDE, UPPER2, _knn
 
     rng = np.random.default_rng(7)
     X = rng.uniform(size=(12000, 12))
@@ -173,7 +173,7 @@ def test_guessed_tree_search_resumes_or_restarts_exactly():
 @pytest.mark.parametrize("m", [1, 2, 63, 64, 65, 401, 1000])
 def test_sort_pairs_orders_by_distance_then_index_with_ties(m):
     """Heapsort below RADIX_MIN, radix sort above: both give the (distance, index) order of np.lexsort."""
-    from estimator.selection import _offer, _sort_pairs
+    from velheal.estimator.selection import _offer, _sort_pairs
 
     rng = np.random.default_rng(m)
     for values in (rng.uniform(0.0, 2.0, m), rng.choice([0.0, 0.25, np.nextafter(0.25, 1.0), 1.0, 3e-300], m)):
@@ -191,7 +191,7 @@ def test_sort_pairs_orders_by_distance_then_index_with_ties(m):
 def test_rotated_tree_splits_identical_points_into_blocks(n_same, n_other):
     """Exactly identical rows have zero spread on every axis; their node must still be cut into one-block
     leaves (a larger leaf was read past its block: wrong answers, then a crash)."""
-    from estimator.selection import MODE_NEIGHBOURS, MODE_SELECT, TREE_LEAF
+    from velheal.estimator.selection import MODE_NEIGHBOURS, MODE_SELECT, TREE_LEAF
 
     rng = np.random.default_rng(n_same + n_other)
     X = np.r_[np.full((n_same, 3), 0.5), rng.normal(size=(n_other, 3))]

@@ -5,8 +5,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from estimator import ReferenceStore, StoreError
-from estimator.store import DATA_FILE, MANIFEST
+from velheal.estimator import ReferenceStore, StoreError
+from velheal.estimator.store import DATA_FILE, MANIFEST
 
 
 def test_store_round_trips_with_the_contract_layout(store, tmp_path):

@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from estimator import KernelEstimator
-from estimator.selection import (
+from velheal.estimator import KernelEstimator
+from velheal.estimator.selection import (
     MODE_NEIGHBOURS,
     MODE_SELECT,
     EllipsoidSelector,

@@ -5,7 +5,7 @@ import pandas as pd
 from hypothesis import given
 from hypothesis import strategies as st
 
-from healing.reference import MAX_ADDED_SHARE, cap_additions
+from velheal.healing.reference import MAX_ADDED_SHARE, cap_additions
 
 
 @given(st.integers(0, 3000), st.integers(1, 5000), st.floats(0.01, 1.0))
@@ -34,14 +34,14 @@ def test_zero_share_means_no_cap():
 
 
 def _clean_log():
-    from models.logio import data_root, read_log
+    from velheal.models.logio import data_root, read_log
 
     return read_log(data_root() / "logs" / "lat2_step_steer_70kph.parquet")
 
 
 def test_sensor_noise_on_store_rows_corrupts_the_features_not_the_truth():
-    from healing.reference import rows_of_frame
-    from models.sensors import SensorNoise
+    from velheal.healing.reference import rows_of_frame
+    from velheal.models.sensors import SensorNoise
 
     test = _clean_log()
     frame = test.frame.iloc[:200]

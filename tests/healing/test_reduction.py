@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from sklearn.neighbors import NearestNeighbors
 
-from healing.reduction import (
+from velheal.healing.reduction import (
     SYNTHETIC_COLUMNS,
     ReductionSettings,
     normalise,

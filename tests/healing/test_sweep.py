@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from healing.sweep import (
+from velheal.healing.sweep import (
     AIT,
     FLICK,
     RUNS_COLUMNS,
@@ -23,7 +23,7 @@ from healing.sweep import (
     run_sweep,
     simulate_batch,
 )
-from models.envelope import envelope, exceedance
+from velheal.models.envelope import envelope, exceedance
 
 # a small grid: 2 flicks + 1 acceleration in turn per friction, 6 runs in 3 batches of 2
 SMALL = SweepSpec(mus=(0.4, 0.8), flick_speeds_kph=(80.0,), flick_limit_ratios=(0.8, 1.3), ait_cross_kph=(60.0,),

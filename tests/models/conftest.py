@@ -2,7 +2,7 @@
 
 import pytest
 
-from models.logio import load_vehicle
+from velheal.models.logio import load_vehicle
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from models import bicycle as bi
-from models.logio import load_vehicle, preset_names
+from velheal.models import bicycle as bi
+from velheal.models.logio import load_vehicle, preset_names
 
 # m 1000 kg, I_z 1000 kg m^2, a = b = 1 m, C_f = C_r = 50 kN/rad: neutral steer, every entry by hand
 HAND = bi.BicycleParams(m=1000.0, iz=1000.0, a=1.0, b=1.0, c_f=50e3, c_r=50e3)

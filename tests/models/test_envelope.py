@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from models import envelope as en
-from models.logio import load_vehicle, preset_names
-from models.vehicle import G
+from velheal.models import envelope as en
+from velheal.models.logio import load_vehicle, preset_names
+from velheal.models.vehicle import G
 
 KPH = 1 / 3.6
 

@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from models.logio import LogError, load_vehicle, read_log, read_sidecar, write_log
-from models.vehicle import Vehicle, VehicleError
+from velheal.models.logio import LogError, load_vehicle, read_log, read_sidecar, write_log
+from velheal.models.vehicle import Vehicle, VehicleError
 
 SIDECAR = """name = "Test car"
 mass_kg = 1500.0

@@ -6,9 +6,9 @@ import pytest
 from profiles import dlc
 from scipy.linalg import expm
 
-from models import observers as ob
-from models import planar
-from models.logio import load_vehicle
+from velheal.models import observers as ob
+from velheal.models import planar
+from velheal.models.logio import load_vehicle
 
 KPH = 1 / 3.6
 T = np.arange(0, 10, 0.025)  # 40 Hz

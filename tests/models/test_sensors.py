@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from models.sensors import MEASURED_COLUMNS, SensorNoise, apply_sensor_noise, encoder_wheel_speed
+from velheal.models.sensors import MEASURED_COLUMNS, SensorNoise, apply_sensor_noise, encoder_wheel_speed
 
 DT = 0.025
 

@@ -4,11 +4,11 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from models import bicycle as bi
-from models import steady_state as ss
-from models.logio import load_vehicle, preset_names
-from models.tire import fiala_lateral
-from models.vehicle import G
+from velheal.models import bicycle as bi
+from velheal.models import steady_state as ss
+from velheal.models.logio import load_vehicle, preset_names
+from velheal.models.tire import fiala_lateral
+from velheal.models.vehicle import G
 
 KPH = 1 / 3.6
 

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.tire import V_REG_MPS, alpha_sl, fiala_combined, fiala_lateral, slips
-from sim.kernel import _fiala
+from velheal.models.tire import V_REG_MPS, alpha_sl, fiala_combined, fiala_lateral, slips
+from velheal.sim.kernel import _fiala
 
 C_ALPHA = 80e3
 C_KAPPA = 100e3

@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from models.logio import LOG_COLUMNS, read_log
-from pipelines import commonroad_logs as cl
+from velheal.models.logio import LOG_COLUMNS, read_log
+from velheal.pipelines import commonroad_logs as cl
 
 LOGS = Path(__file__).resolve().parents[2] / "data" / "logs"
 NAMES = [m.name for m in cl.maneuvers()]

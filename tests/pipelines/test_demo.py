@@ -4,7 +4,7 @@ import re
 
 import pytest
 
-from pipelines.cli import main
+from velheal.pipelines.cli import main
 
 
 @pytest.mark.slow

@@ -8,12 +8,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from estimator import ReferenceStore, evaluate
-from healing.reference import rows_of_frame
-from models.logio import load_vehicle, write_log
-from pipelines.cli import main
-from sim import maneuvers as M
-from sim.simulator import Road, Run, simulate
+from velheal.estimator import ReferenceStore, evaluate
+from velheal.healing.reference import rows_of_frame
+from velheal.models.logio import load_vehicle, write_log
+from velheal.pipelines.cli import main
+from velheal.sim import maneuvers as M
+from velheal.sim.simulator import Road, Run, simulate
 
 
 @pytest.fixture(scope="module")

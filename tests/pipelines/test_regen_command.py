@@ -6,15 +6,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from models.logio import read_log, write_log
-from pipelines.cli import main
-from sim import maneuvers as M
-from sim.simulator import Road, Run, simulate
+from velheal.models.logio import read_log, write_log
+from velheal.pipelines.cli import main
+from velheal.sim import maneuvers as M
+from velheal.sim.simulator import Road, Run, simulate
 
 
 @pytest.fixture(scope="module")
 def logged(tmp_path_factory):
-    from models.logio import load_vehicle
+    from velheal.models.logio import load_vehicle
 
     v = load_vehicle("d_class")
     res = simulate(Run(v, M.lane_change(60, 90.0, double=False), Road.uniform(0.8)))

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from models.logio import load_vehicle, preset_names
-from sim import maneuvers as M
-from sim.simulator import Road, Run, simulate
+from velheal.models.logio import load_vehicle, preset_names
+from velheal.sim import maneuvers as M
+from velheal.sim.simulator import Road, Run, simulate
 
 
 def _logged_profile():

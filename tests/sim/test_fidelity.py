@@ -5,8 +5,8 @@ vy correlation >= 0.95, as medians over the nine logs (every log's figures are i
 import numpy as np
 import pytest
 
-from models.logio import data_root, read_log
-from sim.regen import replay_fidelity
+from velheal.models.logio import data_root, read_log
+from velheal.sim.regen import replay_fidelity
 
 LOGS = sorted(p for p in (data_root() / "logs").glob("*.parquet") if not p.name.endswith("_noisy.parquet"))
 

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from models.logio import load_vehicle
-from sim import maneuvers as M
-from sim.simulator import Road, Run, StopConditions, simulate
+from velheal.models.logio import load_vehicle
+from velheal.sim import maneuvers as M
+from velheal.sim.simulator import Road, Run, StopConditions, simulate
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +97,7 @@ def test_a_run_with_non_finite_input_fails_alone(equinox):
 
 
 def test_a_wheel_spun_beyond_a_logged_tests_range_stops_the_run(equinox):
-    from sim.simulator import DriverSettings
+    from velheal.sim.simulator import DriverSettings
 
     rwd = equinox.replace(drivetrain="rwd", max_drive_accel_g=1.5, power_to_mass_w_per_kg=400.0)
     launch = M.Maneuver("burnout", M.NoSteer(), M.SpeedPoints((0, 0.5, 3), (5, 5, 150)), 20.0)
@@ -145,7 +145,7 @@ def test_normal_loads_sum_to_weight_and_transfer_in_a_turn(equinox):
 
 
 def test_steering_rate_limit_slows_the_road_wheel_angle(equinox):
-    from sim.simulator import DriverSettings
+    from velheal.sim.simulator import DriverSettings
 
     fast = simulate(Run(equinox, M.step_steer(60, 90, 3.0), Road.uniform(0.9)))
     slow = simulate(Run(equinox, M.step_steer(60, 90, 3.0), Road.uniform(0.9),
@@ -157,7 +157,7 @@ def test_steering_rate_limit_slows_the_road_wheel_angle(equinox):
 
 def test_independent_planar_model_agrees_on_a_moderate_double_lane_change(equinox):
     """MuJoCo vy vs the solve_ivp two-track model (models.planar) with the same Fiala tires: 0.05 m/s RMS."""
-    from models.planar import simulate_planar
+    from velheal.models.planar import simulate_planar
 
     res = simulate(Run(equinox, M.lane_change(80, 45.0, double=True), Road.uniform(0.9)))
     f = res.frame
@@ -168,7 +168,7 @@ def test_independent_planar_model_agrees_on_a_moderate_double_lane_change(equino
 
 
 def test_optional_sensor_noise_corrupts_measurements_only_and_is_seeded(equinox):
-    from models.sensors import SensorNoise
+    from velheal.models.sensors import SensorNoise
 
     base = Run(equinox, M.lane_change(80, 45.0), Road.uniform(0.9))
     clean = simulate(base).frame
