@@ -19,7 +19,7 @@ from pathlib import Path
 import pandas as pd
 
 from velheal.estimator import KernelEstimator, ReferenceStore, evaluate
-from velheal.healing.reference import vehicle_constants
+from velheal.healing.constants import vehicle_constants
 from velheal.healing.sweep import limit_swa_deg
 from velheal.models.logio import load_vehicle
 from velheal.models.sensors import SensorNoise

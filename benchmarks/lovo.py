@@ -31,7 +31,8 @@ import pandas as pd
 from velheal.estimator import KernelEstimator, ReferenceStore, evaluate
 from velheal.healing.library import LibrarySpec, library_runs
 from velheal.healing.reduction import ReductionSettings
-from velheal.healing.reference import reduce_rows, rows_of_frame, vehicle_constants
+from velheal.healing.constants import vehicle_constants
+from velheal.healing.reference import reduce_rows, rows_of_frame
 from velheal.models.logio import load_vehicle
 from velheal.models.sensors import SensorNoise, apply_sensor_noise
 from velheal.sim.simulator import simulate

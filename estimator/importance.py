@@ -1,4 +1,4 @@
-"""Min–max normalisation (eq. 3.12), correlation-based feature importance (eqs. 3.10, 3.13) and its bar chart.
+"""Min–max normalisation (eq. 3.12) and correlation-based feature importance (eqs. 3.10, 3.13).
 
 Importance variants (all normalised to sum 1 as eq. 3.13):
 ``pearson``       |rho(x_i, y)|, the thesis;
@@ -8,8 +8,6 @@ Importance variants (all normalised to sum 1 as eq. 3.13):
 """
 
 from __future__ import annotations
-
-from collections.abc import Sequence
 
 import numpy as np
 from scipy.stats import rankdata
@@ -75,27 +73,6 @@ def importance(X: np.ndarray, y: np.ndarray, variant: str = "pearson") -> np.nda
     return score / total if total > 0 else np.full(len(score), 1.0 / len(score))
 
 
-def plot_importances(names: Sequence[str], scores: np.ndarray, *, title: str = "", ylabel: str = "|rho|",
-                     path=None):
-    """Bar chart of per-feature scores like Figures 4.1 and 4.4; saved to ``path`` when given. Returns the figure."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(max(4.0, 0.45 * len(names) + 1.5), 3.2))
-    ax.bar(range(len(names)), np.asarray(scores, dtype=float), color="tab:blue")
-    ax.set_xticks(range(len(names)), list(names), rotation=60, ha="right", fontsize=8)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    if path is not None:
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-    return fig
-
-
 __all__ = [
     "VARIANTS",
     "correlation",
@@ -103,6 +80,5 @@ __all__ = [
     "minmax_bounds",
     "normalise",
     "pearson",
-    "plot_importances",
     "span",
 ]

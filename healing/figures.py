@@ -1,4 +1,4 @@
-"""Figures of the healing package (matplotlib Agg, atomic PNG writes via ``pipelines.figures._save``).
+"""Figures of the healing package (matplotlib Agg, atomic PNG writes by :func:`velheal.plotting.save_figure`).
 
 * ``reduction_figure``: original vs reduced points, vy (kph) against road-wheel angle (deg), with the dense
   region |vy| < 1 kph, |angle| < 1 deg zoomed on the right (thesis fig. 3.1);
@@ -6,13 +6,14 @@
   (red), the front-slip lines (black, eq. 6.3), and the delta = 0 nullclines of the Fiala bicycle model (thesis
   fig. 6.22/6.24);
 * ``acceleration_in_turn_figure``: acceleration-in-turn runs per friction, one colour per steering level,
-  beta–r plane and sideslip against speed (thesis fig. 6.26).
+  beta–r plane and sideslip against speed (thesis fig. 6.26);
+* ``regen_overlay``: a logged test against its regenerations (thesis fig. 6.10).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,7 @@ import pandas as pd
 
 from velheal.models.envelope import boundary, envelope, lines
 from velheal.models.vehicle import Vehicle
-from velheal.pipelines.figures import _save, plt
+from velheal.plotting import plt, save_figure
 
 DEG = 180.0 / math.pi
 KPH_PER_MPS = 3.6
@@ -50,7 +51,7 @@ def reduction_figure(original: pd.DataFrame, reduced: pd.DataFrame, path: str | 
         else:
             ax.set_title(title or "reduction")
     fig.tight_layout()
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def _envelope_overlay(ax, vehicle: Vehicle, vx_mps: float, mu: float, nullclines: bool) -> None:
@@ -98,7 +99,7 @@ def phase_plane_figure(out_dir: str | Path, runs: pd.DataFrame, vehicle: Vehicle
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def acceleration_in_turn_figure(out_dir: str | Path, runs: pd.DataFrame, vehicle: Vehicle, path: str | Path,
@@ -129,7 +130,29 @@ def acceleration_in_turn_figure(out_dir: str | Path, runs: pd.DataFrame, vehicle
             ax.grid(alpha=0.3)
     fig.suptitle(vehicle.name)
     fig.tight_layout()
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
-__all__ = ["acceleration_in_turn_figure", "phase_plane_figure", "reduction_figure"]
+def regen_overlay(original: pd.DataFrame, regenerated: Mapping[str, pd.DataFrame], path: Path,
+                  title: str = "") -> Path:
+    """Original vs regenerated vx, vy, swa, ay, r (like the thesis's Figure 6.10)."""
+    rows = [("vx", "vx (m/s)", 1.0), ("vy", "vy (m/s)", 1.0), ("swa", "swa (deg)", 180 / np.pi),
+            ("ay", "ay (m/s²)", 1.0), ("yaw_rate", "r (deg/s)", 180 / np.pi)]
+    fig, axes = plt.subplots(len(rows), 1, figsize=(9, 11), sharex=True)
+    for ax, (col, label, k) in zip(axes, rows):
+        if col in original:
+            ax.plot(original["t"], original[col] * k, "k", lw=1.4, label="original")
+        for name, f in regenerated.items():
+            if col in f:
+                ax.plot(f["t"], f[col] * k, lw=0.9, label=name)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8, ncol=3)
+    axes[-1].set_xlabel("t (s)")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+__all__ = ["acceleration_in_turn_figure", "phase_plane_figure", "reduction_figure", "regen_overlay"]

@@ -21,23 +21,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from velheal.estimator.features import VehicleConstants
 from velheal.estimator.store import TARGETS, ReferenceStore, file_sha256
 from velheal.models.logio import LogError, LoggedTest, read_log, read_sidecar, sidecar_path
 from velheal.models.sensors import SensorNoise, apply_sensor_noise
 from velheal.models.vehicle import Vehicle
 from velheal.sim.simulator import Run, simulate
 
+from .constants import vehicle_constants
 from .library import LibrarySpec, library_runs
 from .reduction import ReductionSettings, reduce
 
 HEAL_MODES = ("separate", "thesis")
 BATCH = 8
-
-
-def vehicle_constants(vehicle: Vehicle) -> VehicleConstants:
-    """The estimator's view of a vehicle: its eight sidecar numbers."""
-    return VehicleConstants.from_mapping(vehicle.sidecar())
 
 
 def noise_seed(test: str, seed: int) -> int:
@@ -242,5 +237,4 @@ __all__ = [
     "heal",
     "reduce_rows",
     "rows_of_frame",
-    "vehicle_constants",
 ]

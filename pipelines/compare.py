@@ -19,10 +19,11 @@ import numpy as np
 import pandas as pd
 
 from velheal.estimator import ReferenceStore
+from velheal.estimator.figures import estimation_panels, worst_point_distribution
+from velheal.healing.constants import vehicle_constants
 from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
 
 from .estimate import fitted_estimator, metrics_of, run_estimation, write_estimate
-from .figures import estimation_panels, worst_point_distribution
 
 METRIC_COLUMNS = ("log", "method", "reference", "target", "n_points", "total_s", "per_point_ms", "rmse", "r2",
                   "max_abs_err", "coverage", "beta_rmse_deg")
@@ -100,7 +101,8 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
                                     title=f"{test.name}: {method.upper()} on {ref_name}, {target}")
             figures.append((f"{test.name} — {method} — {ref_name}", str(fig.relative_to(out))))
             if store is not None:
-                worst = worst_point_distribution(test, res, est, store, out / "figures" / f"{tag}__worst.png")
+                worst = worst_point_distribution(test, res, est, store, vehicle_constants(test.vehicle),
+                                                 out / "figures" / f"{tag}__worst.png")
                 if worst is not None:
                     figures.append((f"{test.name} — {method} — {ref_name}: reference points at the worst estimate",
                                     str(worst.relative_to(out))))

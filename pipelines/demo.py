@@ -21,11 +21,11 @@ from pathlib import Path
 
 import pandas as pd
 
+from velheal.healing.figures import regen_overlay
 from velheal.healing.reference import build_reference, heal
 from velheal.models.logio import data_root, read_log, write_log
 
 from .compare import compare, format_table, load_inputs
-from .figures import regen_overlay
 from .regen import regenerate
 
 LATERAL = ("lat1_dlc_85kph_dry", "lat2_step_steer_70kph", "lat3_low_speed_step_steer_wet",
@@ -129,7 +129,7 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
 def importance_figures(store_path: Path, figures: Path) -> None:
     """Pearson |rho| of each feature with its target in the base store (thesis Figures 4.1 and 4.4)."""
     from velheal.estimator import ReferenceStore
-    from velheal.estimator.importance import plot_importances
+    from velheal.estimator.figures import plot_importances
 
     store = ReferenceStore.load(store_path)
     for name in ("thesis_vx", "thesis_vy", "kinematic_vy"):

@@ -19,7 +19,7 @@ import pandas as pd
 
 from velheal.estimator import KernelEstimator, ReferenceStore, evaluate
 from velheal.estimator.core import OUTPUT_COLUMNS
-from velheal.healing.reference import vehicle_constants
+from velheal.healing.constants import vehicle_constants
 from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest
 from velheal.models.observers import BicycleKalmanFilter, WheelSpeedVx
 

@@ -18,7 +18,6 @@ Array layouts (n_veh vehicles, 4 corners FL, FR, RL, RR):
 from __future__ import annotations
 
 import math
-import os
 
 import llvmlite.binding as llvm
 import mujoco
@@ -27,9 +26,11 @@ import numba
 from velheal.models.tire import V_REG_MPS
 from velheal.models.vehicle import PKY2
 
+from .mujoco_library import mujoco_library
+
 # mj_step1 / mj_step2 are called from compiled code as external symbols of the MuJoCo library the Python
 # bindings loaded; declared (not ctypes objects) so that numba can cache the compiled loop on disk.
-llvm.load_library_permanently(os.path.join(os.path.dirname(mujoco.__file__), f"libmujoco.so.{mujoco.__version__}"))
+llvm.load_library_permanently(mujoco_library())
 _STEP_SIG = numba.types.void(numba.types.uintp, numba.types.uintp)
 _mj_step1 = numba.types.ExternalFunction("mj_step1", _STEP_SIG)
 _mj_step2 = numba.types.ExternalFunction("mj_step2", _STEP_SIG)

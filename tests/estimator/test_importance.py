@@ -1,6 +1,7 @@
 import numpy as np
 
-from velheal.estimator.importance import importance, normalise, plot_importances
+from velheal.estimator.figures import plot_importances
+from velheal.estimator.importance import importance, normalise
 
 
 def test_normalisation_maps_the_range_onto_unit_interval():

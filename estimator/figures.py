@@ -1,48 +1,22 @@
-"""Figures of the thesis's kind, drawn with matplotlib (Agg) into PNG files."""
+"""Figures of the estimator's data (matplotlib Agg, atomic PNG writes by :func:`velheal.plotting.save_figure`).
+
+* ``estimation_panels``: counts in the ellipsoid and used, truth vs estimate with the GPR band, error (thesis
+  figs. 5.2, 6.2, 6.5);
+* ``worst_point_distribution``: the reference points selected for the worst estimate (figs. 6.3, 6.4);
+* ``plot_importances``: per-feature importances (figs. 4.1, 4.4).
+"""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
-import pandas as pd
 
+from velheal.plotting import plt, save_figure
 
-def _save(fig, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110, metadata={"Software": None})
-    plt.close(fig)
-    tmp.replace(path)
-    return path
-
-
-def regen_overlay(original: pd.DataFrame, regenerated: Mapping[str, pd.DataFrame], path: Path,
-                  title: str = "") -> Path:
-    """Original vs regenerated vx, vy, swa, ay, r (like the thesis's Figure 6.10)."""
-    rows = [("vx", "vx (m/s)", 1.0), ("vy", "vy (m/s)", 1.0), ("swa", "swa (deg)", 180 / np.pi),
-            ("ay", "ay (m/s²)", 1.0), ("yaw_rate", "r (deg/s)", 180 / np.pi)]
-    fig, axes = plt.subplots(len(rows), 1, figsize=(9, 11), sharex=True)
-    for ax, (col, label, k) in zip(axes, rows):
-        if col in original:
-            ax.plot(original["t"], original[col] * k, "k", lw=1.4, label="original")
-        for name, f in regenerated.items():
-            if col in f:
-                ax.plot(f["t"], f[col] * k, lw=0.9, label=name)
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", fontsize=8, ncol=3)
-    axes[-1].set_xlabel("t (s)")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return _save(fig, path)
+from .features import VehicleConstants
 
 
 def estimation_panels(test, estimation, path: Path, title: str = "") -> Path:
@@ -80,14 +54,15 @@ def estimation_panels(test, estimation, path: Path, title: str = "") -> Path:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
-def worst_point_distribution(test, estimation, estimator, store, path: Path) -> Path | None:
+def worst_point_distribution(test, estimation, estimator, store, vehicle: VehicleConstants,
+                             path: Path) -> Path | None:
     """Box plots and histograms of the normalised features of the reference points selected for the estimate
-    with the largest error (Figures 6.3 and 6.4); the test point is marked in red."""
-    from velheal.healing.reference import vehicle_constants
-
+    with the largest error (Figures 6.3 and 6.4); the test point is marked in red. ``test``: a logged test
+    (``.frame`` with the target), ``estimation``: its estimate (``.frame``, ``.target``), ``vehicle``: the
+    constants the estimate was run with."""
     if estimation.target not in test.frame:
         return None
     err = np.abs(estimation.frame["estimate"].to_numpy(float) - test.frame[estimation.target].to_numpy(float))
@@ -95,7 +70,7 @@ def worst_point_distribution(test, estimation, estimator, store, path: Path) -> 
     if not np.isfinite(err).any():
         return None
     k = int(np.nanargmax(err))
-    stream = estimator.stream(vehicle_constants(test.vehicle))
+    stream = estimator.stream(vehicle)
     frame = test.frame
     for i in range(k + 1):
         stream.step(frame.iloc[i].to_dict())
@@ -138,4 +113,22 @@ def worst_point_distribution(test, estimation, estimator, store, path: Path) -> 
         a.set_title(names[j], fontsize=7)
         a.tick_params(labelsize=6)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
+
+
+def plot_importances(names: Sequence[str], scores: np.ndarray, *, title: str = "", ylabel: str = "|rho|",
+                     path=None):
+    """Bar chart of per-feature scores like Figures 4.1 and 4.4; saved to ``path`` when given. Returns the figure."""
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.45 * len(names) + 1.5), 3.2))
+    ax.bar(range(len(names)), np.asarray(scores, dtype=float), color="tab:blue")
+    ax.set_xticks(range(len(names)), list(names), rotation=60, ha="right", fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    if path is not None:
+        save_figure(fig, path)
+    return fig
+
+
+__all__ = ["estimation_panels", "plot_importances", "worst_point_distribution"]
