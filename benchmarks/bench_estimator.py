@@ -20,7 +20,7 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
 from velheal.estimator import KernelEstimator, ReferenceStore, compute_features
-from velheal.estimator.synthetic import THESIS_VEHICLES, maneuver_library
+from tools.synthetic import THESIS_VEHICLES, maneuver_library
 
 STORE_ROWS = 40_000
 SEED = 0

@@ -10,7 +10,8 @@ import time
 
 import numpy as np
 
-from velheal.healing.reduction import SYNTHETIC_COLUMNS, ReductionSettings, normalise, reduce, synthetic_features
+from tools.reduction_data import SYNTHETIC_COLUMNS, synthetic_features
+from velheal.healing.reduction import ReductionSettings, normalise, reduce
 
 TARGET_S = 30.0
 

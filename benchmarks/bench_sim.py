@@ -16,7 +16,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 
 from velheal.models.logio import load_vehicle, preset_names
-from velheal.models.planar import simulate_planar
+from tools.planar import simulate_planar
 from velheal.sim import maneuvers as M
 from velheal.sim.simulator import PHYSICS_DT_S, Road, Run, StopConditions, simulate
 

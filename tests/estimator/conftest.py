@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from velheal.estimator import ReferenceStore
-from velheal.estimator.synthetic import THESIS_VEHICLES, simulate, steering
+from tools.synthetic import THESIS_VEHICLES, simulate, steering
 
 REF_VEHICLES = ("D-class", "Chevrolet Equinox")
 HELD_OUT = "C-class"

@@ -14,7 +14,7 @@ from velheal.estimator.features import (
     compute_features,
     get_feature_set,
 )
-from velheal.estimator.synthetic import THESIS_VEHICLES, simulate, steering
+from tools.synthetic import THESIS_VEHICLES, simulate, steering
 
 V = VehicleConstants(1500.0, 2500.0, 0.3, 1.2, 1.6, 1.5, 16.0, "test car")
 

@@ -4,14 +4,8 @@ import numpy as np
 import pytest
 from sklearn.neighbors import NearestNeighbors
 
-from velheal.healing.reduction import (
-    SYNTHETIC_COLUMNS,
-    ReductionSettings,
-    normalise,
-    reduce,
-    reduce_frame,
-    synthetic_features,
-)
+from tools.reduction_data import SYNTHETIC_COLUMNS, synthetic_features
+from velheal.healing.reduction import ReductionSettings, normalise, reduce, reduce_frame
 
 N_ROWS = 20_000  # above 2000: the thesis's k = 50 rule
 

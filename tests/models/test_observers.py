@@ -7,7 +7,7 @@ from profiles import dlc
 from scipy.linalg import expm
 
 from velheal.models import observers as ob
-from velheal.models import planar
+from tools import planar
 from velheal.models.logio import load_vehicle
 
 KPH = 1 / 3.6

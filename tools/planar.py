@@ -37,8 +37,8 @@ import numpy as np
 import pandas as pd
 from scipy.integrate import solve_ivp
 
-from .tire import fiala_lateral, slips
-from .vehicle import Vehicle, cornering_stiffness
+from velheal.models.tire import fiala_lateral, slips
+from velheal.models.vehicle import Vehicle, cornering_stiffness
 
 LOAD_ITER_TOL = 1e-9  # m/s^2, quasi-static load fixed point
 LOAD_ITER_MAX = 50

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 
 from velheal.models.logio import LOG_COLUMNS, read_log
-from velheal.pipelines import commonroad_logs as cl
+from tools import commonroad_logs as cl
 
 LOGS = Path(__file__).resolve().parents[2] / "data" / "logs"
 NAMES = [m.name for m in cl.maneuvers()]

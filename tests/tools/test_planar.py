@@ -5,7 +5,7 @@ import pytest
 from profiles import dlc
 
 from velheal.models import bicycle as bi
-from velheal.models import planar
+from tools import planar
 from velheal.models.vehicle import G
 
 KPH = 1 / 3.6

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from .features import DT_S, G_MPS2, VehicleConstants
+from velheal.estimator.features import DT_S, G_MPS2, VehicleConstants
 
 # Table 6.1 of the thesis.
 THESIS_VEHICLES = {

@@ -5,7 +5,7 @@ types (longitudinal tests 1-3, lateral tests 1-6) on vehicles 1-3 of ``commonroa
 licence): a 29-state multi-body model with Pacejka magic-formula tyres that shares no code or tyre model with
 our simulator.
 
-    .venv/bin/python -m pipelines.commonroad_logs --out data/logs
+    .venv/bin/python -m tools.commonroad_logs --out data/logs        # from the repository root
 
 writes ``<name>.parquet`` (clean sensors) and ``<name>_noisy.parquet`` (``models.sensors`` noise, seeded),
 each with its ``.vehicle.toml``. The package is an optional extra (``pip install .[logs]``) imported only
@@ -443,7 +443,7 @@ def write_maneuver(m: Maneuver, out_dir: Path, noise: SensorNoise) -> tuple[Path
     seed = noise_seed(m.name)
     noisy = _round_frame(apply_sensor_noise(clean, noise, seed, wheel_radius_m=vehicle.wheel_radius_m))
     source = {
-        "generator": "pipelines.commonroad_logs",
+        "generator": "tools.commonroad_logs",
         "model": f"commonroad-vehicle-models {ver}, multi-body model (vehicle_dynamics_mb), BSD licence",
         "commonroad_vehicle_id": m.vehicle_id,
         "integration": "fixed-step RK4 at 1 kHz, sampled at 40 Hz",
@@ -511,7 +511,7 @@ def generate(out_dir: str | Path, names: Sequence[str] | None = None, noise: Sen
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m pipelines.commonroad_logs",
+        prog="python -m tools.commonroad_logs",
         description="Generate the independent logged tests (clean and noisy) with the CommonRoad multi-body "
                     "model.")
     parser.add_argument("--out", required=True, help="output folder (e.g. data/logs)")
