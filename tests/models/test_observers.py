@@ -3,7 +3,7 @@
 import numpy as np
 import pandas as pd
 import pytest
-from profiles import dlc
+from tools.profiles import dlc
 from scipy.linalg import expm
 
 from velheal.models import observers as ob

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from profiles import dlc
+from tools.profiles import dlc
 
 from velheal.models import bicycle as bi
 from tools import planar

@@ -1,4 +1,4 @@
-"""Input profiles shared by the model tests."""
+"""Steering input profiles shared by the model tests and the planar-model tests."""
 
 import numpy as np
 
