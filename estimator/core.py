@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from typing import NamedTuple
@@ -36,7 +37,10 @@ CONFIGS = ("default", "thesis")
 SPEED_SOURCES = ("estimate", "log")
 PREV_MODES = ("recursive", "teacher")
 GUARDS = ("nw_feedback", "clip_rate", "none")
-OUTPUT_COLUMNS = ("t", "estimate", "lower", "upper", "n_ellipsoid", "n_used", "valid", "extrapolating")
+OUTPUT_COLUMNS = ("t", "estimate", "lower", "upper", "n_ellipsoid", "n_used", "valid", "extrapolating", "reason")
+REASON_INPUT_MISSING = "input: a channel is missing or not a number"
+REASON_INPUT_NON_FINITE = "input: a channel is not finite"
+REASON_CHOLESKY = "gpr: Cholesky factorisation failed, estimate is the neighbours' mean"
 SAMPLE_COLUMNS = ("swa", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "ax", "ay", "yaw_rate")
 
 
@@ -79,8 +83,10 @@ def preset(target: str, method: str, config: str) -> tuple[EstimatorSettings, Se
 
 
 class StepResult(NamedTuple):
-    """One estimate. ``lower``/``upper`` bound the 95 % interval (GPR; NaN for NW). A named tuple: immutable,
-    and built in a third of a frozen dataclass's time (0.7 vs 2.5 µs, once per 40 Hz step)."""
+    """One estimate. ``lower``/``upper`` bound the 95 % interval (GPR; NaN for NW); ``valid`` False with the
+    ``reason`` when the sample could not be estimated (the last valid estimate is held) or the estimate is a
+    fallback; ``reason`` is empty for a valid estimate. A named tuple: immutable, and built in a third of a
+    frozen dataclass's time (0.7 vs 2.5 µs, once per 40 Hz step)."""
 
     t: float
     estimate: float
@@ -90,6 +96,7 @@ class StepResult(NamedTuple):
     n_used: int
     valid: bool
     extrapolating: bool
+    reason: str = ""
 
 
 class KernelEstimator:
@@ -184,7 +191,8 @@ class KernelEstimator:
     def predict(self, df: pd.DataFrame, vehicle: VehicleConstants) -> pd.DataFrame:
         """Estimate every row of a logged test: DataFrame with :data:`OUTPUT_COLUMNS` (one row per sample).
 
-        ``frame.attrs['elapsed_s']`` holds the total estimation time.
+        ``frame.attrs['elapsed_s']`` holds the total estimation time, ``frame.attrs['failures']`` the count of
+        invalid samples by reason (:attr:`EstimatorStream.failures`).
         """
         self._check_fitted()
         need = ["t", *SAMPLE_COLUMNS]
@@ -204,6 +212,7 @@ class KernelEstimator:
         out = pd.DataFrame(rows, columns=list(OUTPUT_COLUMNS))
         out = out.astype({"n_ellipsoid": np.int64, "n_used": np.int64, "valid": bool, "extrapolating": bool})
         out.attrs["elapsed_s"] = elapsed
+        out.attrs["failures"] = dict(stream.failures)
         return out
 
 
@@ -218,8 +227,8 @@ class KernelEstimator:
 class EstimatorStream:
     """Streaming twin of :meth:`KernelEstimator.predict`; keeps its own feature history and previous output.
 
-    Selection goes through a :class:`~estimator.selection.StreamSelector` (``selector``; exact, faster on a
-    trajectory). ``step`` never raises: a sample with a missing or non-finite channel gives ``valid=False``, holds the last
+    Selection goes through a :class:`~estimator.selection.StreamSelector` (``selector``; exact, warm-started
+    along a trajectory); NW runs the whole estimate in one numba call (:func:`~estimator.nw.nw_tree_step`). ``step`` never raises: a sample with a missing or non-finite channel gives ``valid=False``, holds the last
     valid estimate (NaN before the first) and is not entered into the history; the next good sample recovers.
     """
 
@@ -232,10 +241,10 @@ class EstimatorStream:
         self._teacher = est.settings.prev_mode == "teacher" and est.feature_set.uses_prev
         self._needs_vx = self._uses_u and est.settings.speed == "log"
         self._lo, self._hi = est.lo_, est.hi_
-        self.selector = StreamSelector(est.selector_, est.selection.stream_search)
-        self._nw_fast = None  # the arguments of the one-call NW step (nw_tree_step) when it applies
-        tree = est.selector_.rotated() if est.method == "nw" and self.selector.search == "tree" else None
-        if tree is not None:
+        self.selector = StreamSelector(est.selector_)
+        self._nw_fast = None  # the arguments of the one-call NW step (nw_tree_step)
+        if est.method == "nw":
+            tree = est.selector_.rotated()
             self._nw_fast = (np.ascontiguousarray(self._lo, dtype=float), np.ascontiguousarray(self._hi, dtype=float),
                              est.selector_.lo, est.selector_.scale, tree.arrays, est.y_, int(est.selection.k_min),
                              int(est.selection.k_max))
@@ -247,6 +256,7 @@ class EstimatorStream:
         self._last_true: float | None = None
         self._last = StepResult(math.nan, math.nan, math.nan, math.nan, 0, 0, False, False)
         self.last_features: np.ndarray | None = None
+        self.failures: Counter[str] = Counter()
 
     def step(self, sample: Mapping[str, float]) -> StepResult:
         t = math.nan
@@ -255,16 +265,23 @@ class EstimatorStream:
             raw = [float(sample[c]) for c in SAMPLE_COLUMNS]
             vx = float(sample["vx"]) if self._needs_vx else 0.0
             truth = float(sample[self.est.target]) if self._teacher else 0.0
-            ok = all(map(math.isfinite, raw)) and math.isfinite(vx) and math.isfinite(truth)
         except (KeyError, TypeError, ValueError, AttributeError):
-            ok = False
-        if ok:
-            try:
-                return self._step(t, raw, vx, truth)
-            except Exception:  # a numerical failure must not stop a 40 Hz loop
-                pass
+            return self._invalid(t, REASON_INPUT_MISSING)
+        if not (all(map(math.isfinite, raw)) and math.isfinite(vx) and math.isfinite(truth)):
+            return self._invalid(t, REASON_INPUT_NON_FINITE)
+        try:
+            result = self._step(t, raw, vx, truth)
+        except Exception as exc:  # a numerical failure must not stop a 40 Hz loop: counted and flagged
+            return self._invalid(t, f"{type(exc).__name__}: {exc}")
+        if not result.valid:
+            self.failures[result.reason] += 1
+        return result
+
+    def _invalid(self, t: float, reason: str) -> StepResult:
+        """The held last valid estimate, flagged invalid with ``reason`` (counted in :attr:`failures`)."""
+        self.failures[reason] += 1
         held = self._last
-        return StepResult(t, held.estimate, held.lower, held.upper, 0, 0, False, False)
+        return StepResult(t, held.estimate, held.lower, held.upper, 0, 0, False, False, reason)
 
     def _step(self, t: float, raw: list, vx: float, truth: float) -> StepResult:
         if self._uses_u:
@@ -272,10 +289,10 @@ class EstimatorStream:
             if speed is not None:
                 if speed._needs_vx or speed._teacher:
                     sub = speed.step({"t": t, **dict(zip(SAMPLE_COLUMNS, raw))})
-                    if not sub.valid:
-                        raise FloatingPointError("speed estimate invalid")
                 else:  # what speed.step does with a sample already checked, failures raising here
                     sub = speed._step(t, raw, 0.0, 0.0)
+                if not sub.valid:
+                    raise FloatingPointError(f"speed estimate invalid ({sub.reason})")
                 u = sub.estimate
             else:
                 u = vx
@@ -290,13 +307,14 @@ class EstimatorStream:
         result = self._estimate(x, t)
         self._feed(result.estimate)
         self._last_true = truth
-        self._last = result
+        if result.valid:
+            self._last = result
         return result
 
     def _estimate(self, x: np.ndarray, t: float) -> StepResult:
         est = self.est
         fast = self._nw_fast
-        if fast is not None:  # nw_tree_step: the same floats as the path below, in one call
+        if fast is not None:  # NW: selection, bandwidth and kernel mean in one numba call
             stream = self.selector
             value, n_ell, n_used, extrapolating, dcap2, finite = nw_tree_step(
                 x, *fast, stream.next_guess(), est.nw.bandwidth_rule == "median", float(est.nw.bandwidth_factor))
@@ -311,25 +329,20 @@ class EstimatorStream:
             return StepResult(t, value, math.nan, math.nan, n_ell, n_used, True, extrapolating)
         extrapolating = bool((x < self._lo).any() or (x > self._hi).any())
         z = est.selector_.scaled(x)
-        lower = upper = math.nan
-        if est.method == "nw":
-            d, idx, n_ell = self.selector.select(z, est.selection.k_min, est.selection.k_max, est.selection.exact_count)
-            value = nw_from_distances(d, est.y_[idx], bandwidth(d, est.nw))
-        else:
-            d, idx, n_ell = self.selector.neighbours(z, est.gpr.n_neighbours, est.selection.k_max,
-                                                     est.selection.exact_count)
-            yk = est.y_[idx]
-            value, var, _theta = gpr_predict(est.selector_.Z[idx], yk, z, est.theta_,
-                                             est.gpr.hyperparameters == "per_estimate", est.gpr.max_iter)
-            if self._nw_feedback:
-                self._feedback = nw_from_distances(d, yk, bandwidth(d, est.nw))
-            if est.gpr.interval == "honest":
-                var += _interval_inflation(est, d, idx, var)
-            half = Z95 * math.sqrt(var)
-            lower, upper = value - half, value + half
+        d, idx, n_ell = self.selector.neighbours(z, est.gpr.n_neighbours, est.selection.k_max,
+                                                 est.selection.exact_count)
+        yk = est.y_[idx]
+        value, var, _theta, factored = gpr_predict(est.selector_.Z[idx], yk, z, est.theta_,
+                                                   est.gpr.hyperparameters == "per_estimate", est.gpr.max_iter)
+        if self._nw_feedback:
+            self._feedback = nw_from_distances(d, yk, bandwidth(d, est.nw))
+        if est.gpr.interval == "honest":
+            var += _interval_inflation(est, d, idx, var)
+        half = Z95 * math.sqrt(var)
         if not math.isfinite(value):
             raise FloatingPointError("non-finite estimate")
-        return StepResult(t, float(value), lower, upper, int(n_ell), len(idx), True, extrapolating)
+        return StepResult(t, float(value), value - half, value + half, int(n_ell), len(idx), factored,
+                          extrapolating, "" if factored else REASON_CHOLESKY)
 
     def _feed(self, value: float) -> None:
         if not self._guard:
@@ -362,6 +375,7 @@ __all__ = [
     "CONFIGS",
     "METHODS",
     "OUTPUT_COLUMNS",
+    "REASON_CHOLESKY",
     "EstimatorSettings",
     "EstimatorStream",
     "KernelEstimator",

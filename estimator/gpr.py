@@ -239,7 +239,9 @@ def initial_hyperparameters(Z: np.ndarray, y: np.ndarray) -> tuple:
 
 @numba.njit(cache=True)
 def gpr_predict(Z: np.ndarray, y: np.ndarray, zq: np.ndarray, p: np.ndarray, fit: bool, max_iter: int) -> tuple:
-    """Mean, observation variance, fitted log-hyperparameters (ell, sf, sn) at zq from neighbours Z, y.
+    """Mean, observation variance, fitted log-hyperparameters (ell, sf, sn) at zq from neighbours Z, y, and
+    whether the kernel matrix was factorised: when its Cholesky factorisation fails the answer is the
+    neighbours' mean and variance, flagged False (the caller marks the estimate invalid).
 
     Z: (k, d) scaled inputs; y: (k,); zq: (d,); p: log-hyperparameters used when ``fit`` is False.
     """
@@ -251,14 +253,14 @@ def gpr_predict(Z: np.ndarray, y: np.ndarray, zq: np.ndarray, p: np.ndarray, fit
     D2 = _sqdist(Zc)
     if fit:
         if y.std() <= 1e-12 * (1.0 + abs(y.mean())):
-            return y.mean(), 0.0, p
+            return y.mean(), 0.0, p, True
         p0, lo, hi = initial_hyperparameters(Zc, y)
         D2s = D2.reshape((1, k, k))
         ys = y.reshape((1, k))
         p = _minimise(D2s, ys, p0, lo, hi, max_iter)
     _Kf, L, ok, a1, beta, alpha = _factor(D2, y, p)
     if not ok:
-        return y.mean(), y.var(), p
+        return y.mean(), y.var(), p, False
     ell2 = math.exp(2.0 * p[0])
     sf2 = math.exp(2.0 * p[1])
     sn2 = math.exp(2.0 * p[2])
@@ -272,7 +274,7 @@ def gpr_predict(Z: np.ndarray, y: np.ndarray, zq: np.ndarray, p: np.ndarray, fit
     v = _solve_lower(L, ks)
     u = 1.0 - a1 @ ks
     var = sf2 - v @ v + u * u / a1.sum() + sn2
-    return mean, max(var, sn2), p
+    return mean, max(var, sn2), p, True
 
 
 def fit_global_hyperparameters(Zs: np.ndarray, ys: np.ndarray, max_iter: int = 100) -> np.ndarray:

@@ -57,10 +57,6 @@ def bandwidth(d: np.ndarray, settings: NWSettings) -> float:
     return max(h, H_FLOOR)
 
 
-def nw_estimate(d: np.ndarray, y: np.ndarray, settings: NWSettings) -> float:
-    return nw_from_distances(d, y, bandwidth(d, settings))
-
-
 @numba.njit(cache=True)
 def nw_tree_step(x, lo, hi, slo, scale, tree, y, k_min, k_max, guess, median, factor):
     """One streaming NW estimate in a single call, the same floats as the step by step path: extrapolation
@@ -81,9 +77,7 @@ def nw_tree_step(x, lo, hi, slo, scale, tree, y, k_min, k_max, guess, median, fa
             finite = False
     if not finite:
         return math.nan, 0, 0, extrapolating, -1.0, False
-    blocks, perm, child, start, end, box, c, V, tol = tree
-    idx, d2, n_ell, dcap2 = _tree_query(blocks, perm, child, start, end, box, c, V, tol, z, MODE_SELECT, k_min,
-                                        k_max, guess)
+    idx, d2, n_ell, dcap2 = _tree_query(tree, z, MODE_SELECT, k_min, k_max, guess)
     k = idx.shape[0]
     dist = np.sqrt(d2)
     h = factor * dist[k // 2] if median else factor
@@ -94,4 +88,4 @@ def nw_tree_step(x, lo, hi, slo, scale, tree, y, k_min, k_max, guess, median, fa
     return nw_from_distances(dist, yk, h), n_ell, k, extrapolating, dcap2, True
 
 
-__all__ = ["BANDWIDTH_RULES", "NWSettings", "bandwidth", "nw_estimate", "nw_from_distances", "nw_tree_step"]
+__all__ = ["BANDWIDTH_RULES", "NWSettings", "bandwidth", "nw_from_distances", "nw_tree_step"]

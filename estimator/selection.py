@@ -18,21 +18,19 @@ included; the final 401 are radix sorted (:func:`_sort_pairs`). scipy's tree rem
 :func:`estimator.nw.nw_tree_step` runs a whole streaming NW estimate (scaling, this query, the kernel mean) in
 one numba call.
 
-:class:`StreamSelector` is an optional streaming path (``stream_search='radius'``; same answers, to the last
-bit; on the 40 000-row benchmark store it is slower than the rotated tree, which stays the default):
-a radius search in a numba k-d tree in the original axes (:func:`build_kdtree`, :func:`_radius`) that returns
-every point closer than rho, then :func:`_choose`. rho is first guessed from the previous query's k-th distance
-(any rho gives the exact answer when the points found inside it certify it), then the triangle-inequality bound
-d_k(previous) + |z - z_previous| (which holds at least k points), the unit ball, or doubled.
-(A candidate cache around an earlier query point, certified by the same inequality, was measured first and
-lost: 40 Hz samples move about half an ellipsoid radius per step in 15 scaled dimensions, while the radius of
-the M nearest grows only as M^(1/15); its hit rate was 40 % at M = 1536.)
+:class:`StreamSelector` is the streaming front of the same tree: it remembers the previous answer and
+passes a first search radius for the next query (:meth:`StreamSelector.next_guess`), which changes the speed
+only, never a result. (Measured and dropped: a warm-started radius search in a k-d tree in the original axes,
+4.5x slower than the rotated tree on the 40 000-row benchmark store; a candidate cache around an earlier
+query point, certified by the triangle inequality, hit 40 % at M = 1536: 40 Hz samples move about half an
+ellipsoid radius per step in 15 scaled dimensions, while the radius of the M nearest grows only as M^(1/15).)
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -42,7 +40,6 @@ from .importance import VARIANTS, span
 
 RADIUS_RULES = ("inverse_square", "square", "inverse", "uniform")
 F_FLOOR = 1e-6
-STREAM_SEARCHES = ("radius", "tree")
 
 
 @dataclass(frozen=True)
@@ -52,10 +49,7 @@ class SelectionSettings:
     ``auto_count`` other store points (seeded probe of ``auto_probes`` points). ``importance``: a variant of
     :mod:`estimator.importance`. Fewer than ``k_min`` points inside -> the ``k_min`` nearest; more than ``k_max``
     -> the ``k_max`` nearest. ``n_ellipsoid`` is exact up to ``k_max``; above it is reported as ``k_max + 1``
-    ("more than k_max") unless ``exact_count`` (one more tree query, slow for large ellipsoids). ``stream_search``:
-    ``tree`` (every estimate queries the :class:`RotatedTree`; faster on the benchmark) or ``radius`` (the
-    warm-started numba radius search of :class:`StreamSelector`);
-    it changes speed only, never a result."""
+    ("more than k_max") unless ``exact_count`` (one more tree query, slow for large ellipsoids)."""
 
     r0: float | str = 0.015
     radius_rule: str = "inverse_square"
@@ -66,7 +60,6 @@ class SelectionSettings:
     auto_count: int = 100
     auto_probes: int = 500
     seed: int = 0
-    stream_search: str = "tree"
 
     def __post_init__(self) -> None:
         if not (self.r0 == "auto" or (isinstance(self.r0, (int, float)) and self.r0 > 0)):
@@ -77,9 +70,6 @@ class SelectionSettings:
             raise ValueError(f"SelectionSettings: radius_rule must be one of {RADIUS_RULES}, got {self.radius_rule!r}")
         if self.importance not in VARIANTS:
             raise ValueError(f"SelectionSettings: importance must be one of {VARIANTS}, got {self.importance!r}")
-        if self.stream_search not in STREAM_SEARCHES:
-            raise ValueError(f"SelectionSettings: stream_search must be one of {STREAM_SEARCHES}, "
-                             f"got {self.stream_search!r}")
         if not 1 <= self.k_min <= self.k_max:
             raise ValueError(f"SelectionSettings: need 1 <= k_min <= k_max, got {self.k_min}, {self.k_max}")
 
@@ -87,10 +77,7 @@ class SelectionSettings:
 UPPER = float(np.nextafter(1.0, 2.0))  # cKDTree's distance_upper_bound is strict; the ellipsoid includes its surface
 UPPER2 = UPPER * UPPER  # cKDTree compares squared distances with the squared bound
 MODE_SELECT, MODE_NEIGHBOURS = 0, 1
-UNIT_RHO = 1.0 + 2e-9  # search radius that certifies the ellipsoid count ...
-UNIT_MARGIN = 1.0 + 1e-9  # ... which needs a certified radius of at least this
-GUESS = 1.2  # first search radius of a stream query, relative to the previous query's k-th distance
-SLACK = 1e-9  # relative slack on pruning bounds (float rounding of distances is ~1e-16 relative)
+UNIT_MARGIN = 1.0 + 1e-9  # a candidate set certifies the ellipsoid count when it holds every point this close
 
 
 def radii(F: np.ndarray, r0: float, rule: str = "inverse_square") -> np.ndarray:
@@ -208,94 +195,6 @@ def _choose(d2: np.ndarray, idx: np.ndarray, rho: float, mode: int, k_a: int, k_
     return sub_i[sel], sub_d[sel], n_ell, True, dcap2
 
 
-LEAF_SIZE = 24
-
-
-def build_kdtree(Z: np.ndarray, leaf_size: int = LEAF_SIZE):
-    """A k-d tree for :func:`_radius`: (Zp, perm, child, start, end, box_lo, box_hi).
-
-    Points are reordered (``Zp = Z[perm]``) so that every node is a contiguous range start:end; a node splits
-    at the median of its widest axis; ``child[node]`` is its left child (the right one is child + 1), -1 for
-    a leaf; box_lo/box_hi (shape (nodes, d)) are the nodes' bounding boxes."""
-    n, d = Z.shape
-    perm = np.arange(n, dtype=np.int64)
-    start, end, child = [0], [n], [-1]
-    q = 0
-    while q < len(start):
-        s0, e0 = start[q], end[q]
-        if e0 - s0 > leaf_size:
-            pts = Z[perm[s0:e0]]
-            width = pts.max(axis=0) - pts.min(axis=0)
-            if (width > 0).any():
-                ax = int(np.argmax(width))
-                mid = (e0 - s0) // 2
-                perm[s0:e0] = perm[s0:e0][np.argpartition(pts[:, ax], mid)]
-                child[q] = len(start)
-                start += [s0, s0 + mid]
-                end += [s0 + mid, e0]
-                child += [-1, -1]
-        q += 1
-    start_a = np.asarray(start, dtype=np.int64)
-    end_a = np.asarray(end, dtype=np.int64)
-    Zp = np.ascontiguousarray(Z[perm])
-    box_lo = np.empty((len(start), d))
-    box_hi = np.empty((len(start), d))
-    for i in range(len(start)):
-        box_lo[i] = Zp[start[i]:end[i]].min(axis=0)
-        box_hi[i] = Zp[start[i]:end[i]].max(axis=0)
-    return Zp, perm, np.asarray(child, dtype=np.int64), start_a, end_a, box_lo, box_hi
-
-
-@numba.njit(cache=True)
-def _radius(Zp, perm, child, start, end, box_lo, box_hi, z, rho):
-    """Store indices and exact squared distances (cKDTree arithmetic) of a superset of the points closer than
-    rho to z: nodes whose box is farther than rho are skipped."""
-    r = rho * (1.0 + SLACK)
-    r2 = r * r
-    d = Zp.shape[1]
-    cap = 256
-    out_i = np.empty(cap, dtype=np.int64)
-    out_d = np.empty(cap)
-    c = 0
-    stack = np.empty(128, dtype=np.int64)
-    stack[0] = 0
-    top = 1
-    while top > 0:
-        top -= 1
-        node = stack[top]
-        s = 0.0
-        for a in range(d):
-            t = box_lo[node, a] - z[a]
-            if t > 0.0:
-                s += t * t
-            else:
-                t = z[a] - box_hi[node, a]
-                if t > 0.0:
-                    s += t * t
-        if s > r2:
-            continue
-        ch = child[node]
-        if ch >= 0:
-            stack[top] = ch + 1
-            stack[top + 1] = ch
-            top += 2
-            continue
-        for p in range(start[node], end[node]):
-            d2 = _sqdist1(Zp, p, z)
-            if d2 <= r2:
-                if c == cap:
-                    cap *= 2
-                    ni = np.empty(cap, dtype=np.int64)
-                    nd = np.empty(cap)
-                    ni[:c] = out_i[:c]
-                    nd[:c] = out_d[:c]
-                    out_i, out_d = ni, nd
-                out_i[c] = perm[p]
-                out_d[c] = d2
-                c += 1
-    return out_i[:c], out_d[:c]
-
-
 SIDE = 4096  # side buffer of a guessed search (:func:`_knn`); on overflow it restarts unguessed
 TREE_LEAF = 32  # points per leaf block of the rotated tree; speed against 32: 8 0.86x, 16 0.93x, 24 0.97x, 48 0.96x
 ROT_TOL = 1e-12  # |rotated - original distance| <= ROT_TOL (1 + |z - c| + max_j |Z_j - c|); ~1e-14 in practice
@@ -361,6 +260,7 @@ class RotatedTree:
         blocks = np.ascontiguousarray(blocks.reshape(nb, leaf, d).transpose(0, 2, 1))
         self.c, self.V = c, V
         self.radius = float(np.sqrt((Zr * Zr).sum(axis=1)).max()) if n else 0.0
+        # The fields of TreeArrays as a plain tuple: numba unboxes it faster than a named one.
         self.arrays = (blocks, perm, np.asarray(child, dtype=np.int64), np.asarray(start, dtype=np.int64),
                        np.asarray(end, dtype=np.int64), box, c, V, ROT_TOL * (1.0 + self.radius))
 
@@ -571,8 +471,46 @@ def _limit(thr: float, delta: float) -> float:
     return r * r * (1.0 + 1e-12)
 
 
+class TreeArrays(NamedTuple):
+    """The arrays of a :class:`RotatedTree` (:attr:`RotatedTree.arrays`, passed to numba as a plain tuple in
+    this order): leaf blocks (nb, d, leaf), point order, left child (-1: leaf), node ranges start:end,
+    rotated boxes (nodes, 2 dp), centre c (d,), axes V (d, d), rounding bound tol."""
+
+    blocks: np.ndarray
+    perm: np.ndarray
+    child: np.ndarray
+    start: np.ndarray
+    end: np.ndarray
+    box: np.ndarray
+    c: np.ndarray
+    V: np.ndarray
+    tol: float
+
+
+class Point(NamedTuple):
+    """A query of :func:`_knn`: z in the scaled coordinates, zr rotated, delta the pruning bound's widening."""
+
+    z: np.ndarray
+    zr: np.ndarray
+    delta: float
+
+
+class Scratch(NamedTuple):
+    """Work buffers of :func:`_knn`: the answer max-heap (hd, hi), the node min-heap (hb, hn), a leaf's
+    partial sums and distances (acc, dist), the side buffer of a guessed search (sd, si)."""
+
+    hd: np.ndarray
+    hi: np.ndarray
+    hb: np.ndarray
+    hn: np.ndarray
+    acc: np.ndarray
+    dist: np.ndarray
+    sd: np.ndarray
+    si: np.ndarray
+
+
 @numba.njit(cache=True)
-def _knn(blocks, perm, child, start, end, box, z, zr, delta, K, thr, thr2, hd, hi, hb, hn, acc, dist, sd, si):
+def _knn(t: TreeArrays, q: Point, K, thr, thr2, w: Scratch):
     """The K first points in (distance, index) order among those with squared distance below thr2 (or equal
     to the K-th once K are found) into the max-heap (hd, hi); returns how many were found (<= K), -1 when
     the side buffer (sd, si) overflowed. Best first: the node heap (hb, hn) yields nodes by box distance;
@@ -580,6 +518,9 @@ def _knn(blocks, perm, child, start, end, box, z, zr, delta, K, thr, thr2, hd, h
     is beyond the current K-th distance. While fewer than K are found the search first filters by the
     smaller thr (a guess); points between thr and thr2 wait in the side buffer and nodes within thr2 stay
     queued, so that when the guess holds fewer than K points the search resumes at thr2 where it stopped."""
+    blocks, perm, child, start, end, box = t.blocks, t.perm, t.child, t.start, t.end, t.box
+    z, zr, delta = q.z, q.zr, q.delta
+    hd, hi, hb, hn, acc, dist, sd, si = w.hd, w.hi, w.hb, w.hn, w.acc, w.dist, w.sd, w.si
     m = 0
     lim = _limit(thr, delta)
     side = thr2 > thr
@@ -651,13 +592,16 @@ def _knn(blocks, perm, child, start, end, box, z, zr, delta, K, thr, thr2, hd, h
 
 
 @numba.njit(cache=True)
-def _tree_query(blocks, perm, child, start, end, box, c, V, tol, z, mode, k_a, k_max, guess):
-    """Section 3.6.2 (``mode`` 0, k_a = k_min) or the k_a nearest (1) by :func:`_knn`: (indices in
+def _tree_query(tree, z, mode, k_a, k_max, guess):
+    """Section 3.6.2 (``mode`` 0, k_a = k_min) or the k_a nearest (1) by :func:`_knn` in ``tree``
+    (:attr:`RotatedTree.arrays`, the fields of :class:`TreeArrays`): (indices in
     (distance, index) order, their squared distances, ellipsoid count capped at k_max + 1, squared distance
     of the (k_max + 1)-th point when more than k_max are inside, else -1). ``guess``: a squared radius to try
     first for the (k_max + 1)-th point (one that holds fewer points resumes the search at the unit ball,
     :func:`_knn`), ``inf`` to search the k_a nearest first (fewer than k_a inside expected), < 0 none; any
     value gives the same answer."""
+    t = TreeArrays(tree[0], tree[1], tree[2], tree[3], tree[4], tree[5], tree[6], tree[7], tree[8])
+    blocks, perm, child, box, c, V = t.blocks, t.perm, t.child, t.box, t.c, t.V
     d = blocks.shape[1]
     zr = np.zeros(max(d, box.shape[1] // 2))
     nz = 0.0
@@ -667,22 +611,17 @@ def _tree_query(blocks, perm, child, start, end, box, c, V, tol, z, mode, k_a, k
             s += (z[b] - c[b]) * V[b, a]
         zr[a] = s
         nz += s * s
-    delta = tol + ROT_TOL * math.sqrt(nz)
+    q = Point(z, zr, t.tol + ROT_TOL * math.sqrt(nz))
     n = perm.shape[0]
     k_a = min(k_a, n)
     K = max(k_max + 1, k_a) if mode == 1 else k_max + 1
     hd = np.empty(max(K, k_a))
     hi = np.empty(max(K, k_a), dtype=np.int64)
-    hb = np.empty(child.shape[0])
-    hn = np.empty(child.shape[0], dtype=np.int64)
     L = blocks.shape[2]
-    acc = np.empty((4, L))
-    dist = np.empty(L)
-    sd = np.empty(SIDE)
-    si = np.empty(SIDE, dtype=np.int64)
+    w = Scratch(hd, hi, np.empty(child.shape[0]), np.empty(child.shape[0], dtype=np.int64), np.empty((4, L)),
+                np.empty(L), np.empty(SIDE), np.empty(SIDE, dtype=np.int64))
     if guess == math.inf:
-        k = _knn(blocks, perm, child, start, end, box, z, zr, delta, k_a, math.inf, math.inf, hd, hi, hb, hn, acc,
-                 dist, sd, si)
+        k = _knn(t, q, k_a, math.inf, math.inf, w)
         if k == k_a and hd[0] >= UPPER2:
             n_in = 0
             for j in range(k):
@@ -692,15 +631,12 @@ def _tree_query(blocks, perm, child, start, end, box, c, V, tol, z, mode, k_a, k
             return hi[:k].copy(), hd[:k].copy(), n_in, -1.0
     m = -1
     if 0.0 <= guess < UPPER2:
-        m = _knn(blocks, perm, child, start, end, box, z, zr, delta, K, guess, UPPER2, hd, hi, hb, hn, acc, dist,
-                 sd, si)
+        m = _knn(t, q, K, guess, UPPER2, w)
     if m < 0:
-        m = _knn(blocks, perm, child, start, end, box, z, zr, delta, K, UPPER2, UPPER2, hd, hi, hb, hn, acc, dist,
-                 sd, si)
+        m = _knn(t, q, K, UPPER2, UPPER2, w)
     n_ell = min(m, k_max + 1)
     if m < k_a:
-        k = _knn(blocks, perm, child, start, end, box, z, zr, delta, k_a, math.inf, math.inf, hd, hi, hb, hn, acc,
-                 dist, sd, si)
+        k = _knn(t, q, k_a, math.inf, math.inf, w)
     elif mode == 1:
         k = k_a
     else:
@@ -710,25 +646,22 @@ def _tree_query(blocks, perm, child, start, end, box, c, V, tol, z, mode, k_a, k
     return hi[:k].copy(), hd[:k].copy(), n_ell, dcap2
 
 
-def _has_ties(d: np.ndarray, upto: int) -> bool:
-    """Equal finite distances among the first ``upto`` entries of an ascending tree answer."""
-    d = d[:upto]
-    d = d[np.isfinite(d)]
-    return bool(len(d) > 1 and (d[1:] == d[:-1]).any())
-
-
 class EllipsoidSelector:
-    """k-d tree over reference points X (shape (n, d), raw units) in the scaled coordinates z = (X - min) / (span r)."""
+    """The rotated tree over reference points X (shape (n, d), raw units, finite) in the scaled coordinates
+    z = (X - min) / (span r); scipy's tree answers :meth:`count` (``exact_count``) only."""
 
     def __init__(self, X: np.ndarray, lo: np.ndarray, hi: np.ndarray, r: np.ndarray) -> None:
         X = np.asarray(X, dtype=float)
         self.lo = np.asarray(lo, dtype=float)
         self.scale = 1.0 / (span(lo, hi) * np.asarray(r, dtype=float))
         self.Z = np.ascontiguousarray((X - self.lo) * self.scale)
+        if X.ndim != 2 or not len(X):
+            raise ValueError(f"selection: need reference points of shape (n >= 1, d), got {X.shape}")
+        if not np.isfinite(self.Z).all():
+            raise ValueError("selection: the reference points and their scaling must be finite")
         self.n = len(X)
-        self.tree = cKDTree(self.Z, leafsize=32)  # 32 measured fastest for 401-NN queries in ~15 dimensions
-        self._kdtree = None
-        self._rotated: RotatedTree | bool | None = None
+        self.tree = cKDTree(self.Z, leafsize=32)
+        self._rotated: RotatedTree | None = None
 
     def scaled(self, x: np.ndarray) -> np.ndarray:
         """Scaled coordinates of raw feature vectors x (shape (..., d))."""
@@ -738,12 +671,6 @@ class EllipsoidSelector:
         """Number of reference points inside the unit ellipsoid around z."""
         return int(self.tree.query_ball_point(z, 1.0, return_length=True))
 
-    def nearest(self, z: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The k nearest points (scaled metric): distances and indices, shape (k,), ascending."""
-        k = min(k, self.n)
-        d, i = self.tree.query(z, k)
-        return np.atleast_1d(d), np.atleast_1d(i)
-
     def exhaustive(self, z: np.ndarray, mode: int, k: int, k_max: int) -> tuple[np.ndarray, np.ndarray, int]:
         """The defining answer by exhaustive search: distances, indices in (distance, index) order, capped count."""
         d2 = np.empty(self.n)
@@ -752,26 +679,24 @@ class EllipsoidSelector:
                                        k_max)
         return np.sqrt(d2), idx, n_ell
 
-    def rotated(self) -> RotatedTree | None:
-        """The :class:`RotatedTree` of the queries (built once, on demand; None for non-finite data)."""
+    def rotated(self) -> RotatedTree:
+        """The :class:`RotatedTree` of the queries (built once, on demand)."""
         if self._rotated is None:
-            self._rotated = RotatedTree(self.Z) if self.n and np.isfinite(self.Z).all() else False
-        return self._rotated or None
+            self._rotated = RotatedTree(self.Z)
+        return self._rotated
 
     def query(self, z: np.ndarray, mode: int, k: int, k_max: int, exact_count: bool = False,
               guess: float = NO_GUESS) -> tuple[np.ndarray, np.ndarray, int, float]:
         """:meth:`select` (``mode`` MODE_SELECT, k = k_min) or :meth:`neighbours` (MODE_NEIGHBOURS), and the
         squared distance of the (k_max + 1)-th point when more than k_max are inside (else -1). ``guess``: a
-        squared radius to try first for that point (speed only). A non-finite z raises ValueError."""
-        tree = self.rotated()
-        z = np.asarray(z, dtype=float)
+        squared radius to try first for that point (speed only). A non-finite z, or one of the wrong shape,
+        raises ValueError."""
+        z = np.ascontiguousarray(z, dtype=float)
+        if z.shape != (self.Z.shape[1],):
+            raise ValueError(f"selection: the query point must have shape ({self.Z.shape[1]},), got {z.shape}")
         if not np.isfinite(z).all():
             raise ValueError("selection: the query point must be finite")
-        if tree is None or z.shape != (self.Z.shape[1],):
-            d, i, n_ell = (self._select_scipy if mode == MODE_SELECT else self._neighbours_scipy)(z, k, k_max,
-                                                                                                  exact_count)
-            return d, i, n_ell, -1.0
-        i, d2, n_ell, dcap2 = _tree_query(*tree.arrays, np.ascontiguousarray(z), mode, k, k_max, guess)
+        i, d2, n_ell, dcap2 = _tree_query(self.rotated().arrays, z, mode, k, k_max, guess)
         if exact_count and n_ell > k_max:
             n_ell = self.count(z)
         return np.sqrt(d2), i, n_ell, dcap2
@@ -786,151 +711,50 @@ class EllipsoidSelector:
         """The k nearest (GPR) and the ellipsoid count, capped at k_max + 1 as in :meth:`select`."""
         return self.query(z, MODE_NEIGHBOURS, k, k_max, exact_count)[:3]
 
-    def _select_scipy(self, z: np.ndarray, k_min: int, k_max: int, exact_count: bool = False
-                      ) -> tuple[np.ndarray, np.ndarray, int]:
-        """:meth:`select` by scipy's tree (a store with non-finite values)."""
-        d, i = self.tree.query(z, k_max + 1, distance_upper_bound=UPPER)
-        n_in = int(np.searchsorted(d, np.inf))
-        if n_in < k_min:
-            d, i = self.nearest(z, k_min + 1)
-            if _has_ties(d, k_min + 1):
-                d, i, _ = self.exhaustive(z, MODE_SELECT, k_min, k_max)
-            return d[:k_min], i[:k_min], n_in
-        if _has_ties(d, min(n_in, k_max + 1)):
-            d, i, _ = self.exhaustive(z, MODE_SELECT, k_min, k_max)
-        if n_in <= k_max:
-            return d[:n_in], i[:n_in], n_in
-        return d[:k_max], i[:k_max], (self.count(z) if exact_count else k_max + 1)
-
-    def _neighbours_scipy(self, z: np.ndarray, k: int, k_max: int, exact_count: bool = False
-                          ) -> tuple[np.ndarray, np.ndarray, int]:
-        """:meth:`neighbours` by scipy's tree (a store with non-finite values)."""
-        d, i = self.tree.query(z, max(k + 1, k_max + 1), distance_upper_bound=UPPER)
-        n_in = int(np.searchsorted(d, np.inf))
-        n_ell = self.count(z) if exact_count and n_in > k_max else min(n_in, k_max + 1)
-        if n_in < k + 1:
-            d, i = self.nearest(z, k + 1)
-        if _has_ties(d, k + 1):
-            d, i, _ = self.exhaustive(z, MODE_NEIGHBOURS, k, k_max)
-        return d[:k], i[:k], n_ell
-
-    def kdtree(self):
-        """The numba k-d tree of :class:`StreamSelector` (:func:`build_kdtree`; built once, on demand)."""
-        if self._kdtree is None:
-            self._kdtree = build_kdtree(self.Z)
-        return self._kdtree
-
 
 class StreamSelector:
-    """Streaming twin of an :class:`EllipsoidSelector` (same answers to the last bit), warm-started by the
-    previous query; see the module docstring. Counters: ``queries`` answers, ``searches`` radius searches
-    (more than one per query when the first radius could not certify the answer), ``candidates`` exact
-    distances computed (radius search), ``fallbacks`` radius-search answers left to
-    :meth:`EllipsoidSelector.query` (non-finite input). ``search='tree'`` queries the :class:`RotatedTree`,
-    trying ``TREE_GUESS`` times the previous (k_max + 1)-th distance first."""
+    """Streaming front of an :class:`EllipsoidSelector` (the same answers, to the last bit): each query first
+    tries ``TREE_GUESS`` times the previous query's (k_max + 1)-th distance (or the k nearest first when the
+    previous ellipsoid held fewer than k). Counters: ``queries`` answered, ``searches`` tree searches."""
 
-    def __init__(self, selector: EllipsoidSelector, search: str = "radius") -> None:
-        if search not in STREAM_SEARCHES:
-            raise ValueError(f"StreamSelector: search must be one of {STREAM_SEARCHES}, got {search!r}")
+    def __init__(self, selector: EllipsoidSelector) -> None:
         self.selector = selector
-        self.search = search
-        self.queries = self.searches = self.fallbacks = self.candidates = 0
-        self._index = selector.kdtree() if search == "radius" else None
+        self.queries = self.searches = 0
         self.reset()
 
     def reset(self) -> None:
         """Forget the previous query (the next one searches without a warm start)."""
-        self._z: np.ndarray | None = None
-        self._dk = math.nan  # previous query: distance of its k_a-th nearest ...
-        self._dcap = math.nan  # ... of its (k_max + 1)-th when more than k_max were inside, else NaN
-        self._short = False  # ... fewer than k_a inside the ellipsoid
-        self._cap2 = -1.0  # search='tree': previous squared (k_max + 1)-th distance when capped, else -1
-
-    def _search(self, z: np.ndarray, rho: float, mode: int, k: int, k_max: int):
-        idx, d2 = _radius(*self._index, z, rho)
-        self.searches += 1
-        self.candidates += len(idx)
-        return _choose(d2, idx, rho, mode, k, k_max)
-
-    def _answer(self, z: np.ndarray, mode: int, k: int, k_max: int):
-        if not np.isfinite(z).all():
-            return None
-        k = min(k, self.selector.n)
-        # First radius: a guess from the previous query's distances (GUESS times them; any radius gives the
-        # exact answer when the points found within it certify it), then the guaranteed triangle-inequality
-        # bound, then doubling.
-        plan = []
-        if self._z is not None:
-            dz = z - self._z
-            grow = math.sqrt(float(dz @ dz)) * (1.0 + 4 * SLACK) + 1e-12
-            bk = (self._dk + grow) * (1.0 + 4 * SLACK)  # holds >= k points (triangle inequality)
-            bcap = (self._dcap + grow) * (1.0 + 4 * SLACK)  # holds >= k_max + 1 points (NaN: unknown)
-            if self._dcap == self._dcap and GUESS * self._dcap < UNIT_RHO:  # dense: more than k_max inside
-                gk = GUESS * max(self._dcap, self._dk) if mode == MODE_NEIGHBOURS else GUESS * self._dcap
-                plan.append(gk)
-                if bcap < UNIT_RHO:
-                    plan.append(max(bcap, bk) if mode == MODE_NEIGHBOURS else bcap)
-            elif (mode == MODE_NEIGHBOURS or self._short) and GUESS * self._dk > UNIT_RHO:
-                plan += [GUESS * self._dk, bk]
-        plan.append(UNIT_RHO)
-        if self._z is not None and bk > UNIT_RHO:
-            plan.append(bk)
-        ok = False
-        rho = 0.0
-        for rho in plan:
-            idx, d2, n_ell, ok, dcap2 = self._search(z, rho, mode, k, k_max)
-            if ok:
-                break
-        while not ok and rho < 1e300:
-            rho = max(2.0 * rho, UNIT_RHO)
-            idx, d2, n_ell, ok, dcap2 = self._search(z, rho, mode, k, k_max)
-        if not ok:
-            return None
-        d = np.sqrt(d2)
-        self._z = z
-        self._dk = float(d[k - 1])
-        self._dcap = math.sqrt(dcap2) if dcap2 >= 0.0 else math.nan
-        self._short = n_ell < k
-        return d, idx, n_ell
-
-    def _query(self, z: np.ndarray, mode: int, k: int, k_max: int, exact_count: bool, fallback):
-        self.queries += 1
-        if self._index is not None:
-            z = np.ascontiguousarray(z, dtype=float)
-            got = self._answer(z, mode, k, k_max)
-            if got is not None:
-                d, i, n_ell = got
-                if exact_count and n_ell > k_max:
-                    n_ell = self.selector.count(z)
-                return d, i, n_ell
-            self.fallbacks += 1
-            return fallback(z, k, k_max, exact_count)
-        d, i, n_ell, dcap2 = self.selector.query(z, mode, k, k_max, exact_count, self.next_guess())
-        self.record(n_ell, dcap2, k)
-        return d, i, n_ell
+        self._short = False  # previous query: fewer than k inside the ellipsoid
+        self._cap2 = -1.0  # previous squared (k_max + 1)-th distance when more than k_max were inside, else -1
 
     def next_guess(self) -> float:
-        """``search='tree'``: the ``guess`` of the next :func:`_tree_query` (speed only)."""
+        """The ``guess`` of the next :func:`_tree_query` (speed only)."""
         return (TREE_GUESS * TREE_GUESS * self._cap2 if self._cap2 > 0.0
                 else math.inf if self._short else NO_GUESS)
 
     def record(self, n_ell: int, dcap2: float, k: int) -> None:
-        """``search='tree'``: remember a tree answer (count, squared (k_max + 1)-th distance or -1) for the next
-        guess; ``k``: k_min or the neighbour count asked for (counts a search; callers outside
-        :meth:`select`/:meth:`neighbours` count ``queries`` themselves)."""
+        """Remember a tree answer (count, squared (k_max + 1)-th distance or -1) for the next guess; ``k``: k_min
+        or the neighbour count asked for (counts a search; callers outside :meth:`select`/:meth:`neighbours`
+        count ``queries`` themselves)."""
         self._cap2 = dcap2
         self._short = n_ell < k
         self.searches += 1
 
+    def _query(self, z: np.ndarray, mode: int, k: int, k_max: int, exact_count: bool):
+        self.queries += 1
+        d, i, n_ell, dcap2 = self.selector.query(z, mode, k, k_max, exact_count, self.next_guess())
+        self.record(n_ell, dcap2, k)
+        return d, i, n_ell
+
     def select(self, z: np.ndarray, k_min: int, k_max: int, exact_count: bool = False
                ) -> tuple[np.ndarray, np.ndarray, int]:
         """As :meth:`EllipsoidSelector.select`."""
-        return self._query(z, MODE_SELECT, k_min, k_max, exact_count, self.selector.select)
+        return self._query(z, MODE_SELECT, k_min, k_max, exact_count)
 
     def neighbours(self, z: np.ndarray, k: int, k_max: int, exact_count: bool = False
                    ) -> tuple[np.ndarray, np.ndarray, int]:
         """As :meth:`EllipsoidSelector.neighbours`."""
-        return self._query(z, MODE_NEIGHBOURS, k, k_max, exact_count, self.selector.neighbours)
+        return self._query(z, MODE_NEIGHBOURS, k, k_max, exact_count)
 
 
 def auto_r0(X: np.ndarray, lo: np.ndarray, hi: np.ndarray, shape: np.ndarray, count: int, probes: int,
@@ -960,7 +784,6 @@ __all__ = [
     "SelectionSettings",
     "StreamSelector",
     "auto_r0",
-    "build_kdtree",
     "radii",
     "select_brute_force",
     "sqdist",

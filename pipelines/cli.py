@@ -108,7 +108,7 @@ def cmd_heal(args: argparse.Namespace) -> int:
 def cmd_estimate(args: argparse.Namespace) -> int:
     from velheal.estimator.store import ReferenceStore
     from velheal.models.logio import ESTIMATION_COLUMNS, read_log
-    from velheal.pipelines.estimate import fitted_estimator, metrics_of, run_estimation, write_estimate
+    from velheal.pipelines.estimate import failure_summary, fitted_estimator, metrics_of, run_estimation, write_estimate
 
     out = Path(args.out)
     if out.exists() and out.is_dir():
@@ -126,6 +126,9 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         print(f"{test.name} {args.method} {args.target}: RMSE {m['rmse']:.4f}, r2 {m['r2']:.4f}, "
               f"max |err| {m['max_abs_err']:.4f}, {m['n_points']} points, {m['per_point_ms']:.3f} ms/estimate"
               + (f", 95 % coverage {m['coverage']:.3f}" if m['coverage'] == m['coverage'] else ""))
+    failures = failure_summary(est.frame)
+    if failures:
+        print(f"{test.name} {args.method} {args.target}: {failures}", file=sys.stderr)
     print(out)
     return 0
 

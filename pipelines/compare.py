@@ -10,6 +10,7 @@ import html
 import json
 import math
 import os
+import sys
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -23,7 +24,7 @@ from velheal.estimator.figures import estimation_panels, worst_point_distributio
 from velheal.healing.constants import vehicle_constants
 from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
 
-from .estimate import fitted_estimator, metrics_of, run_estimation, write_estimate
+from .estimate import failure_summary, fitted_estimator, metrics_of, run_estimation, write_estimate
 
 METRIC_COLUMNS = ("log", "method", "reference", "target", "n_points", "total_s", "per_point_ms", "rmse", "r2",
                   "max_abs_err", "coverage", "beta_rmse_deg")
@@ -81,6 +82,7 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
         else:
             jobs.extend((m, name, store) for name, store in inputs.stores)
     rows = []
+    invalid: list[str] = []
     figures: list[tuple[str, str]] = []
     bar = tqdm(total=len(jobs) * len(inputs.tests), desc="compare", unit="estimate", disable=not progress)
     for method, ref_name, store in jobs:
@@ -91,6 +93,9 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
             path = write_estimate(out / "estimates" / f"{tag}.parquet", res)
             res.frame = pd.read_parquet(path)  # the metrics are those of the file a user gets
             m = metrics_of(test, res)
+            failures = failure_summary(res.frame)
+            if failures:
+                invalid.append(f"{tag}: {failures}")
             beta = (_beta_rmse_deg(test, res.frame["estimate"].to_numpy(float), res.frame["valid"].to_numpy(bool))
                     if target == "vy" else math.nan)
             rows.append({"log": test.name, "method": method, "reference": ref_name, "target": target,
@@ -108,6 +113,8 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
                                     str(worst.relative_to(out))))
             bar.update()
     bar.close()
+    for line in invalid:  # the end-of-run summary of every estimate with invalid samples
+        print(line, file=sys.stderr)
     table = pd.DataFrame(rows, columns=list(METRIC_COLUMNS))
     _atomic_text(out / "metrics.csv", table.to_csv(index=False))
     _atomic_text(out / "metrics.json", json.dumps(_json_rows(table), indent=1))

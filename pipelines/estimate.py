@@ -55,14 +55,25 @@ def run_estimation(test: LoggedTest, target: str, method: str, estimator: Kernel
         started = time.perf_counter()
         est = np.asarray(observer.run(frame), dtype=float)
         total = time.perf_counter() - started
+        valid = np.isfinite(est)
         out = pd.DataFrame({"t": frame["t"].to_numpy(dtype=float), "estimate": est, "lower": np.nan,
-                            "upper": np.nan, "n_ellipsoid": 0, "n_used": 0, "valid": np.isfinite(est),
-                            "extrapolating": False})
+                            "upper": np.nan, "n_ellipsoid": 0, "n_used": 0, "valid": valid,
+                            "extrapolating": False, "reason": np.where(valid, "", "kf: non-finite estimate")})
         return Estimation(out, total, method, target)
     if estimator is None:
         raise ValueError(f"method {method!r} needs a fitted estimator (a reference store)")
     out = estimator.predict(frame, vehicle_constants(test.vehicle))
     return Estimation(out, float(out.attrs.get("elapsed_s", math.nan)), method, target)
+
+
+def failure_summary(frame: pd.DataFrame) -> str:
+    """One line naming how many samples of an estimate file are invalid and why ("" when none is)."""
+    bad = frame.loc[~frame["valid"].to_numpy(dtype=bool), "reason"]
+    if not len(bad):
+        return ""
+    counts = bad.fillna("").replace("", "unknown").value_counts()
+    return (f"{len(bad)} of {len(frame)} samples invalid: "
+            + "; ".join(f"{reason} ({n})" for reason, n in counts.items()))
 
 
 def metrics_of(test: LoggedTest, estimation: Estimation) -> dict:
@@ -97,6 +108,7 @@ __all__ = [
     "REQUIRED",
     "TARGETS",
     "Estimation",
+    "failure_summary",
     "fitted_estimator",
     "metrics_of",
     "run_estimation",

@@ -29,7 +29,8 @@ def test_streaming_equals_batch_bit_for_bit(fitted, held_out_logs, case):
     rows = pd.DataFrame([stream.step(row) for row in df.to_dict("records")], columns=list(OUTPUT_COLUMNS))
     assert list(batch.columns) == list(OUTPUT_COLUMNS)
     for col in OUTPUT_COLUMNS:
-        assert np.array_equal(batch[col].to_numpy(), rows[col].to_numpy(), equal_nan=True), col
+        a, b = batch[col].to_numpy(), rows[col].to_numpy()
+        assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f"), col
 
 
 def test_gpr_returns_an_interval_around_its_estimate_and_nw_none(fitted, held_out_logs):

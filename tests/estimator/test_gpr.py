@@ -30,7 +30,8 @@ def test_gpr_95_percent_interval_covers_95_percent_of_gp_data(mode):
     hits = []
     for q in test:
         _, idx = tree.query(X[q], 30)
-        mean, var, _ = gpr_predict(X[ref][idx], y[ref][idx], X[q], theta, mode == "per_estimate", 60)
+        mean, var, _, ok = gpr_predict(X[ref][idx], y[ref][idx], X[q], theta, mode == "per_estimate", 60)
+        assert ok
         hits.append(abs(y[q] - mean) <= Z95 * np.sqrt(var))
     assert np.mean(hits) == pytest.approx(0.95, abs=0.03)
 
@@ -40,7 +41,8 @@ def test_gpr_mean_and_variance_equal_scikit_learn_at_fixed_hyperparameters():
     ell, sf, sn = 0.4, 1.3, 0.2
     p = np.log([ell, sf, sn])
     q = np.array([0.4, 0.6])
-    mean, var, _ = gpr_predict(X, y, q, p, False, 0)
+    mean, var, _, ok = gpr_predict(X, y, q, p, False, 0)
+    assert ok
     ym = np.linalg.solve(np.eye(30) * 0 + sf**2 * np.exp(-0.5 * _sqdist(X) / ell**2) + sn**2 * np.eye(30), np.ones(30))
     beta = (ym @ y) / ym.sum()
     kernel = ConstantKernel(sf**2, "fixed") * RBF(ell, "fixed") + WhiteKernel(sn**2, "fixed")

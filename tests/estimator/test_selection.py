@@ -71,7 +71,7 @@ def test_rotated_tree_equals_exhaustive_with_duplicates_and_near_ties(seed):
         sel.Z[j] = z0 + e
     sel._rotated = None
     queries.append(z0)
-    stream = StreamSelector(sel, "tree")
+    stream = StreamSelector(sel)
     for z in queries:
         for k_min, k_max in ((1, 3), (5, 40), (20, 400), (60, 80)):
             got = sel.select(z, k_min, k_max)
@@ -150,20 +150,20 @@ def test_one_call_nw_step_equals_the_step_by_step_path(rule, factor):
 def test_guessed_tree_search_resumes_or_restarts_exactly():
     """A guess that holds fewer than k_max + 1 points resumes the search at the unit ball; one whose side
     buffer overflows restarts without the guess (the 12-D store makes _knn report the overflow)."""
-    from velheal.estimator.selection import MODE_SELECT, SIDE, UPPER2, _knn
+    from velheal.estimator.selection import MODE_SELECT, SIDE, UPPER2, Point, Scratch, TreeArrays, _knn
 
     rng = np.random.default_rng(7)
     X = rng.uniform(size=(12000, 12))
     sel = EllipsoidSelector(X, X.min(axis=0), X.max(axis=0), np.full(12, 1.5))
     z = np.ascontiguousarray(sel.Z[0])
-    blocks, perm, child, start, end, box, c, V, tol = sel.rotated().arrays
-    zr = np.zeros(box.shape[1] // 2)
-    zr[:12] = (z - c) @ V
+    t = TreeArrays(*sel.rotated().arrays)
+    zr = np.zeros(t.box.shape[1] // 2)
+    zr[:12] = (z - t.c) @ t.V
     K = 12001
-    scratch = (np.empty(K), np.empty(K, dtype=np.int64), np.empty(len(child)), np.empty(len(child), dtype=np.int64),
-               np.empty((4, blocks.shape[2])), np.empty(blocks.shape[2]), np.empty(SIDE),
-               np.empty(SIDE, dtype=np.int64))
-    assert _knn(blocks, perm, child, start, end, box, z, zr, tol, K, 0.2, UPPER2, *scratch) == -1
+    n_nodes, leaf = len(t.child), t.blocks.shape[2]
+    scratch = Scratch(np.empty(K), np.empty(K, dtype=np.int64), np.empty(n_nodes), np.empty(n_nodes, dtype=np.int64),
+                      np.empty((4, leaf)), np.empty(leaf), np.empty(SIDE), np.empty(SIDE, dtype=np.int64))
+    assert _knn(t, Point(z, zr, t.tol), K, 0.2, UPPER2, scratch) == -1
     for k_max, guess in ((12000, 0.2), (12000, 0.05), (300, 0.01), (300, 0.2), (40, 1e-4)):
         ref = sel.exhaustive(z, MODE_SELECT, 20, k_max)
         got = sel.query(z, MODE_SELECT, 20, k_max, guess=guess)

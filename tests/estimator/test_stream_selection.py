@@ -1,4 +1,5 @@
-"""The streaming selector equals the k-d tree and the exhaustive reference exactly, ties broken by store index."""
+"""The streaming selector (the rotated tree, warm-started) equals the cold tree query and the exhaustive
+reference exactly, ties broken by store index."""
 
 import numpy as np
 import pytest
@@ -48,7 +49,7 @@ def test_stream_selection_equals_tree_and_brute_force_on_a_random_walk(seed, r0,
         g = gpr.neighbours(z, k, k_max)
         assert _same(g, sel.neighbours(z, k, k_max))
         assert _same(g, sel.exhaustive(z, MODE_NEIGHBOURS, k, k_max))
-    assert stream.fallbacks == 0 and stream.queries == 60
+    assert stream.queries == 60 and stream.searches == 60
 
 
 def test_ties_are_broken_by_store_index():
@@ -79,13 +80,3 @@ def test_stream_selection_on_a_real_looking_trajectory(store, held_out_logs):
             else:
                 got, ref = stream.neighbours(z, k, 400), sel.neighbours(z, k, 400)
             assert _same(got, ref)
-        assert stream.fallbacks == 0
-
-
-@pytest.mark.parametrize("method", ["nw", "gpr"])
-def test_estimates_do_not_depend_on_the_stream_search(store, held_out_logs, method):
-    _, df, v = held_out_logs[1]
-    kw = {"hyperparameters": "fast"} if method == "gpr" else {}
-    a = KernelEstimator("vy", method, stream_search="radius", **kw).fit(store).predict(df, v)
-    b = KernelEstimator("vy", method, stream_search="tree", **kw).fit(store).predict(df, v)
-    assert a.equals(b)
