@@ -10,8 +10,6 @@ import numpy as np
 import pandas as pd
 
 from .core import KernelEstimator
-from .features import VehicleConstants
-from .metrics import evaluate
 from .store import ReferenceStore
 
 
@@ -59,27 +57,4 @@ def _variants(combos, target, method, config) -> tuple[str, ...]:
     return tuple({KernelEstimator(target, method, config, **c).selection.importance for c in combos})
 
 
-def leave_one_group_out(logs: Sequence[tuple[str, pd.DataFrame, VehicleConstants]], estimators: Mapping[str, Mapping],
-                        *, target: str = "vy", group_of=lambda name, vehicle: vehicle.name,
-                        feature_sets: Sequence[str] | None = None) -> pd.DataFrame:
-    """Honest (recursive) evaluation: for each group (vehicle by default) a store is built from the other groups'
-    logs and every log of the group is estimated. ``estimators`` maps a label to KernelEstimator keyword
-    arguments (target, method, config, overrides). One row per (group, log, label) with :func:`evaluate` figures."""
-    groups = [group_of(name, v) for name, _, v in logs]
-    rows = []
-    for g in dict.fromkeys(groups):
-        ref = [(n, df, v) for (n, df, v), gg in zip(logs, groups) if gg != g]
-        kwargs = {} if feature_sets is None else {"feature_sets": feature_sets}
-        store = ReferenceStore.build([df for _, df, _ in ref], [v for _, _, v in ref], tests=[n for n, _, _ in ref],
-                                     **kwargs)
-        fitted = {label: KernelEstimator(**{"target": target, **kw}).fit(store) for label, kw in estimators.items()}
-        for (name, df, v), gg in zip(logs, groups):
-            if gg != g:
-                continue
-            for label, est in fitted.items():
-                rows.append({"group": g, "log": name, "estimator": label,
-                             **evaluate(df[target], est.predict(df, v))})
-    return pd.DataFrame(rows)
-
-
-__all__ = ["cross_validate", "leave_one_group_out"]
+__all__ = ["cross_validate"]

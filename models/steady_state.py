@@ -271,11 +271,6 @@ def nullclines(vehicle: Vehicle, vx: float, mu: float, delta: float, beta_grid, 
                       beta_dot=beta_dot, r_dot=r_dot)
 
 
-def max_lateral_accel(vehicle: Vehicle, vx: float, mu: float, load_transfer: bool = False) -> float:
-    """Lateral acceleration (m/s^2) of the steady state at the steering limit; at most mu g (static loads)."""
-    return limit_state(vehicle, vx, mu, load_transfer).ay
-
-
 __all__ = [
     "G",
     "Limit",
@@ -285,7 +280,6 @@ __all__ = [
     "derivatives",
     "limit_state",
     "limit_steer",
-    "max_lateral_accel",
     "nullclines",
     "steady_state",
 ]

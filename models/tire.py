@@ -20,24 +20,9 @@ of the contact patch velocity, so a tire sliding left (alpha > 0) is pushed righ
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 V_REG_MPS = 1.0  # low-speed regularisation of the slip denominators (m/s)
-
-
-@dataclass(frozen=True)
-class TireParams:
-    """Per-tire Fiala parameters: cornering stiffness C_alpha (N/rad), slip stiffness C_kappa (N)."""
-
-    c_alpha: float
-    c_kappa: float
-
-    def __post_init__(self) -> None:
-        if not (self.c_alpha > 0 and self.c_kappa > 0):
-            raise ValueError(f"tire stiffnesses must be positive, got C_alpha={self.c_alpha}, "
-                             f"C_kappa={self.c_kappa}")
 
 
 def alpha_sl(mu, fz, c_alpha):
@@ -89,4 +74,4 @@ def fiala_combined(kappa, alpha, fz, mu, c_kappa, c_alpha):
     return fx, fy
 
 
-__all__ = ["V_REG_MPS", "TireParams", "alpha_sl", "fiala_combined", "fiala_lateral", "slips"]
+__all__ = ["V_REG_MPS", "alpha_sl", "fiala_combined", "fiala_lateral", "slips"]

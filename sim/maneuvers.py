@@ -133,16 +133,6 @@ class SteerSamples:
         return np.interp(np.asarray(t, dtype=float), self.t_s, self.swa_rad)
 
 
-@dataclass(frozen=True)
-class SteerSum:
-    """Superposition of steering profiles."""
-
-    parts: tuple
-
-    def swa(self, t):
-        return sum(p.swa(t) for p in self.parts)
-
-
 # --- speed profiles -------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -302,7 +292,6 @@ __all__ = [
     "SpeedRamp",
     "SpeedSamples",
     "SteerSamples",
-    "SteerSum",
     "StepSteer",
     "accel_brake",
     "acceleration_in_turn",
