@@ -3,7 +3,15 @@
 Stands alone: depends on no other velheal package. See :class:`KernelEstimator` and :class:`ReferenceStore`.
 """
 
-from .core import EstimatorSettings, EstimatorStream, KernelEstimator, StepResult, preset
+from .core import (
+    EstimatorSettings,
+    EstimatorStream,
+    KernelEstimator,
+    StepResult,
+    preset,
+    read_settings,
+    write_settings,
+)
 from .features import FEATURE_SETS, FeatureSet, VehicleConstants, compute_features, get_feature_set
 from .gpr import GPRSettings
 from .metrics import evaluate
@@ -28,4 +36,6 @@ __all__ = [
     "evaluate",
     "get_feature_set",
     "preset",
+    "read_settings",
+    "write_settings",
 ]

@@ -20,7 +20,8 @@ import math
 import time
 from collections import Counter
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -82,6 +83,10 @@ def preset(target: str, method: str, config: str) -> tuple[EstimatorSettings, Se
     raise ValueError(f"unknown config {config!r}; known: {', '.join(CONFIGS)}")
 
 
+SETTING_GROUPS = (EstimatorSettings, SelectionSettings, NWSettings, GPRSettings)
+SETTING_NAMES = tuple(f.name for group in SETTING_GROUPS for f in fields(group))
+
+
 class StepResult(NamedTuple):
     """One estimate. ``lower``/``upper`` bound the 95 % interval (GPR; NaN for NW); ``valid`` False with the
     ``reason`` when the sample could not be estimated (the last valid estimate is held) or the estimate is a
@@ -103,7 +108,10 @@ class KernelEstimator:
     """Local kernel estimator of ``vx`` or ``vy`` (``method`` ``nw`` or ``gpr``, ``config`` ``default``/``thesis``).
 
     Keyword overrides name a field of :class:`EstimatorSettings`, :class:`SelectionSettings`,
-    :class:`NWSettings` or :class:`GPRSettings`, e.g. ``KernelEstimator('vy', 'nw', r0=0.02, speed='log')``.
+    :class:`NWSettings` or :class:`GPRSettings` (every field has a name of its own, :data:`SETTING_NAMES`),
+    e.g. ``KernelEstimator('vy', 'nw', r0=0.02, speed='log')``. :meth:`get_params` gives them all back:
+    ``KernelEstimator(**est.get_params())`` is the same estimator; :func:`write_settings` and
+    :func:`read_settings` keep them in a TOML file.
     """
 
     def __init__(self, target: str = "vy", method: str = "nw", config: str = "default", **overrides) -> None:
@@ -129,8 +137,11 @@ class KernelEstimator:
         self._fitted = False
 
     def get_params(self) -> dict:
-        return {"target": self.target, "method": self.method, "config": self.config, "settings": self.settings,
-                "selection": self.selection, "nw": self.nw, "gpr": self.gpr}
+        """Target, method, config and every setting by its name (plain values, as the constructor takes them)."""
+        out = {"target": self.target, "method": self.method, "config": self.config}
+        for group in (self.settings, self.selection, self.nw, self.gpr):
+            out.update(asdict(group))
+        return out
 
     def __repr__(self) -> str:
         return f"KernelEstimator(target={self.target!r}, method={self.method!r}, config={self.config!r})"
@@ -146,7 +157,7 @@ class KernelEstimator:
         self.importances_ = store.importances(fs, self.selection.importance)
         sel = self.selection
         shape = radii(self.importances_, 1.0, sel.radius_rule)
-        self.r0_ = (auto_r0(X, self.lo_, self.hi_, shape, sel.auto_count, sel.auto_probes, sel.seed)
+        self.r0_ = (auto_r0(X, self.lo_, self.hi_, shape, sel.auto_count, sel.auto_probes, sel.auto_seed)
                     if sel.r0 == "auto" else float(sel.r0))
         self.radii_ = self.r0_ * shape
         self.selector_ = EllipsoidSelector(X, self.lo_, self.hi_, self.radii_)
@@ -165,7 +176,7 @@ class KernelEstimator:
         return self
 
     def _fit_gpr_reference(self) -> None:
-        rng = np.random.default_rng(self.gpr.seed)
+        rng = np.random.default_rng(self.gpr.fast_fit_seed)
         n = self.selector_.n
         k = min(self.gpr.n_neighbours, n - 1)
         probe = rng.choice(n, size=min(self.gpr.fast_fit_points, n), replace=False)
@@ -355,6 +366,41 @@ class EstimatorStream:
         self._fed = min(max(v, self._fed - self._max_delta), self._fed + self._max_delta)
 
 
+def write_settings(estimator: KernelEstimator, path: str | Path) -> Path:
+    """Write :meth:`KernelEstimator.get_params` to a TOML file (one key per setting; written to a temporary
+    file in the same folder, then renamed)."""
+    import tomli_w
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_bytes(tomli_w.dumps(estimator.get_params()).encode("utf-8"))
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def read_settings(path: str | Path) -> KernelEstimator:
+    """The (unfitted) estimator of a settings file written by :func:`write_settings`; an unknown key or a bad
+    value raises ValueError naming the file and the key."""
+    import tomllib
+
+    path = Path(path)
+    try:
+        params = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"{path}: not a readable settings file ({exc})") from exc
+    unknown = sorted(set(params) - {"target", "method", "config", *SETTING_NAMES})
+    if unknown:
+        raise ValueError(f"{path}: unknown setting(s) {', '.join(unknown)}")
+    try:
+        return KernelEstimator(**params)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: {exc}") from exc
+
+
 def _interval_inflation(est: KernelEstimator, d: np.ndarray, idx: np.ndarray, var: float) -> float:
     """Extra variance (m/s)^2 for a sparse neighbourhood and for neighbours from vehicles that disagree.
 
@@ -376,9 +422,12 @@ __all__ = [
     "METHODS",
     "OUTPUT_COLUMNS",
     "REASON_CHOLESKY",
+    "SETTING_NAMES",
     "EstimatorSettings",
     "EstimatorStream",
     "KernelEstimator",
     "StepResult",
     "preset",
+    "read_settings",
+    "write_settings",
 ]

@@ -31,7 +31,7 @@ _LOG2PI = math.log(2.0 * math.pi)
 class GPRSettings:
     """``n_neighbours`` nearest points per estimate; ``hyperparameters``: ``per_estimate`` (max marginal
     likelihood at every estimate) or ``fast`` (fitted once per store on ``fast_fit_points`` sampled
-    neighbourhoods with ``seed``); ``interval``: ``gp`` or ``honest``."""
+    neighbourhoods drawn with ``fast_fit_seed``); ``interval``: ``gp`` or ``honest``."""
 
     n_neighbours: int = 30
     hyperparameters: str = "per_estimate"
@@ -39,7 +39,7 @@ class GPRSettings:
     density_gain: float = 1.0
     max_iter: int = 60
     fast_fit_points: int = 256
-    seed: int = 0
+    fast_fit_seed: int = 0
 
     def __post_init__(self) -> None:
         if self.n_neighbours < 2:

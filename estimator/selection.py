@@ -46,7 +46,7 @@ F_FLOOR = 1e-6
 class SelectionSettings:
     """``radius_rule``: ``inverse_square`` r_i = r0 / F_i^2 (eq. 3.15), ``square`` r0 * F_i^2, ``inverse`` r0 / F_i,
     ``uniform`` r0. ``r0='auto'`` scales the ellipsoid so that around a median store point it holds
-    ``auto_count`` other store points (seeded probe of ``auto_probes`` points). ``importance``: a variant of
+    ``auto_count`` other store points (a probe of ``auto_probes`` points seeded by ``auto_seed``). ``importance``: a variant of
     :mod:`estimator.importance`. Fewer than ``k_min`` points inside -> the ``k_min`` nearest; more than ``k_max``
     -> the ``k_max`` nearest. ``n_ellipsoid`` is exact up to ``k_max``; above it is reported as ``k_max + 1``
     ("more than k_max") unless ``exact_count`` (one more tree query, slow for large ellipsoids)."""
@@ -59,7 +59,7 @@ class SelectionSettings:
     exact_count: bool = False
     auto_count: int = 100
     auto_probes: int = 500
-    seed: int = 0
+    auto_seed: int = 0
 
     def __post_init__(self) -> None:
         if not (self.r0 == "auto" or (isinstance(self.r0, (int, float)) and self.r0 > 0)):
