@@ -56,20 +56,92 @@ def test_non_finite_sample_is_invalid_holds_the_last_output_and_recovers(fitted,
     assert out[11].estimate == pytest.approx(clean[11], abs=0.05)
 
 
+CHANNELS = ["t", "swa", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "ax", "ay", "yaw_rate"]
+
+
 @settings(max_examples=60, deadline=None)
-@given(st.dictionaries(st.sampled_from(["t", "swa", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "ax", "ay",
-                                        "yaw_rate", "vx"]),
+@given(st.dictionaries(st.sampled_from(CHANNELS + ["vx"]),
                        st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.none(), st.text(max_size=3),
                                  st.integers(-10**30, 10**30))))
-def test_step_never_raises(fitted_default, sample):
-    stream = fitted_default[0]
+def test_step_never_raises_and_flags_every_sample_it_cannot_estimate(fitted_default, sample):
+    """Any sample gives a result; one with a channel missing, not a number or not finite is invalid with the
+    input reason, holds the last valid estimate and is counted once; a valid result has no reason."""
+    from velheal.estimator.core import REASON_INPUT_MISSING, REASON_INPUT_NON_FINITE
+
+    stream, good = fitted_default
+    stream.step(good)
+    held = stream._last
+    before = sum(stream.failures.values())
     result = stream.step(sample)
-    assert isinstance(result.valid, bool)
+    counted = sum(stream.failures.values()) - before
+    assert result.valid == (result.reason == "") and counted == (0 if result.valid else 1)
+    values = [sample.get(c) for c in CHANNELS[1:]]
+    if not all(isinstance(v, (int, float)) for v in values):
+        assert (result.valid, result.reason) == (False, REASON_INPUT_MISSING)
+    elif not all(math.isfinite(v) for v in values):
+        assert (result.valid, result.reason) == (False, REASON_INPUT_NON_FINITE)
+    if not result.valid:
+        assert result.estimate == held.estimate and result.n_used == 0
+
+
+def test_a_failing_estimate_is_counted_flagged_and_summarised(fitted, held_out_logs, monkeypatch):
+    """An exception inside an estimate: the sample is invalid with the exception as its reason, holds the last
+    valid estimate, the stream recovers, and predict's attrs and the estimate file's summary count it."""
+    import velheal.estimator.core as core
+    from velheal.pipelines.estimate import failure_summary
+
+    _, df, v = held_out_logs[0]
+    df = df.iloc[:30]
+    clean = fitted[0].predict(df, v)
+    real, calls = core.nw_tree_step, []
+
+    def failing(*args):
+        calls.append(1)
+        if len(calls) in (10, 20):  # the 10th and 20th NW calls: vy of samples 4 and 9 (vx and vy alternate)
+            raise ZeroDivisionError("planted")
+        return real(*args)
+
+    monkeypatch.setattr(core, "nw_tree_step", failing)
+    out = fitted[0].predict(df, v)
+    bad = np.flatnonzero(~out["valid"].to_numpy())
+    assert len(bad) == 2 and (out["reason"].iloc[bad] == "ZeroDivisionError: planted").all()
+    assert (out["estimate"].iloc[bad].to_numpy() == out["estimate"].iloc[bad - 1].to_numpy()).all()
+    assert out.attrs["failures"] == {"ZeroDivisionError: planted": 2}
+    assert (out["reason"][out["valid"]] == "").all()
+    assert out["valid"].sum() == 28 and clean["valid"].all()
+    assert failure_summary(out) == "2 of 30 samples invalid: ZeroDivisionError: planted (2)"
+    assert failure_summary(clean) == ""
+
+
+def test_a_failed_cholesky_factorisation_is_flagged_not_hidden():
+    """Duplicate neighbours and zero noise make the kernel matrix singular: gpr_predict says so and answers
+    the neighbours' mean and variance."""
+    from velheal.estimator.gpr import gpr_predict
+
+    Z = np.zeros((5, 2))
+    y = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    mean, var, _, ok = gpr_predict(Z, y, np.zeros(2), np.array([0.0, 0.0, -np.inf]), False, 0)
+    assert not ok and mean == y.mean() and var == y.var()
+    mean, var, _, ok = gpr_predict(Z + np.arange(5)[:, None], y, np.zeros(2), np.array([0.0, 0.0, -2.0]), False, 0)
+    assert ok
+
+
+def test_the_estimator_marks_a_cholesky_fallback_invalid(fitted, held_out_logs, monkeypatch):
+    import velheal.estimator.core as core
+
+    _, df, v = held_out_logs[0]
+    real = core.gpr_predict
+    monkeypatch.setattr(core, "gpr_predict", lambda *a: (*real(*a)[:3], False))
+    out = fitted[1].predict(df.iloc[:10], v)
+    assert not out["valid"].any() and (out["reason"] == core.REASON_CHOLESKY).all()
+    assert out.attrs["failures"] == {core.REASON_CHOLESKY: 10}
+    assert np.isfinite(out["estimate"]).all()
 
 
 @pytest.fixture(scope="module")
 def fitted_default(fitted, held_out_logs):
-    return [fitted[0].stream(held_out_logs[0][2])]
+    _, df, v = held_out_logs[0]
+    return fitted[0].stream(v), df.iloc[0].to_dict()
 
 
 def test_features_outside_the_store_range_are_flagged(fitted, held_out_logs):
@@ -137,8 +209,33 @@ def test_configs_select_the_thesis_or_the_default_feature_sets():
         KernelEstimator("vy", "nw", bandwith=1.0)
 
 
-def test_cross_validation_leaves_whole_tests_out(store):
+def test_cross_validation_leaves_whole_tests_out(store, monkeypatch):
+    """Every estimated row belongs to a test absent from the store it is estimated from, and each test is
+    missing from exactly one training store per setting."""
+    import velheal.estimator.validation as validation
+
+    fits = []
+
+    class Recording(KernelEstimator):
+        def fit(self, train):
+            fits.append({"train": set(train.table["test"]), "rows": None})
+            return super().fit(train)
+
+        def estimate_features(self, X):
+            fits[-1]["rows"] = np.asarray(X, dtype=float)
+            return super().estimate_features(X)
+
+    monkeypatch.setattr(validation, "KernelEstimator", Recording)
     result = cross_validate(store, "vy", "nw", grid={"bandwidth_factor": (0.5, 1.0)}, n_folds=3,
                             max_rows_per_fold=150)
     assert list(result.columns) == ["bandwidth_factor", "rmse", "rmse_fold_std"]
     assert result["rmse"].between(0.0, 0.5).all()
+    test_of = dict(zip(map(bytes, store.X(KernelEstimator("vy", "nw").feature_set)), store.table["test"]))
+    tests = set(store.table["test"])
+    assert len(fits) == 3 * 2  # folds x settings
+    for fit in fits:
+        held = {test_of[bytes(x)] for x in fit["rows"]}
+        assert held and not held & fit["train"]
+    for combo in range(2):
+        left_out = [tests - fit["train"] for fit in fits[combo::2]]
+        assert all(sum(t in out for out in left_out) == 1 for t in tests)

@@ -1,6 +1,7 @@
 """K-means reduction (thesis 3.5.1): keeps the sparse edges, thins the dense centre, deterministic, keeps ranges."""
 
 import numpy as np
+import pandas as pd
 import pytest
 from sklearn.neighbors import NearestNeighbors
 
@@ -69,3 +70,21 @@ def test_small_sets_use_the_small_rule_and_tiny_sets_are_kept_whole():
 def test_reduce_refuses_non_finite_features():
     with pytest.raises(ValueError, match="finite"):
         reduce(np.array([[0.0, 1.0], [np.nan, 2.0], [1.0, 1.0], [2.0, 2.0]]))
+
+
+def test_reduce_rows_keeps_the_rows_reduce_frame_keeps_in_the_store_space():
+    """The store's reduction (healing.reference.reduce_rows) is reduce_frame on the store's feature and target
+    columns: the same rows, in the same order."""
+    from velheal.estimator import ReferenceStore
+    from velheal.healing.constants import vehicle_constants
+    from velheal.healing.reference import reduce_rows, reduction_columns
+    from velheal.models.logio import data_root, read_log
+
+    tests = [read_log(data_root() / "logs" / f"{n}.parquet") for n in ("lat1_dlc_85kph_dry", "lon2_dlc_mu06")]
+    rows = pd.concat([ReferenceStore.rows_of(t.frame, vehicle_constants(t.vehicle), test=t.name) for t in tests],
+                     ignore_index=True)
+    for settings in (ReductionSettings(seed=0), ReductionSettings(seed=3)):
+        got = reduce_rows(rows, settings)
+        want = reduce_frame(rows, reduction_columns(rows), settings).reset_index(drop=True)
+        assert 0 < len(got) < len(rows)
+        pd.testing.assert_frame_equal(got, want)

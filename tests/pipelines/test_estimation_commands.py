@@ -83,22 +83,37 @@ def test_compare_rmse_equals_rmse_of_estimate_output(world, tmp_path):
         assert float(row["rmse"].iloc[0]) == pytest.approx(rmse, rel=1e-12)
 
 
-def test_heal_adds_rows_and_never_modifies_its_inputs(world, tmp_path):
+def test_heal_modes_give_their_documented_stores_and_never_modify_the_inputs(world, tmp_path):
+    """``separate``: the base rows unchanged, then the additions reduced on their own; ``thesis``: the merged
+    rows reduced; ``--reduce-again``: one more reduction of that. Each against the library functions."""
+    from velheal.healing.reduction import ReductionSettings
+    from velheal.healing.reference import addition_rows, reduce_rows
+
     _, store, logs = world
     regen_dir = tmp_path / "regen"
     assert main(["regen", str(logs[0]), "--mu", "0.4", "--mu", "0.8", "--out", str(regen_dir), "--quiet"]) == 0
     before = _tree_digest(store), _tree_digest(regen_dir)
-    for mode, extra in (("separate", []), ("thesis", ["--reduce-again"])):
-        out = tmp_path / f"healed_{mode}"
-        assert main(["heal", "--reference", str(store), "--add", str(regen_dir), "--out", str(out),
-                     "--mode", mode, *extra]) == 0
+    base = ReferenceStore.load(store).table
+    added, _ = addition_rows([regen_dir])
+    merged = pd.concat([base, added], ignore_index=True)
+    expected = {"separate": pd.concat([base, reduce_rows(added, ReductionSettings())], ignore_index=True),
+                "thesis": reduce_rows(merged, ReductionSettings()),
+                "thesis_again": reduce_rows(reduce_rows(merged, ReductionSettings()), ReductionSettings())}
+    n_kept = len(expected["separate"]) - len(base)
+    assert 0 < n_kept <= int(0.2 * len(base))  # below the additions' cap: the cap is not what is tested here
+    for name, argv in (("separate", ["--mode", "separate"]), ("thesis", ["--mode", "thesis"]),
+                       ("thesis_again", ["--mode", "thesis", "--reduce-again"])):
+        out = tmp_path / f"healed_{name}"
+        assert main(["heal", "--reference", str(store), "--add", str(regen_dir), "--out", str(out), *argv]) == 0
         healed = ReferenceStore.load(out)
-        assert healed.manifest["rows_by_source"].get("regen", 0) > 0
-        assert healed.manifest["rows_before_reduction"] >= len(healed)
-        assert any("heal_mode" in i for i in healed.manifest["inputs"])
+        want = ReferenceStore.from_rows(expected[name]).table
+        pd.testing.assert_frame_equal(healed.table.reset_index(drop=True), want.reset_index(drop=True))
+        assert healed.manifest["rows_before_reduction"] == len(base) + len(added)
+        record = next(i for i in healed.manifest["inputs"] if "heal_mode" in i)
+        assert (record["heal_mode"], record["reduce_again"]) == (argv[1], name == "thesis_again")
+    pd.testing.assert_frame_equal(ReferenceStore.load(tmp_path / "healed_separate").table.iloc[:len(base)]
+                                  .reset_index(drop=True), base.reset_index(drop=True))
     assert (_tree_digest(store), _tree_digest(regen_dir)) == before
-    base_n = len(ReferenceStore.load(store))
-    assert len(ReferenceStore.load(tmp_path / "healed_separate")) > base_n
 
 
 def test_heal_with_sensor_noise_corrupts_the_added_features_not_their_truth(world, tmp_path):
