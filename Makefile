@@ -29,7 +29,7 @@ test-all: $(VENV)/.installed
 	$(BIN)/python -m pytest -q -m ''
 
 bench: $(VENV)/.installed
-	$(BIN)/python benchmarks/run_all.py
+	$(BIN)/python -m benchmarks.run_all
 
 clean:
 	rm -rf $(VENV) out build *.egg-info

@@ -4,11 +4,9 @@ store's rows over the bandwidth factor c of the median rule h = c * median neigh
 Run after `velheal demo` (reads out/demo/stores/base) or pass the store path. Writes benchmarks/results/bandwidth_cv.md.
 """
 
-import os
 import sys
 from pathlib import Path
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from velheal.estimator import ReferenceStore
 from velheal.estimator.validation import cross_validate

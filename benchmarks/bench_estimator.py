@@ -2,7 +2,7 @@
 
 Each figure is set against a naive implementation run here on the same store and samples: scipy cKDTree
 neighbours with numpy Nadaraya–Watson, and scikit-learn's GaussianProcessRegressor fitted per point.
-Run: .venv/bin/python benchmarks/bench_estimator.py
+Run: .venv/bin/python -m benchmarks.bench_estimator
 """
 
 from __future__ import annotations
@@ -43,9 +43,6 @@ def build_store() -> tuple[ReferenceStore, pd.DataFrame, object]:
     return store, test, v
 
 
-LAST_STATS: dict = {}
-
-
 REPEATS = 9  # every timing is the best of this many passes over the same samples (as timeit), ours and naive
 
 
@@ -61,9 +58,6 @@ def step_pass(est: KernelEstimator, df: pd.DataFrame, vehicle, n: int):
         started = time.perf_counter()
         for row in rows:
             stream.step(row)
-        sel = stream.selector
-        LAST_STATS.update(queries=sel.queries, searches=sel.searches, candidates=sel.candidates,
-                          fallbacks=sel.fallbacks)
         return 1e3 * (time.perf_counter() - started) / len(rows)
     return one
 
@@ -76,23 +70,6 @@ def paired(ours, naive) -> tuple[float, float]:
         a.append(ours())
         b.append(naive())
     return min(a), min(b)
-
-
-def stream_rows(store, test, vehicle) -> list[tuple]:
-    """Streaming NW (u from the log) with the rotated-tree and the warm-started radius search, same samples,
-    passes alternated."""
-    passes, stats = {}, {}
-    for search in ("tree", "radius"):
-        est = KernelEstimator("vy", "nw", speed="log", stream_search=search).fit(store)
-        passes[search] = step_pass(est, test, vehicle, 400)
-        passes[search]()
-        stats[search] = dict(LAST_STATS)
-    ms = dict(zip(passes, paired(passes["tree"], passes["radius"])))
-    out = []
-    for search, st in stats.items():
-        first = (st["queries"] - st["fallbacks"]) / max(st["searches"], 1) if search == "radius" else float("nan")
-        out.append((search, ms[search], first, st["candidates"] / max(st["searches"], 1)))
-    return out
 
 
 def naive_queries(est: KernelEstimator, df: pd.DataFrame, vehicle) -> np.ndarray:
@@ -161,11 +138,6 @@ def main() -> None:
     print(f"\n{'estimator':42s} {'ms/estimate':>11s} {'naive ms':>9s} {'speed-up':>8s} {'target ms':>9s}")
     for name, ms, naive, target in rows:
         print(f"{name:42s} {ms:11.3f} {naive:9.3f} {naive / ms:8.1f} {'' if target is None else target:>9}")
-    print("\nstreaming NW selection, same run (exact: both give identical estimates; tree = the rotated k-d tree "
-          "of estimator.selection.RotatedTree, radius = the warm-started numba radius search):")
-    print(f"{'stream_search':14s} {'ms/estimate':>11s} {'answered by 1st search':>22s} {'candidates/search':>17s}")
-    for search, ms, first, cand in stream_rows(store, test, vehicle):
-        print(f"{search:14s} {ms:11.3f} {first:22.2f} {cand:17.0f}")
     print(f"\nload of a 300 000-row store: {load_seconds(store):.2f} s (target < 2 s)")
 
 

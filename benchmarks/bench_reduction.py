@@ -1,6 +1,6 @@
 """Benchmark: K-means reduction of 300 000 rows x 14 features (target <= 30 s on the 2-core machine).
 
-Run: ``.venv/bin/python benchmarks/bench_reduction.py [n_rows]``; prints rows before/after and the time.
+Run: ``.venv/bin/python -m benchmarks.bench_reduction [n_rows]``; prints rows before/after and the time.
 """
 
 from __future__ import annotations

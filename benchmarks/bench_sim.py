@@ -1,18 +1,16 @@
 """Simulator speed: one vehicle, many vehicles on two processes, against a plain-Python reference integrator.
 
-Run: ``.venv/bin/python benchmarks/bench_sim.py``. Figures are ratios measured in the same run (the machine is
+Run: ``.venv/bin/python -m benchmarks.bench_sim``. Figures are ratios measured in the same run (the machine is
 noisy); targets from issue 2: >= 150x real time for one vehicle, >= 600 vehicle-seconds per second in all.
 """
 
 from __future__ import annotations
 
 import os
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 
 os.environ.setdefault("MUJOCO_GL", "disable")
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 
 from velheal.models.logio import load_vehicle, preset_names

@@ -1,10 +1,8 @@
 """Replay every shipped CommonRoad log with only its eight vehicle numbers; write benchmarks/results/fidelity.md."""
 
 import os
-import sys
 
 os.environ.setdefault("MUJOCO_GL", "disable")
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import pandas as pd
 

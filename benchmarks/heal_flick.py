@@ -11,7 +11,6 @@ import sys
 import warnings
 
 os.environ.setdefault("MUJOCO_GL", "disable")
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 warnings.simplefilter("ignore")
 
 from pathlib import Path

@@ -9,7 +9,7 @@ feature is the estimator's own output, u from the longitudinal NW estimator fitt
 Configurations: NW ``default`` and NW ``thesis`` (as published), GPR ``default`` (per-estimate hyperparameters,
 honest intervals) with its 95 % interval coverage; ``--variants`` adds NW default with single settings changed.
 
-Run: ``.venv/bin/python benchmarks/lovo.py [--workers 2] [--cache DIR] [--variants]``; writes
+Run: ``.venv/bin/python -m benchmarks.lovo [--workers 2] [--cache DIR] [--variants]``; writes
 ``benchmarks/results/lovo.md``.
 """
 
@@ -18,13 +18,11 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pandas as pd
 

@@ -1,4 +1,5 @@
-"""Run every benchmark script in this folder (``make bench``)."""
+"""Run every benchmark script in this folder (``make bench``: ``python -m benchmarks.run_all`` from the
+repository root, so that the benchmarks import the installed ``velheal`` and the test-data ``tools``)."""
 
 import pathlib
 import runpy
@@ -8,4 +9,4 @@ here = pathlib.Path(__file__).parent
 for script in sorted(here.glob("bench_*.py")):
     print(f"== {script.name}", flush=True)
     sys.argv = [str(script)]
-    runpy.run_path(str(script), run_name="__main__")
+    runpy.run_module(f"benchmarks.{script.stem}", run_name="__main__")

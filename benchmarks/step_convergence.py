@@ -1,13 +1,11 @@
 """Physics-step convergence: harsh runs at 2.5 and 5 ms against 1.25 ms (why 2.5 ms is the default step).
 
-Run: ``.venv/bin/python benchmarks/step_convergence.py``. Prints the RMS differences of vy and yaw rate and the
+Run: ``.venv/bin/python -m benchmarks.step_convergence``. Prints the RMS differences of vy and yaw rate and the
 largest wheel-speed difference from the 1.25 ms result.
 """
 
 import os
-import sys
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np

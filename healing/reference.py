@@ -181,8 +181,8 @@ def cap_additions(added: pd.DataFrame, n_base: int, share: float, seed: int) -> 
     A manifold sweep yields as many rows as the whole base library (146 000 raw rows for the default grid);
     merged whole, its steady near-limit cornering on low friction outvotes the base in mild tests (demo:
     NW on a 70 kph step steer 0.024 -> 0.233 m/s). Capped at 20 % of the base it still heals the flick
-    (0.787 -> 0.051) and costs the mild cases far less (0.024 -> 0.052); regenerated tests (a few thousand
-    rows) are below the cap and kept whole.
+    (0.787 -> 0.042, the README's demo table) and costs the mild cases less (0.024 -> 0.137); regenerated
+    tests (a few thousand rows) are below the cap and kept whole.
     """
     limit = int(share * n_base)
     if share <= 0 or len(added) <= limit:
