@@ -13,8 +13,9 @@ first (a heap of nodes by box distance, :func:`_knn`); nodes split along their a
 the middle of its range. Its leaves are blocks of 32 points stored coordinate-major, whose distances are
 computed across the block with :func:`_sqdist1`'s operations in the original coordinates (the same floats); the
 rotation only prunes (widened by a rounding bound), so its answers equal the exhaustive search's, ties
-included; the final 401 are radix sorted (:func:`_sort_pairs`). scipy's tree remains for
-:meth:`~EllipsoidSelector.count`, :meth:`~EllipsoidSelector.nearest` and stores with non-finite values.
+included; the final 401 are radix sorted (:func:`_sort_pairs`). It is the one selection engine; scipy's tree
+remains only for the exact ellipsoid count (:meth:`~EllipsoidSelector.count`, ``exact_count``), the GPR
+density probe and :func:`auto_r0`. Stores are finite (the store refuses non-finite values).
 :func:`estimator.nw.nw_tree_step` runs a whole streaming NW estimate (scaling, this query, the kernel mean) in
 one numba call.
 

@@ -156,7 +156,7 @@ def test_steering_rate_limit_slows_the_road_wheel_angle(equinox):
 
 
 def test_independent_planar_model_agrees_on_a_moderate_double_lane_change(equinox):
-    """MuJoCo vy vs the solve_ivp two-track model (models.planar) with the same Fiala tires: 0.05 m/s RMS."""
+    """MuJoCo vy vs the solve_ivp two-track model (tools.planar) with the same Fiala tires: 0.05 m/s RMS."""
     from tools.planar import simulate_planar
 
     res = simulate(Run(equinox, M.lane_change(80, 45.0, double=True), Road.uniform(0.9)))

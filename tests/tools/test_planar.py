@@ -1,4 +1,4 @@
-"""Planar two-track model (models.planar): linear limit, friction limit, symmetry, loads."""
+"""Planar two-track model (tools.planar): linear limit, friction limit, symmetry, loads."""
 
 import numpy as np
 import pytest
