@@ -5,7 +5,13 @@ both targets, so one store serves ``--target vx|vy`` under either configuration)
 (m/s) and the provenance ``source`` (original|regen|manifold), ``vehicle``, ``test``, ``mu``. The manifest
 records the inputs with content hashes, the row counts before and after reduction, per-column normalisation
 bounds (eq. 3.12), per-feature-set correlations and importances (eq. 3.13) of every variant, the feature-set
-definitions, content hashes of the data files and the schema version.
+definitions, content hashes of every data file (by its path inside the store, wherever it lies), the schema
+version, and a hash of the manifest itself (``manifest_sha256``). :meth:`ReferenceStore.load` checks all of it and
+validates every manifest field it uses (types, finite bounds that are the data's own minimum and maximum,
+feature sets as the contract defines them); any mismatch is a :class:`StoreError` naming the file or field.
+
+The store imports nothing of ours but the standard-library-only :mod:`velheal.atomic` (how every file of the
+product is written), which sits below every layer.
 """
 
 from __future__ import annotations
@@ -13,14 +19,13 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import shutil
-import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from velheal.atomic import OutputConflict, new_folder
 
 from .features import FeatureSet, VehicleConstants, compute_features, get_feature_set, store_columns
 from .importance import VARIANTS, correlation, importance
@@ -222,23 +227,20 @@ class ReferenceStore:
     def write(self, path, inputs: Iterable | None = None) -> Path:
         """Write atomically (a temporary folder renamed into place); an existing store is never overwritten."""
         path = Path(path)
-        if path.exists():
-            raise FileExistsError(f"reference store {path}: already exists (stores are never modified in place)")
-        path.parent.mkdir(parents=True, exist_ok=True)
         manifest = dict(self.manifest)
+        manifest.pop(MANIFEST_HASH, None)
         if inputs is not None:
             manifest["inputs"] = list(manifest.get("inputs", [])) + [_input_record(i) for i in inputs]
-        tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex}"
-        tmp.mkdir()
         try:
-            self.table.to_parquet(tmp / DATA_FILE, engine="pyarrow", index=False)
-            manifest["content"] = {DATA_FILE: file_sha256(tmp / DATA_FILE)}
-            with open(tmp / MANIFEST, "w") as f:
-                json.dump(_json_safe(manifest), f, indent=1, allow_nan=False)
-            os.rename(tmp, path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+            with new_folder(path) as tmp:
+                self.table.to_parquet(tmp / DATA_FILE, engine="pyarrow", index=False)
+                manifest["content"] = {DATA_FILE: file_sha256(tmp / DATA_FILE)}
+                manifest = _json_safe(manifest)
+                manifest[MANIFEST_HASH] = manifest_sha256(manifest)
+                with open(tmp / MANIFEST, "w") as f:
+                    json.dump(manifest, f, indent=1, allow_nan=False)
+        except OutputConflict as exc:
+            raise OutputConflict(f"reference store {exc} (stores are never modified in place)") from None
         self.manifest = manifest
         self.name = str(path)
         return path
@@ -266,27 +268,132 @@ class ReferenceStore:
         for key in ("feature_sets", "normalisation_bounds", "importances", "content", "rows_after_reduction"):
             if key not in manifest:
                 raise StoreError(path, f"schema mismatch: manifest lacks {key!r}")
-        files = sorted(p.name for p in path.glob("*.parquet"))
-        if not files:
-            raise StoreError(path, "is empty (no Parquet files)")
+        _check_manifest_types(path, manifest)
+        if MANIFEST_HASH in manifest and manifest[MANIFEST_HASH] != manifest_sha256(manifest):
+            raise StoreError(path, f"corrupt {MANIFEST}: its content does not match its {MANIFEST_HASH} "
+                                   "(edited by hand?)")
+        files = data_files(path)
+        listed = manifest["content"]
+        for fname in files:
+            if fname not in listed:
+                raise StoreError(path, f"{fname} is not listed in the manifest (a file added to the store?)")
+        for fname in listed:
+            if fname not in files:
+                raise StoreError(path, ("is empty (no Parquet files): " if not files else "")
+                                 + f"{fname} is listed in the manifest but missing")
         if verify:
             for fname in files:
-                expected = manifest["content"].get(fname)
-                if expected is None:
-                    raise StoreError(path, f"{fname} is not listed in the manifest")
-                if file_sha256(path / fname) != expected:
+                if file_sha256(path / fname) != listed[fname]:
                     raise StoreError(path, f"corrupt: content hash of {fname} does not match the manifest")
         try:
-            table = pd.read_parquet(path, engine="pyarrow")
+            table = pd.concat([pd.read_parquet(path / f, engine="pyarrow") for f in files], ignore_index=True)
         except Exception as e:  # pyarrow raises several types for damaged files
             raise StoreError(path, f"corrupt Parquet data: {e}") from None
         try:
             sets = [FeatureSet.from_dict(d) for d in manifest["feature_sets"].values()]
         except (KeyError, TypeError, ValueError) as e:
             raise StoreError(path, f"schema mismatch: bad feature-set definition in manifest: {e}") from None
+        for key, fs in zip(manifest["feature_sets"], sets):
+            if key != fs.name:
+                raise StoreError(path, f"manifest field feature_sets.{key}: holds the set named {fs.name!r}")
         if len(table) != manifest["rows_after_reduction"]:
             raise StoreError(path, f"holds {len(table)} rows, manifest says {manifest['rows_after_reduction']}")
-        return cls(table, sets, name=str(path), _manifest=manifest)
+        store = cls(table, sets, name=str(path), _manifest=manifest)
+        store._check_bounds()
+        return store
+
+    def _check_bounds(self) -> None:
+        """The manifest's normalisation bounds are the data's own per-column minimum and maximum."""
+        b = self.manifest["normalisation_bounds"]
+        for c in self.columns:
+            if c not in b:
+                raise StoreError(self.name, f"manifest field normalisation_bounds.{c} is missing")
+            lo, hi = b[c]
+            x = self._values[c]
+            if not (math.isclose(lo, float(x.min()), rel_tol=1e-9, abs_tol=1e-12)
+                    and math.isclose(hi, float(x.max()), rel_tol=1e-9, abs_tol=1e-12)):
+                raise StoreError(self.name, f"manifest field normalisation_bounds.{c} = [{lo:.6g}, {hi:.6g}] is "
+                                            f"not the data's range [{x.min():.6g}, {x.max():.6g}]")
+
+
+
+MANIFEST_HASH = "manifest_sha256"
+
+
+def manifest_sha256(manifest: Mapping) -> str:
+    """SHA-256 of the manifest's canonical JSON (sorted keys, no spaces) without its own hash field."""
+    body = {k: v for k, v in manifest.items() if k != MANIFEST_HASH}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+                          .encode()).hexdigest()
+
+
+def data_files(path: Path) -> list[str]:
+    """Every file of a store folder that a Parquet reader would take as data (any depth; names starting with
+    ``_`` or ``.`` are skipped, as pyarrow skips them), as POSIX paths relative to the folder."""
+    out = []
+    for p in sorted(path.rglob("*")):
+        rel = p.relative_to(path)
+        if any(part.startswith(("_", ".")) for part in rel.parts) or p.is_dir():
+            continue
+        out.append(rel.as_posix())
+    return out
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_manifest_types(path: Path, m: Mapping) -> None:
+    """Every manifest field the store uses has the contract's type; the first that does not is named."""
+    def bad(field: str, what: str) -> StoreError:
+        return StoreError(path, f"manifest field {field}: {what}")
+
+    content = m["content"]
+    if not isinstance(content, dict) or not content:
+        raise bad("content", "must be a table of data file -> SHA-256")
+    for k, v in content.items():
+        if not (isinstance(v, str) and len(v) == 64 and all(ch in "0123456789abcdef" for ch in v)):
+            raise bad(f"content.{k}", f"must be a SHA-256 hex digest, got {v!r}")
+        if Path(k).is_absolute() or ".." in Path(k).parts:
+            raise bad(f"content.{k}", "must be a path inside the store")
+    sets = m["feature_sets"]
+    if not isinstance(sets, dict) or not sets:
+        raise bad("feature_sets", "must be a table of feature-set name -> definition")
+    for k, d in sets.items():
+        if not isinstance(d, dict):
+            raise bad(f"feature_sets.{k}", "must be a table (name, target, features, ...)")
+        if not isinstance(d.get("features"), list) or not all(isinstance(f, str) for f in d["features"]):
+            raise bad(f"feature_sets.{k}.features", "must be a list of feature names")
+        if d.get("target") not in TARGETS:
+            raise bad(f"feature_sets.{k}.target", f"must be one of {TARGETS}, got {d.get('target')!r}")
+    bounds = m["normalisation_bounds"]
+    if not isinstance(bounds, dict):
+        raise bad("normalisation_bounds", "must be a table of column -> [lower, upper]")
+    for k, v in bounds.items():
+        if not (isinstance(v, list) and len(v) == 2 and all(_is_number(x) for x in v)):
+            raise bad(f"normalisation_bounds.{k}", f"must be [lower, upper] numbers, got {v!r}")
+        if not all(math.isfinite(x) for x in v) or v[0] > v[1]:
+            raise bad(f"normalisation_bounds.{k}", f"must be finite with lower <= upper, got {v!r}")
+    imp = m["importances"]
+    if not isinstance(imp, dict):
+        raise bad("importances", "must be a table of feature set -> variant -> feature -> F_i")
+    for k, variants in imp.items():
+        if not isinstance(variants, dict):
+            raise bad(f"importances.{k}", "must be a table of variant -> feature -> F_i")
+        for var, vals in variants.items():
+            if not isinstance(vals, dict) or not all(_is_number(x) and math.isfinite(x) for x in vals.values()):
+                raise bad(f"importances.{k}.{var}", "must be a table of feature -> finite number")
+    n = m["rows_after_reduction"]
+    if not (isinstance(n, int) and not isinstance(n, bool) and n > 0):
+        raise bad("rows_after_reduction", f"must be a positive whole number, got {n!r}")
+    before = m.get("rows_before_reduction", n)
+    if not (isinstance(before, int) and not isinstance(before, bool) and before >= n):
+        raise bad("rows_before_reduction", f"must be a whole number >= rows_after_reduction, got {before!r}")
+    if not isinstance(m.get("inputs", []), list):
+        raise bad("inputs", "must be a list")
+    for key in ("correlations", "columns", "rows_by_source"):
+        if not isinstance(m.get(key, {}), dict):
+            raise bad(key, "must be a table")
 
 
 def _json_safe(obj):
@@ -301,4 +408,5 @@ def _json_safe(obj):
     return obj
 
 
-__all__ = ["DEFAULT_STORE_SETS", "SCHEMA_VERSION", "SOURCES", "ReferenceStore", "StoreError", "file_sha256"]
+__all__ = ["DEFAULT_STORE_SETS", "SCHEMA_VERSION", "SOURCES", "ReferenceStore", "StoreError", "data_files", "file_sha256",
+           "manifest_sha256"]

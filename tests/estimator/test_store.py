@@ -90,3 +90,79 @@ def test_a_300k_row_store_loads_in_under_two_seconds(store, tmp_path):
     started = time.perf_counter()
     ReferenceStore.load(path)
     assert time.perf_counter() - started < 2.0
+
+
+def _edit_manifest(path, edit, *, rehash=False):
+    from velheal.estimator.store import MANIFEST_HASH, manifest_sha256
+
+    m = json.loads((path / MANIFEST).read_text())
+    edit(m)
+    if rehash:
+        m.pop(MANIFEST_HASH, None)
+    (path / MANIFEST).write_text(json.dumps(m))
+
+
+def _set_bound(value):
+    def edit(m):
+        m["normalisation_bounds"]["ay_g"] = value
+    return edit
+
+
+# tampering, whether the manifest's own hash is dropped too (a field check must then catch it), words
+TAMPERING = [
+    ("data file in a subfolder", None, r"extra/part-9\.parquet is not listed"),
+    ("listed file removed", None, r"part-0\.parquet is listed in the manifest but missing"),
+    ("bounds edited", False, "does not match its manifest_sha256"),
+    ("bounds zeroed", True, r"normalisation_bounds\.ay_g .* is not the data's range"),
+    ("bounds inverted", True, r"normalisation_bounds\.ay_g: must be finite with lower <= upper"),
+    ("bound a string", True, r"normalisation_bounds\.ay_g: must be \[lower, upper\] numbers"),
+    ("content a list", True, "manifest field content: must be a table"),
+    ("feature_sets a list", True, "manifest field feature_sets: must be a table"),
+    ("rows a string", True, "manifest field rows_after_reduction"),
+]
+
+
+@pytest.mark.parametrize("how,drop_hash,words", TAMPERING, ids=[t[0] for t in TAMPERING])
+def test_a_tampered_store_is_refused_naming_the_file_or_field(store, tmp_path, how, drop_hash, words):
+    path = store.write(tmp_path / "ref")
+    if how == "data file in a subfolder":
+        (path / "extra").mkdir()
+        store.table.iloc[:50].to_parquet(path / "extra" / "part-9.parquet", index=False)
+    elif how == "listed file removed":
+        (path / DATA_FILE).rename(path / "_moved.parquet")
+    elif how == "bounds edited":
+        _edit_manifest(path, _set_bound([0.0, 0.0]))
+    elif how == "bounds zeroed":
+        _edit_manifest(path, _set_bound([0.0, 0.0]), rehash=drop_hash)
+    elif how == "bounds inverted":
+        lo, hi = json.loads((path / MANIFEST).read_text())["normalisation_bounds"]["ay_g"]
+        _edit_manifest(path, _set_bound([hi, lo]), rehash=drop_hash)
+    elif how == "bound a string":
+        _edit_manifest(path, _set_bound(["0", "1"]), rehash=drop_hash)
+    elif how == "content a list":
+        _edit_manifest(path, lambda m: m.update(content=list(m["content"])), rehash=drop_hash)
+    elif how == "feature_sets a list":
+        _edit_manifest(path, lambda m: m.update(feature_sets=list(m["feature_sets"].values())), rehash=drop_hash)
+    elif how == "rows a string":
+        _edit_manifest(path, lambda m: m.update(rows_after_reduction=str(m["rows_after_reduction"])),
+                       rehash=drop_hash)
+    with pytest.raises(StoreError, match=words) as err:
+        ReferenceStore.load(path)
+    assert str(path) in str(err.value)
+
+
+def test_an_untouched_store_passes_every_check_and_keeps_its_manifest_hash(store, tmp_path):
+    from velheal.estimator.store import MANIFEST_HASH, manifest_sha256
+
+    path = store.write(tmp_path / "ref")
+    m = json.loads((path / MANIFEST).read_text())
+    assert m[MANIFEST_HASH] == manifest_sha256(m)
+    assert len(ReferenceStore.load(path)) == len(store)
+    assert ReferenceStore.load(path).manifest == m
+
+
+def test_files_pyarrow_skips_are_not_data(store, tmp_path):
+    path = store.write(tmp_path / "ref")
+    (path / ".DS_Store").write_bytes(b"\0")
+    (path / "_notes.txt").write_text("hand-written notes")
+    assert len(ReferenceStore.load(path)) == len(store)
