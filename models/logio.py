@@ -6,9 +6,9 @@ One test is ``<stem>.parquet`` (or ``.csv`` on input) plus ``<stem>.vehicle.toml
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
-import tempfile
 import tomllib
 import warnings
 from collections.abc import Iterable, Mapping
@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import tomli_w
+
+from velheal.atomic import write_bytes
 
 from .vehicle import SIDECAR_FIELDS, Vehicle, VehicleError
 
@@ -43,6 +45,21 @@ LIMITS = {
 }
 WHEEL_SPEED_LIMIT_MPS = 100.0  # R_e * omega
 
+# Cross-channel plausibility (every log read). Measured on every shipped log (data/logs clean and noisy, data/real,
+# the Stanford run): vx / (R_e omega) where the wheels roll 0.986-1.000; ay against vx r (+ dvy/dt where vy is
+# logged) slope 0.695-1.036 (0.70: the 80 kph flick without vy, whose vy-dot is large). Kph for m/s gives 3.6 or
+# 0.28, degrees for radians 57 or 0.017, a swapped sign -1: all far outside these bands.
+WHEEL_RATIO_BAND = (0.8, 1.25)  # vx / (R_e omega), median over rolling samples (a 20 % error in R_e passes)
+LATERAL_SLOPE_BAND = (0.5, 2.0)  # least-squares slope of ay on vx r (+ dvy/dt)
+ROLLING_MIN_SPEED_MPS = 3.0
+ROLLING_MAX_ABS_AX = 2.0  # m/s^2: harder braking or traction slips the wheels
+MIN_EVIDENCE_SAMPLES = 20  # fewer rolling (or cornering) samples than this: the check has nothing to go on
+MIN_LATERAL_EXCITATION_MPS2 = 0.5  # |vx r| of a cornering sample
+
+
+class PlausibilityWarning(UserWarning):
+    """A log whose channels disagree with each other, accepted because the caller trusts it (``--trust-log``)."""
+
 
 class LogError(ValueError):
     """A logged test or its sidecar is refused; the message names file, column/field and row."""
@@ -51,7 +68,8 @@ class LogError(ValueError):
                  row: int | None = None):
         where = str(file)
         if column is not None:
-            where += f": column '{column}'"
+            names = [c.strip() for c in column.split(",")]
+            where += f": column '{column}'" if len(names) == 1 else ": columns " + ", ".join(f"'{c}'" for c in names)
         if row is not None:
             where += f", row {row}"
         super().__init__(f"{where}: {message}")
@@ -104,13 +122,29 @@ def read_sidecar(path: str | os.PathLike) -> tuple[Vehicle, dict[str, Any], dict
         raise LogError(path, "[simulator] must be a table", column="simulator")
     try:
         vehicle = Vehicle.from_mapping({**mapping, **sim})
-    except (VehicleError, TypeError) as exc:
+    except VehicleError as exc:
         raise LogError(path, str(exc), column=getattr(exc, "field", None)) from None
+    except TypeError as exc:
+        key, value = _mistyped_simulator_key(sim)
+        if key is None:
+            raise LogError(path, f"[simulator]: {exc}", column="simulator") from None
+        raise LogError(path, f"[simulator] {key} must be a number, got {value!r}", column=f"simulator.{key}") \
+            from None
     test = data.get("test", {})
     if not isinstance(test, dict):
         raise LogError(path, "[test] must be a table", column="test")
     meta = {k: v for k, v in data.items() if k not in ("name", *SIDECAR_FIELDS, "test")}
     return vehicle, dict(test), meta
+
+
+def _mistyped_simulator_key(sim: Mapping[str, Any]) -> tuple[str | None, Any]:
+    """The first ``[simulator]`` key holding a non-number where the vehicle's parameter is a number."""
+    types = {f.name: str(f.type) for f in dataclasses.fields(Vehicle)}
+    for key, value in sim.items():
+        numeric = any(t in types.get(key, "").replace(" ", "").split("|") for t in ("float", "int"))
+        if numeric and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            return key, value
+    return None, None
 
 
 def _read_table(path: Path) -> pd.DataFrame:
@@ -138,7 +172,11 @@ def validate_frame(frame: pd.DataFrame, path: str | os.PathLike, vehicle: Vehicl
         try:
             x = frame[c].to_numpy(dtype=float)
         except (TypeError, ValueError):
-            raise LogError(path, "values are not numbers", column=c) from None
+            coerced = pd.to_numeric(frame[c], errors="coerce")
+            bad = coerced.isna() & frame[c].notna()
+            i = int(np.argmax(bad.to_numpy())) if bad.any() else None
+            raise LogError(path, "value is not a number" + (f": {frame[c].iloc[i]!r}" if i is not None else ""),
+                           column=c, row=None if i is None else i + 1) from None
         bad = ~np.isfinite(x)
         if bad.any():
             i = int(np.argmax(bad))
@@ -170,6 +208,55 @@ def validate_frame(frame: pd.DataFrame, path: str | os.PathLike, vehicle: Vehicl
                        column="t", row=i + 2)
 
 
+def plausibility_problems(frame: pd.DataFrame, vehicle: Vehicle | None) -> list[tuple[str, str]]:
+    """Cross-channel checks of a validated frame: ``[(columns, problem), ...]``, empty when the channels agree.
+
+    * vx against the wheel speeds R_e omega (median of the four) where the wheels roll (|R_e omega| > 3 m/s,
+      |ax| < 2 m/s^2, the four within 10 % + 0.5 m/s): the median ratio must lie in ``WHEEL_RATIO_BAND``;
+    * ay against u r (+ dvy/dt where vy is logged; u is vx, else the wheel speed) over the samples where
+      |u r| > 0.5 m/s^2: the least-squares slope must lie in ``LATERAL_SLOPE_BAND`` (ay = vy-dot + u r).
+
+    A check without its channels, or with fewer than ``MIN_EVIDENCE_SAMPLES`` samples to go on, is skipped.
+    """
+    problems = []
+    cols = set(frame.columns)
+    u = frame["vx"].to_numpy(dtype=float) if "vx" in cols else None
+    u_name = "vx"
+    if vehicle is not None and set(OMEGA_COLUMNS) <= cols:
+        omega = frame[list(OMEGA_COLUMNS)].to_numpy(dtype=float) * vehicle.wheel_radius_m
+        v_wheel = np.median(omega, axis=1)
+        spread = omega.max(axis=1) - omega.min(axis=1)
+        if u is not None and "ax" in cols:
+            rolling = ((np.abs(v_wheel) > ROLLING_MIN_SPEED_MPS)
+                       & (np.abs(frame["ax"].to_numpy(dtype=float)) < ROLLING_MAX_ABS_AX)
+                       & (spread < 0.1 * np.abs(v_wheel) + 0.5))
+            if rolling.sum() >= MIN_EVIDENCE_SAMPLES:
+                ratio = float(np.median(u[rolling] / v_wheel[rolling]))
+                lo, hi = WHEEL_RATIO_BAND
+                if not lo <= ratio <= hi:
+                    problems.append(("vx, omega_*", f"vx is {ratio:.3g} times the wheel speed R_e*omega where the "
+                                     f"wheels roll ({rolling.sum()} samples; expected {lo}-{hi}): kph for m/s, "
+                                     "a swapped sign, or the wrong wheel radius?"))
+        if u is None:
+            u, u_name = v_wheel, "R_e*omega"
+    if u is not None and {"ay", "yaw_rate"} <= cols:
+        x = u * frame["yaw_rate"].to_numpy(dtype=float)
+        cornering = np.abs(x) > MIN_LATERAL_EXCITATION_MPS2
+        if "vy" in cols and len(frame) >= 3:
+            x = x + np.gradient(frame["vy"].to_numpy(dtype=float), frame["t"].to_numpy(dtype=float))
+        ay = frame["ay"].to_numpy(dtype=float)
+        if cornering.sum() >= MIN_EVIDENCE_SAMPLES:
+            xs, ys = x[cornering], ay[cornering]
+            slope = float(xs @ ys / (xs @ xs))
+            lo, hi = LATERAL_SLOPE_BAND
+            if not lo <= slope <= hi:
+                what = f"{u_name}*yaw_rate" + (" + d(vy)/dt" if "vy" in cols else "")
+                problems.append((f"ay, yaw_rate, {u_name}" + (", vy" if "vy" in cols else ""),
+                                 f"ay is {slope:.3g} times {what} ({cornering.sum()} cornering samples; expected "
+                                 f"{lo}-{hi}): degrees for radians, kph for m/s, or a swapped sign?"))
+    return problems
+
+
 def resample_40hz(frame: pd.DataFrame) -> pd.DataFrame:
     """Linear resampling of every numeric column onto t0 + k * 25 ms (the log's span, end excluded if short)."""
     t = frame["t"].to_numpy(dtype=float)
@@ -184,8 +271,12 @@ def resample_40hz(frame: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
-def read_log(path: str | os.PathLike, require: Iterable[str] = ESTIMATION_COLUMNS) -> LoggedTest:
-    """Read and validate one logged test (Parquet or CSV + sidecar); resample to 40 Hz with a notice."""
+def read_log(path: str | os.PathLike, require: Iterable[str] = ESTIMATION_COLUMNS, *,
+             trust_log: bool = False) -> LoggedTest:
+    """Read and validate one logged test (Parquet or CSV + sidecar); resample to 40 Hz with a notice.
+
+    Channels that disagree (:func:`plausibility_problems`) are refused (``LogError`` naming the columns), or
+    with ``trust_log`` accepted with a :class:`PlausibilityWarning`."""
     path = Path(path)
     if path.suffix not in (".parquet", ".csv"):
         raise LogError(path, "a logged test is a .parquet or .csv file")
@@ -193,25 +284,17 @@ def read_log(path: str | os.PathLike, require: Iterable[str] = ESTIMATION_COLUMN
     vehicle, test, meta = read_sidecar(sidecar_path(path))
     validate_frame(frame, path, vehicle, require)
     frame = frame.reset_index(drop=True)
+    for columns, problem in plausibility_problems(frame, vehicle):
+        if not trust_log:
+            raise LogError(path, f"{problem} (pass --trust-log to accept it with a warning)", column=columns)
+        named = ", ".join(f"'{c.strip()}'" for c in columns.split(","))
+        warnings.warn(f"{path}: columns {named}: {problem} (accepted: --trust-log)", PlausibilityWarning,
+                      stacklevel=2)
     dt = float(np.median(np.diff(frame["t"].to_numpy(dtype=float))))
     if abs(dt - DT) > 1e-6:
         warnings.warn(f"{path}: sampled at {1 / dt:.4g} Hz, resampled to 40 Hz", stacklevel=2)
         frame = resample_40hz(frame)
     return LoggedTest(frame=frame, vehicle=vehicle, test=test, metadata=meta, path=path)
-
-
-def _atomic_write_bytes(path: Path, payload: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(payload)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; a logged test is an ordinary shared file
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def sidecar_text(vehicle: Vehicle, test: Mapping[str, Any] | None = None,
@@ -240,8 +323,8 @@ def write_log(path: str | os.PathLike, frame: pd.DataFrame, vehicle: Vehicle,
         raise ValueError(f"{path}: logged tests are written as .parquet")
     buf = io.BytesIO()
     frame.reset_index(drop=True).to_parquet(buf, index=False)
-    _atomic_write_bytes(sidecar_path(path), sidecar_text(vehicle, test, extra).encode("utf-8"))
-    _atomic_write_bytes(path, buf.getvalue())
+    write_bytes(sidecar_path(path), sidecar_text(vehicle, test, extra).encode("utf-8"))
+    write_bytes(path, buf.getvalue())
     return path
 
 
@@ -277,8 +360,10 @@ __all__ = [
     "WHEELS",
     "LogError",
     "LoggedTest",
+    "PlausibilityWarning",
     "data_root",
     "load_vehicle",
+    "plausibility_problems",
     "preset_names",
     "read_log",
     "read_sidecar",

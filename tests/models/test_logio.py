@@ -166,3 +166,91 @@ def test_impossible_vehicle_values_are_refused(field, value):
     with pytest.raises(VehicleError) as err:
         Vehicle.from_mapping(data)
     assert err.value.field == field
+
+
+# --- cross-channel plausibility ------------------------------------------------------------------------------
+
+def _shipped_logs():
+    from pathlib import Path
+
+    from velheal.models.logio import data_root
+
+    logs = sorted((data_root() / "logs").glob("*.parquet")) + sorted((data_root() / "real").glob("*.parquet"))
+    shared = Path("/work/shared/data/stanford")
+    return logs + (sorted(shared.glob("*.parquet")) if shared.is_dir() else [])
+
+
+@pytest.mark.parametrize("path", _shipped_logs(), ids=lambda p: p.name)
+def test_every_shipped_log_clean_or_noisy_passes_the_cross_channel_checks(path):
+    from velheal.models.logio import plausibility_problems
+
+    test = read_log(path, require=("t", "swa"))
+    assert plausibility_problems(test.frame, test.vehicle) == []
+
+
+def _copy_shipped(tmp_path, change, name="lat2_step_steer_70kph_noisy"):
+    from velheal.models.logio import data_root, sidecar_path
+
+    src = data_root() / "logs" / f"{name}.parquet"
+    out = tmp_path / src.name
+    change(pd.read_parquet(src)).to_parquet(out, index=False)
+    sidecar_path(out).write_text(sidecar_path(src).read_text())
+    return out
+
+
+# how a unit or sign mistake is made, the columns the refusal must name
+GENTLE = "lon1_wide_speed_range_noisy"  # yaw rate under 10 deg/s: degrees pass the per-channel limit of 10 rad/s
+UNIT_MISTAKES = [
+    ("kph", lambda f: f.assign(vx=3.6 * f.vx, vy=3.6 * f.vy), "'vx', 'omega_\\*'"),
+    ("yaw rate in degrees", lambda f: f.assign(yaw_rate=np.degrees(f.yaw_rate)), "'ay', 'yaw_rate'", GENTLE),
+    ("ay sign swapped", lambda f: f.assign(ay=-f.ay), "'ay', 'yaw_rate'"),
+    ("yaw rate sign swapped", lambda f: f.assign(yaw_rate=-f.yaw_rate), "'ay', 'yaw_rate'"),
+    ("wheel spin sign swapped", lambda f: f.assign(**{c: -f[c] for c in f.columns if c.startswith("omega_")}),
+     "'vx', 'omega_\\*'"),
+    ("degrees, no vx or vy logged", lambda f: f.drop(columns=["vx", "vy"]).assign(yaw_rate=np.degrees(f.yaw_rate)),
+     "'ay', 'yaw_rate', 'R_e\\*omega'", GENTLE),
+]
+
+
+@pytest.mark.parametrize("mistake", UNIT_MISTAKES, ids=[m[0] for m in UNIT_MISTAKES])
+def test_unit_and_sign_mistakes_are_refused_naming_the_columns(tmp_path, mistake):
+    _, change, columns, *log = mistake
+    path = _copy_shipped(tmp_path, change, *log)
+    with pytest.raises(LogError, match=f"columns {columns}.*--trust-log") as err:
+        read_log(path, require=("t", "swa"))
+    assert str(path) in str(err.value)
+
+
+def test_a_trusted_log_is_accepted_with_a_warning(tmp_path):
+    from velheal.models.logio import PlausibilityWarning
+
+    path = _copy_shipped(tmp_path, lambda f: f.assign(vx=3.6 * f.vx, vy=3.6 * f.vy))
+    with pytest.warns(PlausibilityWarning, match="vx is 3.6 times the wheel speed"):
+        test = read_log(path, require=("t", "swa"), trust_log=True)
+    assert len(test.frame) == len(pd.read_parquet(path))
+
+
+def test_slip_and_noise_pass_where_the_wheels_do_not_roll(tmp_path):
+    """Hard braking locks the wheels (R omega -> 0) while vx stays: those samples are not rolling."""
+    def lock_wheels(f):
+        f = f.copy()
+        locked = f.index % 3 == 0
+        for c in ("omega_fl", "omega_fr", "omega_rl", "omega_rr"):
+            f.loc[locked, c] = 0.0
+        f.loc[locked, "ax"] = -8.0
+        return f
+
+    read_log(_copy_shipped(tmp_path, lock_wheels), require=("t", "swa"))
+
+
+def test_text_in_a_csv_column_names_its_row(tmp_path):
+    f = _frame().astype({"t": object})
+    f.loc[6, "t"] = "oops"
+    with pytest.raises(LogError, match=r"column 't', row 7: value is not a number: 'oops'"):
+        read_log(_write(tmp_path, f, fmt="csv"))
+
+
+def test_a_string_in_the_simulator_table_names_the_field(tmp_path):
+    sidecar = SIDECAR.replace("[test]", '[simulator]\nc_alpha_rear_n_per_rad = "fast"\n\n[test]')
+    with pytest.raises(LogError, match=r"column 'simulator.c_alpha_rear_n_per_rad'.*must be a number, got 'fast'"):
+        read_log(_write(tmp_path, _frame(), sidecar=sidecar))
