@@ -29,7 +29,7 @@ from .features import DEFAULT_SETS, DT_S, THESIS_SETS, FeatureStream, VehicleCon
 from .gpr import Z95, GPRSettings, between_group_variance, fit_global_hyperparameters, gpr_predict
 from .nw import NWSettings, bandwidth, nw_from_distances, nw_tree_step
 from .selection import EllipsoidSelector, SelectionSettings, StreamSelector, auto_r0, radii
-from .store import ReferenceStore
+from .store import ReferenceStore, StoreError
 
 METHODS = ("nw", "gpr")
 CONFIGS = ("default", "thesis")
@@ -130,8 +130,17 @@ class KernelEstimator:
 
     # --- fitting ------------------------------------------------------------------------------------------
 
+    def min_store_rows(self) -> int:
+        """Fewest store rows that fill one neighbourhood: the auto radius's count, GPR's neighbours (+1)."""
+        need = (self.selection.auto_count if self.selection.r0 == "auto" else 1) + 1
+        return max(need, self.gpr.n_neighbours + 1) if self.method == "gpr" else need
+
     def fit(self, store: ReferenceStore) -> KernelEstimator:
         """Prepare normalisation, importances, radii and the k-d tree from a reference store."""
+        need = self.min_store_rows()
+        if len(store) < need:
+            raise StoreError(store.name, f"holds {len(store)} rows; {self.method} on {self.target} needs at least "
+                                         f"{need} (one neighbourhood of reference points)")
         fs = store.feature_set(self.feature_set)
         X = store.X(fs)
         self.y_ = np.ascontiguousarray(store.y(self.target))

@@ -91,8 +91,13 @@ def plot_importances(names: Sequence[str], scores: np.ndarray, *, title: str = "
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     if path is not None:
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
+        from velheal.atomic import replacing
+
+        try:
+            with replacing(path) as fh:
+                fig.savefig(fh, format="png", dpi=120)
+        finally:
+            plt.close(fig)
     return fig
 
 

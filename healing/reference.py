@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -28,6 +27,7 @@ from velheal.models.sensors import SensorNoise, apply_sensor_noise
 from velheal.models.vehicle import Vehicle
 from velheal.sim.simulator import Run, simulate
 
+from .executor import process_pool
 from .library import LibrarySpec, library_runs
 from .reduction import ReductionSettings, reduce
 
@@ -75,7 +75,7 @@ def _map_batches(fn: Callable, batches: list, workers: int, progress: bool, labe
             results.append(fn(b))
             bar.update()
     else:
-        with ProcessPoolExecutor(workers) as pool:
+        with process_pool(workers) as pool:
             for r in pool.map(fn, batches):
                 results.append(r)
                 bar.update()
@@ -155,8 +155,8 @@ def _source_of(test: LoggedTest) -> str:
     return src if src in ("regen", "manifold") else "regen"
 
 
-def addition_rows(folders: Iterable[Path], noise: SensorNoise | None = None, seed: int = 0
-                  ) -> tuple[pd.DataFrame, list[dict]]:
+def addition_rows(folders: Iterable[Path], noise: SensorNoise | None = None, seed: int = 0, *,
+                  trust_log: bool = False) -> tuple[pd.DataFrame, list[dict]]:
     """Store rows of every logged test in ``folders`` (each validated first) and their input records;
     ``noise`` as in :func:`rows_of_frame`."""
     tests = []
@@ -165,7 +165,7 @@ def addition_rows(folders: Iterable[Path], noise: SensorNoise | None = None, see
             if read_sidecar(sidecar_path(path))[1].get("status") == "failed":
                 continue  # a diverged run is recorded by its sweep, not merged
             tests.append(read_log(path, require=("t", "swa", "omega_fl", "omega_fr", "omega_rl", "omega_rr",
-                                                 "ax", "ay", "yaw_rate", "vx", "vy")))
+                                                 "ax", "ay", "yaw_rate", "vx", "vy"), trust_log=trust_log))
     parts, inputs = [], []
     for t in tests:
         if len(t.frame) < 8:
@@ -199,7 +199,7 @@ def cap_additions(added: pd.DataFrame, n_base: int, share: float, seed: int) -> 
 def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate", reduce_again: bool = False,
          reduction: ReductionSettings = ReductionSettings(),
          max_added_share: float = MAX_ADDED_SHARE, sensor_noise: SensorNoise | None = None,
-         seed: int = 0) -> ReferenceStore:
+         seed: int = 0, trust_log: bool = False) -> ReferenceStore:
     """Write a healed store at ``out``: the base rows plus the additions' rows; the inputs are never modified.
 
     ``separate`` (default): the additions are reduced on their own and capped at ``max_added_share`` of the
@@ -212,7 +212,7 @@ def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate"
     if mode not in HEAL_MODES:
         raise ValueError(f"heal mode must be one of {HEAL_MODES}, got {mode!r}")
     base = ReferenceStore.load(reference)
-    added, inputs = addition_rows(add, sensor_noise, seed)
+    added, inputs = addition_rows(add, sensor_noise, seed, trust_log=trust_log)
     base_rows = base.table
     rows_before = int(base.manifest.get("rows_before_reduction", len(base_rows))) + len(added)
     if mode == "thesis":

@@ -26,12 +26,14 @@ Execution, resume and failure handling: see ``run_sweep``.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import io
+import json
 import math
 import os
-import tempfile
 import tomllib
-from collections.abc import Sequence
+import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,8 +41,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from velheal.atomic import OutputConflict, write_text
 from velheal.models.envelope import envelope, exceedance
-from velheal.models.logio import LOG_COLUMNS, load_vehicle, sidecar_path, write_log
+from velheal.models.logio import LOG_COLUMNS, load_vehicle, sidecar_path, sidecar_text, write_log
 from velheal.models.vehicle import Vehicle
 from velheal.sim.maneuvers import Maneuver, acceleration_in_turn, flick
 from velheal.sim.simulator import DriverSettings, Road, Run, StopConditions
@@ -270,21 +273,114 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
 
 # --- the sweep -----------------------------------------------------------------------------------
 
-def _complete(out_dir: Path, run_id: str) -> bool:
+SETTINGS_FILE = "sweep.json"
+
+
+class SweepFolderError(OutputConflict):
+    """A sweep folder made with other settings (or not by a sweep): refused unless forced (exit 2)."""
+
+
+def sweep_settings(spec: SweepSpec, runs: Sequence[RunSpec]) -> dict[str, Any]:
+    """Everything that decides a sweep folder's bytes: the spec (the vehicle as its resolved sidecar's hash, so an
+    edited sidecar file counts as other settings), the runs of the grid, and the project version."""
+    from velheal import __version__
+
+    spec_d = json.loads(json.dumps(dataclasses.asdict(spec), default=str))
+    vehicle = spec.resolved_vehicle()
+    spec_d["vehicle_sidecar_sha256"] = hashlib.sha256(sidecar_text(vehicle).encode()).hexdigest()
+    grid_text = json.dumps([r.params() for r in runs], sort_keys=True, default=str)
+    return {"velheal_version": __version__, "settings": spec_d, "n_runs": len(runs),
+            "runs_sha256": hashlib.sha256(grid_text.encode()).hexdigest()}
+
+
+def _sweep_outputs(out: Path) -> list[Path]:
+    """Files of ``out`` that a sweep writes: ``runs.csv`` and every logged test whose sidecar says 'manifold'."""
+    files = [out / "runs.csv"] if (out / "runs.csv").exists() else []
+    for p in sorted(out.glob("*.parquet")):
+        side = sidecar_path(p)
+        try:
+            src = tomllib.loads(side.read_text(encoding="utf-8")).get("test", {}).get("source")
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+            src = SOURCE  # a damaged sidecar next to a run output: ours
+        if src == SOURCE:
+            files += [p] + ([side] if side.exists() else [])
+    return files
+
+
+def check_folder(out: Path, settings: Mapping[str, Any], force: bool = False) -> None:
+    """:func:`prepare_folder`'s refusals without its writes (so a refused sweep touches nothing)."""
+    record = out / SETTINGS_FILE
+    if force or not out.is_dir():
+        return
+    if record.exists() or _sweep_outputs(out):
+        try:
+            old = json.loads(record.read_text(encoding="utf-8")) if record.exists() else None
+        except (OSError, UnicodeDecodeError, ValueError):
+            old = None
+        if old is None or not isinstance(old, dict) or \
+                {k: old.get(k) for k in ("settings", "n_runs", "runs_sha256")} != \
+                {k: settings[k] for k in ("settings", "n_runs", "runs_sha256")}:
+            prepare_folder(out, settings, force=False)  # raises the precise refusal
+
+
+def prepare_folder(out: Path, settings: Mapping[str, Any], force: bool = False) -> None:
+    """Check (and record) which settings made ``out``: the same settings resume it; other settings, or sweep
+    outputs without a record, are refused (:class:`SweepFolderError`) unless ``force``, which deletes the
+    folder's sweep outputs (nothing else) and starts it over. The record is written before any run."""
+    record = out / SETTINGS_FILE
+    old = None
+    if record.exists():
+        try:
+            old = json.loads(record.read_text(encoding="utf-8"))
+            if not isinstance(old, dict) or not isinstance(old.get("settings"), dict):
+                raise ValueError("not a settings record")
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            if not force:
+                raise SweepFolderError(f"{record}: unreadable sweep settings ({exc}); --force starts the folder "
+                                       "over") from None
+            old = None
+    same = old is not None and {k: old.get(k) for k in ("settings", "n_runs", "runs_sha256")} == \
+        {k: settings[k] for k in ("settings", "n_runs", "runs_sha256")}
+    if same:
+        if old.get("velheal_version") != settings["velheal_version"]:
+            warnings.warn(f"{out}: made by velheal {old.get('velheal_version')}, resumed by "
+                          f"{settings['velheal_version']}", stacklevel=3)
+        return
+    ours = _sweep_outputs(out) if out.is_dir() else []
+    if (ours or old is not None) and not force:
+        if old is None:
+            raise SweepFolderError(f"{out}: holds sweep outputs but no {SETTINGS_FILE} (made by an older velheal?); "
+                                   "--force starts the folder over")
+        diff = sorted(k for k in set(old["settings"]) | set(settings["settings"])
+                      if old["settings"].get(k) != settings["settings"].get(k))
+        raise SweepFolderError(f"{out}: made with other settings ({', '.join(diff) or 'the runs'} differ); "
+                               "use another --out, or --force to start this folder over")
+    for f in ours:
+        f.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(record, json.dumps(settings, indent=1, sort_keys=True) + "\n")
+
+
+def _finished(out_dir: Path, run_id: str) -> dict[str, Any] | None:
+    """The ``[test]`` table of a finished run, or None when its output is missing, unreadable or incomplete
+    (the Parquet footer readable, its row count the sidecar's ``n_samples``, the log columns present)."""
+    import pyarrow.parquet as pq
+
     p = out_dir / f"{run_id}.parquet"
-    return p.is_file() and sidecar_path(p).is_file()
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    side = sidecar_path(p)
+    if not (p.is_file() and side.is_file()):
+        return None
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        test = tomllib.loads(side.read_text(encoding="utf-8")).get("test")
+        meta = pq.read_metadata(p)
+    except Exception:  # a damaged sidecar (TOML, encoding) or Parquet file (pyarrow raises several types)
+        return None
+    if not isinstance(test, dict) or not isinstance(test.get("status"), str):
+        return None
+    n = test.get("n_samples")
+    if not isinstance(n, int) or meta.num_rows != n or not set(LOG_COLUMNS) <= set(meta.schema.names):
+        return None
+    return test
 
 
 def runs_table(out_dir: str | os.PathLike, runs: Sequence[RunSpec]) -> pd.DataFrame:
@@ -292,9 +388,8 @@ def runs_table(out_dir: str | os.PathLike, runs: Sequence[RunSpec]) -> pd.DataFr
     out = Path(out_dir)
     rows = []
     for r in runs:
-        side = out / f"{r.id}.vehicle.toml"
-        if _complete(out, r.id):
-            t = tomllib.loads(side.read_text(encoding="utf-8")).get("test", {})
+        t = _finished(out, r.id)
+        if t is not None:
             row = {c: t.get(c, math.nan) for c in RUNS_COLUMNS}
         else:
             row = {c: math.nan for c in RUNS_COLUMNS}
@@ -309,12 +404,13 @@ def write_runs_csv(out_dir: str | os.PathLike, runs: Sequence[RunSpec]) -> pd.Da
     table = runs_table(out_dir, runs)
     buf = io.StringIO()
     table.to_csv(buf, index=False, lineterminator="\n")
-    _atomic_write_text(Path(out_dir) / "runs.csv", buf.getvalue())
+    write_text(Path(out_dir) / "runs.csv", buf.getvalue())
     return table
 
 
 def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep", workers: int = 2,
-              scheduler: Any = None, progress: bool = True, runs: Sequence[RunSpec] | None = None) -> pd.DataFrame:
+              scheduler: Any = None, progress: bool = True, runs: Sequence[RunSpec] | None = None,
+              force: bool = False) -> pd.DataFrame:
     """Run the sweep into ``out_dir`` and return the runs table (also written as ``out_dir/runs.csv``).
 
     The unit of work is a batch of ``spec.batch_size`` runs of similar duration simulated in one MuJoCo model,
@@ -326,35 +422,40 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
     at the end. A run that diverges is written with status 'failed' and its reason; a batch whose worker died
     leaves its runs 'missing' (a rerun retries them); the sweep goes on either way. ``runs`` replaces
     ``grid(spec)`` (tests, partial sweeps).
+
+    The folder records its settings and the project version (``sweep.json``, :func:`prepare_folder`): a rerun
+    with other settings is refused unless ``force``. A finished run is one whose output verifies
+    (:func:`_finished`); a damaged one is redone. The executor is opened (a scheduler reached) before anything
+    is written.
     """
     from tqdm.auto import tqdm
 
     from .executor import open_executor, run_all
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     runs = list(grid(spec) if runs is None else runs)
+    settings = sweep_settings(spec, runs)
+    check_folder(out, settings, force)
     vehicle, driver = spec.resolved_vehicle(), spec.driver()
-    payloads = []
-    for batch in batches(runs, spec.batch_size):
-        missing = [r.id for r in batch if not _complete(out, r.id)]
-        if missing:
-            payloads.append((vehicle, driver, spec.stops, batch, str(out), missing))
-    n_todo = sum(len(p[-1]) for p in payloads)
-    errors = []
-    with tqdm(total=n_todo, unit="run", desc="sweep", disable=not progress) as bar:
-        def done(i, result, error):
-            if error is not None:
-                errors.append(f"batch {i}: {type(error).__name__}: {error}")
-            bar.update(len(payloads[i][-1]))
+    errors: list[str] = []
+    with open_executor(workers, scheduler) as ex:
+        prepare_folder(out, settings, force)
+        payloads = []
+        for batch in batches(runs, spec.batch_size):
+            missing = [r.id for r in batch if _finished(out, r.id) is None]
+            if missing:
+                payloads.append((vehicle, driver, spec.stops, batch, str(out), missing))
+        n_todo = sum(len(p[-1]) for p in payloads)
+        with tqdm(total=n_todo, unit="run", desc="sweep", disable=not progress) as bar:
+            def done(i, result, error):
+                if error is not None:
+                    errors.append(f"batch {i}: {type(error).__name__}: {error}")
+                bar.update(len(payloads[i][-1]))
 
-        if payloads:
-            with open_executor(workers, scheduler) as ex:
+            if payloads:
                 run_all(ex, simulate_batch, payloads, done)
     table = write_runs_csv(out, runs)
     if errors:
-        import warnings
-
         warnings.warn("sweep: batches without output (rerun to retry): " + "; ".join(errors), stacklevel=2)
     return table
 
@@ -383,6 +484,7 @@ __all__ = [
     "FLICK",
     "RUNS_COLUMNS",
     "RunSpec",
+    "SweepFolderError",
     "SweepSpec",
     "batches",
     "envelope_labels",
@@ -393,5 +495,6 @@ __all__ = [
     "run_sweep",
     "runs_table",
     "simulate_batch",
+    "sweep_settings",
     "write_runs_csv",
 ]

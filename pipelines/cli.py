@@ -1,16 +1,19 @@
 """The ``velheal`` command line (CONTRACT.md section 2).
 
 Exit codes: 0 success, 2 bad input (message on stderr naming file, column or field and row; nothing
-written), 1 any other failure.
+written), 1 any other failure. No command writes onto one of its inputs or into a reference store; of two
+commands writing the same ``--out`` one goes ahead, the other is refused (exit 2) at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import math
 import os
 import sys
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -21,10 +24,11 @@ class UsageError(ValueError):
 
 
 def _bad_input_types() -> tuple[type[BaseException], ...]:
+    from velheal.atomic import OutputConflict
     from velheal.models.logio import LogError
     from velheal.models.vehicle import VehicleError
 
-    types: list[type[BaseException]] = [UsageError, LogError, VehicleError]
+    types: list[type[BaseException]] = [UsageError, LogError, VehicleError, OutputConflict]
     try:
         from velheal.estimator.store import StoreError
 
@@ -47,6 +51,41 @@ def _positive_mu(text: str) -> float:
 def _ensure_output_dir(path: Path, flag: str = "--out") -> None:
     if path.exists() and not path.is_dir():
         raise UsageError(f"{path}: {flag} must be a directory, a file is in the way")
+    _outside_stores(path, flag)
+
+
+def _store_holding(path: Path) -> Path | None:
+    """The reference store folder that ``path`` is (or lies inside), if any."""
+    from velheal.estimator.store import MANIFEST
+
+    for p in (path, *path.parents):
+        if (p / MANIFEST).is_file():
+            return p
+    return None
+
+
+def _outside_stores(out: Path, flag: str = "--out") -> None:
+    store = _store_holding(out.resolve())
+    if store is not None:
+        raise UsageError(f"{out}: {flag} is {'' if store == out.resolve() else 'inside '}the reference store "
+                         f"{store}; nothing is ever written into a store")
+
+
+def _not_an_input(outputs: Iterable[Path], inputs: Iterable[Path], flag: str = "--out") -> None:
+    """Refuse an output file that is one of the inputs (a log, its sidecar, or a file of an input folder)."""
+    from velheal.models.logio import sidecar_path
+
+    taken: dict[Path, Path] = {}
+    for i in inputs:
+        ir = Path(i).resolve()
+        taken[ir] = Path(i)
+        if ir.suffix in (".parquet", ".csv"):
+            taken[sidecar_path(ir)] = Path(i)
+    for o in outputs:
+        o_r = Path(o).resolve()
+        for ir, given in taken.items():
+            if o_r == ir or ir.is_relative_to(o_r) or (ir.is_dir() and o_r.is_relative_to(ir)):
+                raise UsageError(f"{o}: {flag} would write onto the input {given}")
 
 
 # --- commands ------------------------------------------------------------------------------
@@ -54,10 +93,16 @@ def _ensure_output_dir(path: Path, flag: str = "--out") -> None:
 def cmd_regen(args: argparse.Namespace) -> int:
     from velheal.pipelines.regen import regenerate
 
+    from velheal.pipelines.regen import regen_name
+
     out = Path(args.out)
     _ensure_output_dir(out)
-    paths = regenerate(Path(args.log), mus=args.mu or [0.3, 0.5, 0.7, 0.9], out_dir=out,
-                       stops=not args.no_stop, progress=not args.quiet)
+    log = Path(args.log)
+    mus = args.mu or [0.3, 0.5, 0.7, 0.9]
+    stem = log.name.removesuffix(".parquet").removesuffix(".csv")
+    _not_an_input([out / regen_name(stem, float(m)) for m in mus], [log])
+    paths = regenerate(log, mus=mus, out_dir=out, stops=not args.no_stop, progress=not args.quiet,
+                       trust_log=args.trust_log)
     for p in paths:
         print(p)
     return 0
@@ -66,6 +111,7 @@ def cmd_regen(args: argparse.Namespace) -> int:
 def _new_store_path(path: Path, flag: str = "--out") -> Path:
     if path.exists():
         raise UsageError(f"{path}: {flag} already exists (reference stores are never modified in place)")
+    _outside_stores(path, flag)
     return path
 
 
@@ -89,17 +135,22 @@ def cmd_heal(args: argparse.Namespace) -> int:
     from velheal.healing.reference import addition_rows, heal
 
     out = _new_store_path(Path(args.out))
-    ReferenceStore.load(args.reference)  # a bad store is bad input: exit 2 before any work
-    addition_rows([Path(d) for d in args.add])  # every added log is validated before anything is written
-    if not 0.0 <= args.max_added_share:
-        raise UsageError(f"--max-added-share must be >= 0, got {args.max_added_share}")
-    from velheal.models.sensors import SensorNoise
-
+    share = args.max_added_share
+    if not (math.isfinite(share) and share >= 0.0):
+        raise UsageError(f"--max-added-share must be a finite number >= 0, got {share}")
     if args.seed < 0:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    base = ReferenceStore.load(args.reference)  # a bad store is bad input: exit 2 before any work
+    if args.mode == "separate" and share > 0 and int(share * len(base)) == 0:
+        raise UsageError(f"--max-added-share {share:g} of the {len(base)} base rows of {args.reference} keeps "
+                         "no added row; give a larger share, or 0 for no cap")
+    addition_rows([Path(d) for d in args.add], trust_log=args.trust_log)  # every added log validated first
+    from velheal.models.sensors import SensorNoise
+
     store = heal(Path(args.reference), [Path(d) for d in args.add], out, mode=args.mode,
-                 reduce_again=args.reduce_again, max_added_share=args.max_added_share,
-                 sensor_noise=SensorNoise() if args.sensor_noise else None, seed=args.seed)
+                 reduce_again=args.reduce_again, max_added_share=share,
+                 sensor_noise=SensorNoise() if args.sensor_noise else None, seed=args.seed,
+                 trust_log=args.trust_log)
     by = store.manifest.get("rows_by_source", {})
     print(f"{out}: {len(store)} rows ({', '.join(f'{k} {v}' for k, v in sorted(by.items()))})")
     return 0
@@ -113,7 +164,9 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and out.is_dir():
         raise UsageError(f"{out}: --out must be a file path, a folder is in the way")
-    test = read_log(Path(args.log), require=ESTIMATION_COLUMNS)
+    _outside_stores(out)
+    _not_an_input([out], [Path(args.log), *([Path(args.reference)] if args.reference else [])])
+    test = read_log(Path(args.log), require=ESTIMATION_COLUMNS, trust_log=args.trust_log)
     estimator = None
     if args.method != "kf":
         if not args.reference:
@@ -138,8 +191,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
     methods = list(dict.fromkeys(args.method))
     if any(m != "kf" for m in methods) and not args.reference:
         raise UsageError("--method nw/gpr needs at least one --reference STORE")
+    written = [out / "estimates", out / "figures", out / "metrics.csv", out / "metrics.json", out / "report.html"]
+    _not_an_input(written, [Path(p) for p in args.logs] + [Path(r) for r in args.reference or []])
     try:
-        inputs = load_inputs([Path(p) for p in args.logs], [Path(r) for r in args.reference or []], args.target)
+        inputs = load_inputs([Path(p) for p in args.logs], [Path(r) for r in args.reference or []], args.target,
+                             trust_log=args.trust_log)
     except ValueError as exc:
         if isinstance(exc, _bad_input_types()):
             raise
@@ -161,7 +217,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     load_vehicle(args.vehicle)  # an unknown vehicle is bad input
     spec = SweepSpec(vehicle=args.vehicle, drivetrain=None if args.drivetrain == "preset" else args.drivetrain,
                      traction_control=args.traction_control)
-    runs = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
+    runs = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet,
+                     force=args.force)
     print(f"{out}: {len(runs)} runs; status {runs['status'].value_counts().to_dict()}")
     print("share of runs that left the Bobier-Gerdes envelope:")
     print(envelope_share_table(runs).to_string(index=False))
@@ -186,6 +243,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    _outside_stores(Path(args.out))
     run_demo(Path(args.out), quick=args.quick, workers=args.workers)
     return 0
 
@@ -213,6 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="output directory (one logged test per mu)")
     r.add_argument("--no-stop", action="store_true", help="disable the stop conditions (vx, vy, r, wheel lift)")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    r.add_argument("--trust-log", action="store_true",
+                   help="accept logs whose channels disagree (vx vs wheel speeds, ay vs vx*r) with a warning")
 
     w = sub.add_parser("sweep", help="run the harsh-maneuver manifolds (flick, acceleration in turn)")
     w.add_argument("--out", required=True, help="output folder: one logged test per run and runs.csv")
@@ -221,7 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="drivetrain of the swept car (default rwd: acceleration in turn then loses control)")
     w.add_argument("--traction-control", action="store_true", help="traction control on (default off)")
     w.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
-    w.add_argument("--scheduler", help="address of a Dask distributed scheduler (instead of local processes)")
+    w.add_argument("--scheduler", help="address of a Dask distributed scheduler (instead of local processes); "
+                                       "trusted code execution: see the README")
+    w.add_argument("--force", action="store_true",
+                   help="start a folder made with other settings over (its sweep outputs are deleted)")
     w.add_argument("--quiet", action="store_true")
 
     b = sub.add_parser("build-reference", help="build the base reference store from the base maneuver library")
@@ -247,6 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="corrupt the added rows' measured channels with automotive-grade sensor noise, seeded per "
                         "test by --seed; truth kept")
     h.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (with --sensor-noise)")
+    h.add_argument("--trust-log", action="store_true",
+                   help="accept logs whose channels disagree (vx vs wheel speeds, ay vs vx*r) with a warning")
 
     e = sub.add_parser("estimate", help="estimate vx or vy of a logged test sample by sample")
     e.add_argument("log")
@@ -256,6 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--config", choices=("default", "thesis"), default="default",
                    help="estimator configuration: ours (default) or the thesis's as published")
     e.add_argument("--out", required=True, help="output Parquet file")
+    e.add_argument("--trust-log", action="store_true",
+                   help="accept logs whose channels disagree (vx vs wheel speeds, ay vs vx*r) with a warning")
 
     c = sub.add_parser("compare", help="the thesis's comparison tables and figures (logs x methods x stores)")
     c.add_argument("logs", nargs="+", help="logged tests with ground truth")
@@ -265,6 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--config", choices=("default", "thesis"), default="default")
     c.add_argument("--out", required=True, help="output folder: metrics.csv/json, figures/, report.html")
     c.add_argument("--quiet", action="store_true")
+    c.add_argument("--trust-log", action="store_true",
+                   help="accept logs whose channels disagree (vx vs wheel speeds, ay vs vx*r) with a warning")
 
     v = sub.add_parser("vehicles", help="list the vehicle presets")
     v.add_argument("--assumptions", action="store_true", help="also print every derived parameter")
@@ -276,16 +345,31 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _exclusive(out: str | None):
+    from velheal.atomic import exclusive
+
+    return exclusive(out) if out else contextlib.nullcontext()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     warnings.simplefilter("default")
     bad = _bad_input_types()
+    out = getattr(args, "out", None)
     try:
-        return COMMANDS[args.command](args)
+        with _exclusive(out):
+            return COMMANDS[args.command](args)
     except bad as exc:
         print(f"velheal {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:
+        from velheal.healing.executor import SchedulerError
+
+        if not isinstance(exc, SchedulerError):
+            raise
+        print(f"velheal {args.command}: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"velheal {args.command}: interrupted", file=sys.stderr)
         return 1

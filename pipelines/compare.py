@@ -9,8 +9,6 @@ from __future__ import annotations
 import html
 import json
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from velheal.atomic import write_text
 from velheal.estimator import ReferenceStore
 from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
 
@@ -34,10 +33,11 @@ class CompareInputs:
     stores: list[tuple[str, ReferenceStore]]
 
 
-def load_inputs(logs: Sequence[Path], references: Sequence[Path], target: str) -> CompareInputs:
+def load_inputs(logs: Sequence[Path], references: Sequence[Path], target: str, *,
+                trust_log: bool = False) -> CompareInputs:
     """Read and validate every log and store before any work (bad input: exit 2, nothing written)."""
     need = list(ESTIMATION_COLUMNS) + [target]
-    tests = [read_log(Path(p), require=need) for p in logs]
+    tests = [read_log(Path(p), require=need, trust_log=trust_log) for p in logs]
     names = [t.name for t in tests]
     if len(set(names)) != len(names):
         raise ValueError(f"two logs share a name: {names}")
@@ -45,14 +45,6 @@ def load_inputs(logs: Sequence[Path], references: Sequence[Path], target: str) -
     if len({n for n, _ in stores}) != len(stores):
         raise ValueError("two reference stores share a folder name; give them distinct names")
     return CompareInputs(tests, stores)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w", encoding="utf-8") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
 
 
 def _beta_rmse_deg(test: LoggedTest, estimate: np.ndarray, valid: np.ndarray) -> float:
@@ -107,9 +99,9 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
             bar.update()
     bar.close()
     table = pd.DataFrame(rows, columns=list(METRIC_COLUMNS))
-    _atomic_text(out / "metrics.csv", table.to_csv(index=False))
-    _atomic_text(out / "metrics.json", json.dumps(_json_rows(table), indent=1))
-    _atomic_text(out / "report.html", report_html(table, figures, target))
+    write_text(out / "metrics.csv", table.to_csv(index=False))
+    write_text(out / "metrics.json", json.dumps(_json_rows(table), indent=1))
+    write_text(out / "report.html", report_html(table, figures, target))
     return table
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from velheal.atomic import OutputConflict, write_text
 from velheal.healing.reference import build_reference, heal
 from velheal.models.logio import data_root, read_log, write_log
 
@@ -35,6 +36,32 @@ REGEN_TESTS = ("lat3_low_speed_step_steer_wet", "lat4_harsh_steer_ice_lt20kph")
 STANFORD = "stanford_20140222_01_01_03_250lm_first_half"
 STANFORD_MUS = (0.9, 1.0, 1.1)
 STANFORD_EVAL_S = 90.0  # the last 90 s of the shipped first half
+MARKER = ".velheal-demo"  # written first into every demo output: what makes a folder the demo's to replace
+
+
+class DemoOutError(OutputConflict):
+    """``--out`` is not the demo's to replace (exit 2, nothing touched)."""
+
+
+def prepare_out(out: Path) -> None:
+    """Make ``out`` an empty demo folder holding only its marker: a missing or empty folder is created, an
+    earlier demo output (recognised by its marker) is emptied; anything else is refused (:class:`DemoOutError`)
+    and left as it is."""
+    if out.exists() and not out.is_dir():
+        raise DemoOutError(f"{out}: --out must be a folder, a file is in the way")
+    if out.is_dir() and any(out.iterdir()):
+        if not (out / MARKER).is_file():
+            raise DemoOutError(f"{out}: --out holds files that are not an earlier demo output (no {MARKER}); "
+                               "give an empty or new folder")
+        for child in out.iterdir():
+            if child.name == MARKER:
+                continue
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child)
+            else:
+                child.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / MARKER, "velheal demo output: `velheal demo --out` may replace this folder\n")
 
 
 def _step(i: int, n: int, text: str) -> float:
@@ -59,9 +86,7 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     from velheal.healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
 
     t_all = time.perf_counter()
-    if out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
+    prepare_out(out)
     logs = data_root() / "logs"
     stores = out / "stores"
     n = 6
@@ -163,9 +188,7 @@ def write_index(out: Path, tables: dict[str, pd.DataFrame]) -> Path:
     page = ("<!doctype html><html><head><meta charset='utf-8'><title>velheal demo</title>"
             "<style>body{font-family:sans-serif;margin:2em} td,th{padding:2px 8px}</style></head><body>"
             "<h1>velheal demo</h1>" + "\n".join(parts) + "</body></html>")
-    path = out / "index.html"
-    path.write_text(page, encoding="utf-8")
-    return path
+    return write_text(out / "index.html", page)
 
 
-__all__ = ["run_demo"]
+__all__ = ["MARKER", "DemoOutError", "prepare_out", "run_demo"]

@@ -6,10 +6,7 @@ baselines, no store: a linear bicycle-model Kalman filter for vy, the wheel-spee
 
 from __future__ import annotations
 
-import io
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from velheal.atomic import replacing
 from velheal.estimator import KernelEstimator, ReferenceStore, evaluate
 from velheal.estimator.core import OUTPUT_COLUMNS
 from velheal.healing.reference import vehicle_constants
@@ -75,18 +73,8 @@ def metrics_of(test: LoggedTest, estimation: Estimation) -> dict:
 
 def write_estimate(path: Path, estimation: Estimation) -> Path:
     """Atomic Parquet write of the contract's estimate file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    estimation.frame[list(OUTPUT_COLUMNS)].to_parquet(buf, index=False)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(buf.getvalue())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with replacing(path) as fh:
+        estimation.frame[list(OUTPUT_COLUMNS)].to_parquet(fh, index=False)
     return path
 
 

@@ -15,11 +15,13 @@ import pandas as pd
 
 
 def _save(fig, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110, metadata={"Software": None})
-    plt.close(fig)
-    tmp.replace(path)
+    from velheal.atomic import replacing
+
+    try:
+        with replacing(path) as fh:
+            fig.savefig(fh, format="png", dpi=110, metadata={"Software": None})
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -6,7 +6,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from velheal.estimator.store import file_sha256
-from velheal.models.logio import REGEN_COLUMNS, read_log, write_log
+from velheal.models.logio import REGEN_COLUMNS, LogError, read_log, write_log
 from velheal.sim.regen import regenerate as simulate_regen
 from velheal.sim.simulator import StopConditions
 
@@ -15,14 +15,25 @@ def regen_name(stem: str, mu: float) -> str:
     return f"{stem}_mu{mu:g}.parquet"
 
 
+MIN_REGEN_SAMPLES = 2  # a regeneration that stops before its second sample is no logged test
+
+
 def regenerate(log: Path, mus: Iterable[float], out_dir: Path, stops: bool = True,
-               progress: bool = True) -> list[Path]:
-    """Write ``<stem>_mu<mu>.parquet`` (+ sidecar) per friction into ``out_dir``; returns the paths."""
+               progress: bool = True, trust_log: bool = False) -> list[Path]:
+    """Write ``<stem>_mu<mu>.parquet`` (+ sidecar) per friction into ``out_dir``; returns the paths.
+
+    A regeneration that stops at its start (fewer than 2 samples) is a ``LogError`` naming the friction and the
+    stop reason, raised before any file is written."""
     mus = list(dict.fromkeys(float(m) for m in mus))
-    test = read_log(log, require=REGEN_COLUMNS)  # every check before anything is written
+    test = read_log(log, require=REGEN_COLUMNS, trust_log=trust_log)  # every check before anything is written
     if progress:
         print(f"regen {log.name}: {len(test.frame)} samples, {test.vehicle.name}, mu {mus}", flush=True)
     results = simulate_regen(test, mus, StopConditions() if stops else StopConditions.none())
+    for mu, res in zip(mus, results):
+        if len(res.frame) < MIN_REGEN_SAMPLES:
+            raise LogError(log, f"the regeneration at mu {mu:g} stopped at t = {res.stop_time_s:g} s "
+                                f"({res.stop_reason or res.status}) with {len(res.frame)} samples: nothing written "
+                                "(is vx in m/s? --no-stop disables the stop conditions)")
     digest = file_sha256(log)
     paths = []
     for mu, res in zip(mus, results):
