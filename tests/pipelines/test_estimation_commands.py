@@ -1,7 +1,6 @@
 """``estimate``, ``compare``, ``heal`` and ``build-reference`` on a small simulated store: outputs, one metrics
 code path, inputs never modified, bad input refused with exit 2 and nothing written."""
 
-import hashlib
 import json
 
 import numpy as np
@@ -9,38 +8,7 @@ import pandas as pd
 import pytest
 
 from velheal.estimator import ReferenceStore, evaluate
-from velheal.healing.reference import rows_of_frame
-from velheal.models.logio import load_vehicle, write_log
 from velheal.pipelines.cli import main
-from velheal.sim import maneuvers as M
-from velheal.sim.simulator import Road, Run, simulate
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    """A store from 8 simulated runs of two vehicles, and two held-out logs of a third vehicle."""
-    root = tmp_path_factory.mktemp("world")
-    runs = []
-    for key in ("d_class", "c_class"):
-        v = load_vehicle(key)
-        for mu in (0.5, 0.9):
-            runs.append(Run(v, M.lane_change(60, 60.0 * mu), Road.uniform(mu), name=f"{key}_dlc_{mu}"))
-            runs.append(Run(v, M.sine_steer(45, 50.0 * mu, 0.5, 3), Road.uniform(mu), name=f"{key}_sine_{mu}"))
-    rows = [rows_of_frame(r.frame, r.run.vehicle, r.run.name, "original", r.run.road.nominal_mu)
-            for r in simulate(runs)]
-    store = ReferenceStore.from_rows(pd.concat(rows, ignore_index=True))
-    store.write(root / "base")
-    test_vehicle = load_vehicle("e_class")
-    logs = []
-    for name, man in (("slc", M.lane_change(55, 45.0, double=False)), ("sine", M.sine_steer(50, 35.0, 0.4, 2))):
-        res = simulate(Run(test_vehicle, man, Road.uniform(0.7)))
-        logs.append(write_log(root / "logs" / f"{name}.parquet", res.frame, test_vehicle, test={"mu": 0.7}))
-    return root, root / "base", logs
-
-
-def _tree_digest(folder):
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 @pytest.mark.parametrize("method", ["nw", "gpr", "kf"])
@@ -83,11 +51,11 @@ def test_compare_rmse_equals_rmse_of_estimate_output(world, tmp_path):
         assert float(row["rmse"].iloc[0]) == pytest.approx(rmse, rel=1e-12)
 
 
-def test_heal_adds_rows_and_never_modifies_its_inputs(world, tmp_path):
+def test_heal_adds_rows_and_never_modifies_its_inputs(world, tmp_path, tree_digest):
     _, store, logs = world
     regen_dir = tmp_path / "regen"
     assert main(["regen", str(logs[0]), "--mu", "0.4", "--mu", "0.8", "--out", str(regen_dir), "--quiet"]) == 0
-    before = _tree_digest(store), _tree_digest(regen_dir)
+    before = tree_digest(store), tree_digest(regen_dir)
     for mode, extra in (("separate", []), ("thesis", ["--reduce-again"])):
         out = tmp_path / f"healed_{mode}"
         assert main(["heal", "--reference", str(store), "--add", str(regen_dir), "--out", str(out),
@@ -96,7 +64,7 @@ def test_heal_adds_rows_and_never_modifies_its_inputs(world, tmp_path):
         assert healed.manifest["rows_by_source"].get("regen", 0) > 0
         assert healed.manifest["rows_before_reduction"] >= len(healed)
         assert any("heal_mode" in i for i in healed.manifest["inputs"])
-    assert (_tree_digest(store), _tree_digest(regen_dir)) == before
+    assert (tree_digest(store), tree_digest(regen_dir)) == before
     base_n = len(ReferenceStore.load(store))
     assert len(ReferenceStore.load(tmp_path / "healed_separate")) > base_n
 
@@ -147,14 +115,14 @@ BAD_COMMANDS = [
 
 
 @pytest.mark.parametrize("argv,message", BAD_COMMANDS)
-def test_bad_input_exits_2_and_writes_nothing(world, tmp_path, capsys, argv, message):
+def test_bad_input_exits_2_and_writes_nothing(world, tmp_path, capsys, argv, message, tree_digest):
     _, store, logs = world
     args = argv(tmp_path, store, logs)
-    before = _tree_digest(store)
+    before = tree_digest(store)
     assert main(args) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "o").exists() and not (tmp_path / "o.parquet").exists()
-    assert _tree_digest(store) == before
+    assert tree_digest(store) == before
 
 
 def test_log_missing_a_channel_is_refused_by_estimate(world, tmp_path, capsys):
