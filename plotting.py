@@ -1,6 +1,6 @@
 """The figure writer every package shares: matplotlib on the Agg backend, PNGs written atomically.
 
-A bottom layer: it imports nothing of velheal, so any package may draw its own figures with it.
+A bottom layer: it imports only :mod:`velheal.atomic`, so any package may draw its own figures with it.
 """
 
 from __future__ import annotations
@@ -14,17 +14,16 @@ import matplotlib.pyplot as plt  # noqa: E402  (after the backend)
 
 
 def save_figure(fig, path: str | Path) -> Path:
-    """Write ``fig`` to ``path`` (PNG, no software stamp, so the same figure gives the same bytes) through a
-    temporary file in the same folder renamed into place, and close it."""
+    """Write ``fig`` to ``path`` (PNG, no software stamp, so the same figure gives the same bytes) through the one
+    atomic writer (:func:`velheal.atomic.replacing`), and close it."""
+    from velheal.atomic import replacing
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
     try:
-        fig.savefig(tmp, dpi=110, metadata={"Software": None})
-        tmp.replace(path)
+        with replacing(path) as fh:
+            fig.savefig(fh, format="png", dpi=110, metadata={"Software": None})
     finally:
         plt.close(fig)
-        tmp.unlink(missing_ok=True)
     return path
 
 
