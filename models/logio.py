@@ -98,12 +98,8 @@ def read_sidecar(path: str | os.PathLike) -> tuple[Vehicle, dict[str, Any], dict
     for f in SIDECAR_FIELDS:
         if f not in data:
             raise LogError(path, "required vehicle field is missing", column=f)
-    mapping = {k: data[k] for k in ("name", *SIDECAR_FIELDS) if k in data}
-    sim = data.get("simulator", {})
-    if not isinstance(sim, dict):
-        raise LogError(path, "[simulator] must be a table", column="simulator")
     try:
-        vehicle = Vehicle.from_mapping({**mapping, **sim})
+        vehicle = Vehicle.from_sidecar(data)
     except (VehicleError, TypeError) as exc:
         raise LogError(path, str(exc), column=getattr(exc, "field", None)) from None
     test = data.get("test", {})

@@ -11,6 +11,17 @@ the force magnitude is ``mu F_z (3 s - 3 s^2 + s^3)`` for ``s < 1`` (``mu F_z`` 
 slip. It reduces to the formula above for ``kappa = 0`` and to its longitudinal twin for ``alpha = 0``, and
 ``sqrt(F_x^2 + F_y^2) <= mu F_z`` holds by construction.
 
+Shape (the ``fiala_shape`` key, n): the magnitude is ``mu F_z (1 - (1 - s)^n)`` with ``s`` normalised by
+``n mu F_z`` instead of ``3 mu F_z``; n = 3 is Fiala's curve exactly (``3 s - 3 s^2 + s^3 = 1 - (1 - s)^3``).
+Every n keeps the slope C at the origin, reaches ``mu F_z`` at ``s = 1`` with zero slope (C1), and rises
+monotonically; its small-slip droop ``F = C a - (n - 1) / (2 n) C^2 a^2 / (mu F_z) + ...`` shrinks as n
+falls, so n of 1.5-2 comes within 5 % of a Magic-Formula tire (C = 1.3, same stiffness and friction) at
+1-3 deg of slip where Fiala's n = 3 gives 7-9 % less.
+
+Load sensitivity of friction (the ``friction_load_sensitivity`` key, k): a tire's friction falls as its load
+rises above static, ``mu_tire = mu (1 - k (F_z / F_z,static - 1))``, clipped to ``[0.1 mu, (1 + k) mu]``
+(the linear term of Pacejka's ``mu_y = PDY1 + PDY2 dfz``, k = -PDY2 / PDY1, about its static load).
+
 Low-speed treatment (the one place): slips divide by ``max(|v_x|, V_REG_MPS)``; below that speed the tire
 behaves as a linear damper of rate C/V_REG_MPS instead of a singular slip (Chrono and the MuJoCo probe in
 FIELD-NOTES use the same idea). Sign conventions: ISO-like, x forward, y left; ``alpha = atan(v_y / |v_x|)``
@@ -25,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 V_REG_MPS = 1.0  # low-speed regularisation of the slip denominators (m/s)
+FIALA_SHAPE = 3.0  # n of Fiala's own curve
 
 
 @dataclass(frozen=True)
@@ -40,20 +52,36 @@ class TireParams:
                              f"C_kappa={self.c_kappa}")
 
 
-def alpha_sl(mu, fz, c_alpha):
-    """Slip angle at which the Fiala lateral force saturates: atan(3 mu F_z / C_alpha) (rad)."""
-    return np.arctan(3.0 * np.asarray(mu) * np.asarray(fz) / np.asarray(c_alpha))
+def alpha_sl(mu, fz, c_alpha, shape=FIALA_SHAPE):
+    """Slip angle at which the lateral force saturates: atan(n mu F_z / C_alpha) (rad); n = 3 for Fiala."""
+    return np.arctan(shape * np.asarray(mu) * np.asarray(fz) / np.asarray(c_alpha))
 
 
-def fiala_lateral(alpha, fz, mu, c_alpha):
-    """Pure-slip Fiala lateral force F_y (N); arrays broadcast (shape of the broadcast)."""
+def brush_magnitude(s, shape=FIALA_SHAPE):
+    """Force over the friction limit mu F_z at normalised slip ``s`` >= 0: 1 - (1 - min(s, 1))^n."""
+    return 1.0 - (1.0 - np.minimum(s, 1.0)) ** shape
+
+
+def load_sensitive_mu(mu, fz, fz_static, sensitivity):
+    """Friction of a tire at load ``fz`` (N) whose friction is ``mu`` at ``fz_static``: see the module text."""
+    k = np.asarray(sensitivity, dtype=float)
+    out = np.asarray(mu) * (1.0 - k * (np.asarray(fz) / np.asarray(fz_static) - 1.0))
+    return np.clip(out, 0.1 * np.asarray(mu), (1.0 + k) * np.asarray(mu))
+
+
+def fiala_lateral(alpha, fz, mu, c_alpha, shape=FIALA_SHAPE):
+    """Pure-slip lateral force F_y (N) of the brush curve of shape n (Fiala's for n = 3); arrays broadcast."""
     alpha, fz, mu, c_alpha = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (alpha, fz, mu, c_alpha)))
     ta = np.tan(alpha)
     cap = mu * fz
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(cap > 0, 1.0 / (3.0 * cap), 0.0)
-        fy = -c_alpha * ta + c_alpha ** 2 * inv * np.abs(ta) * ta - c_alpha ** 3 * inv ** 2 / 3.0 * ta ** 3
-    sliding = np.abs(alpha) >= alpha_sl(mu, fz, c_alpha)
+        if shape == FIALA_SHAPE:
+            inv = np.where(cap > 0, 1.0 / (3.0 * cap), 0.0)
+            fy = -c_alpha * ta + c_alpha ** 2 * inv * np.abs(ta) * ta - c_alpha ** 3 * inv ** 2 / 3.0 * ta ** 3
+        else:
+            s = np.where(cap > 0, c_alpha * np.abs(ta) / (shape * cap), 0.0)
+            fy = -np.sign(ta) * cap * brush_magnitude(s, shape)
+    sliding = np.abs(alpha) >= alpha_sl(mu, fz, c_alpha, shape)
     fy = np.where(sliding, -cap * np.sign(alpha), fy)
     return np.where(cap > 0, fy, 0.0)
 
@@ -66,22 +94,23 @@ def slips(vx, vy, omega, r_e):
     return kappa, alpha
 
 
-def fiala_combined(kappa, alpha, fz, mu, c_kappa, c_alpha):
-    """Combined-slip Fiala forces (F_x, F_y) in N, the tire frame; vectorised over any broadcast shape.
+def fiala_combined(kappa, alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE):
+    """Combined-slip brush forces (F_x, F_y) in N, the tire frame; vectorised over any broadcast shape.
 
-    kappa: slip ratio (-); alpha: slip angle (rad); fz: normal load (N, clipped at 0); mu: road friction.
+    kappa: slip ratio (-); alpha: slip angle (rad); fz: normal load (N, clipped at 0); mu: road friction;
+    shape: n of the brush curve (3: Fiala).
     """
     kappa, alpha, fz, mu, c_kappa, c_alpha = np.broadcast_arrays(
         *(np.asarray(x, dtype=float) for x in (kappa, alpha, fz, mu, c_kappa, c_alpha)))
     fz = np.maximum(fz, 0.0)
     cap = mu * fz
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(cap > 0, 1.0 / (3.0 * cap), 0.0)
+        inv = np.where(cap > 0, 1.0 / (shape * cap), 0.0)
         sx = c_kappa * kappa * inv
         sy = c_alpha * np.tan(alpha) * inv
         s = np.hypot(sx, sy)
         sc = np.minimum(s, 1.0)
-        mag = cap * (3.0 * sc - 3.0 * sc ** 2 + sc ** 3)
+        mag = cap * (3.0 * sc - 3.0 * sc ** 2 + sc ** 3) if shape == FIALA_SHAPE else cap * brush_magnitude(s, shape)
         scale = np.where(s > 0, mag / s, 0.0)
     # below the normalisation the tire is linear: F = C * slip exactly at s -> 0
     fx = np.where(cap > 0, scale * sx, 0.0)
@@ -89,4 +118,5 @@ def fiala_combined(kappa, alpha, fz, mu, c_kappa, c_alpha):
     return fx, fy
 
 
-__all__ = ["V_REG_MPS", "TireParams", "alpha_sl", "fiala_combined", "fiala_lateral", "slips"]
+__all__ = ["FIALA_SHAPE", "V_REG_MPS", "TireParams", "alpha_sl", "brush_magnitude", "fiala_combined",
+           "fiala_lateral", "load_sensitive_mu", "slips"]

@@ -1,9 +1,15 @@
 """The MuJoCo vehicle, composed with dm_control's ``mjcf`` from parts and compiled once.
 
 One vehicle is a chassis (sprung mass at the CG frame; attached to the arena by a free joint, so it rolls,
-pitches and transfers load), four wheel carriers on vertical slide joints (springs and dampers of the
-suspension; the anti-roll bars act in the tire kernel), front carriers steered by a hinge with a position
-servo, and spinning wheels with inertia. There is no MuJoCo contact: the tire kernel computes the normal load
+pitches and transfers load), four wheel carriers on slide joints (springs and dampers of the suspension; the
+anti-roll bars act in the tire kernel), front carriers steered by a hinge that the kernel drives (an implicit
+actuator of settable lag), and spinning wheels with inertia. Each slide leans inward by theta, tan theta =
+2 h_rc / T_w (``Vehicle.suspension_axis_angle_rad``): a rising wheel moves outward, the body rolls about the
+axis through the front and rear roll centres and the lateral tire forces reach it there (h_rc = 0: vertical
+slides, the body rolls about the ground). Spring, damper and bar rates along a slide are the wheel rates
+times cos^2 theta, so that the vertical wheel rates do not depend on the roll-centre heights.
+
+There is no MuJoCo contact: the tire kernel computes the normal load
 from a radial tire spring against the ground plane z = 0 and the Fiala forces, and applies them at the
 contact patch. Many vehicles can share one model (they do not interact); ``VehicleLayout`` holds the indices
 the kernel needs.
@@ -20,8 +26,8 @@ import numpy as np
 from velheal.models.vehicle import Vehicle
 
 CORNERS = ("fl", "fr", "rl", "rr")
-STEER_SERVO_HZ = 25.0  # bandwidth of the steering position servo
 STEER_INERTIA_KGM2 = 0.6  # knuckle + wheel about the kingpin (armature of the steer hinge)
+CARRIER_INERTIA_KGM2 = 0.5  # wheel carrier, each axis
 
 
 def _mjcf():
@@ -38,6 +44,11 @@ def unloaded_radius_m(vehicle: Vehicle) -> tuple[float, float]:
     k = vehicle.tire_vertical_stiffness_n_per_m
     fz_f, fz_r = vehicle.static_wheel_load_n
     return vehicle.wheel_radius_m + fz_f / k, vehicle.wheel_radius_m + fz_r / k
+
+
+def steer_inertia_kgm2(vehicle: Vehicle) -> float:
+    """Inertia about a steer hinge: its armature, the carrier and the wheel about the vertical (both on the axis)."""
+    return STEER_INERTIA_KGM2 + CARRIER_INERTIA_KGM2 + 0.5 * vehicle.wheel_inertia_kgm2
 
 
 def vehicle_part(vehicle: Vehicle, model_name: str = "vehicle"):
@@ -63,24 +74,25 @@ def vehicle_part(vehicle: Vehicle, model_name: str = "vehicle"):
     k_f, k_r = v.suspension_stiffness_n_per_m
     c_f, c_r = v.suspension_damping_ns_per_m
     fz_f, fz_r = v.static_wheel_load_n
-    omega = 2 * math.pi * STEER_SERVO_HZ
-    kp = STEER_INERTIA_KGM2 * omega ** 2
-    kv = 2 * 0.9 * STEER_INERTIA_KGM2 * omega
+    theta_f, theta_r = v.suspension_axis_angle_rad
     i_w = v.wheel_inertia_kgm2
     for name, (x, y) in zip(CORNERS, corners):
         front = name[0] == "f"
         k, c = (k_f, c_f) if front else (k_r, c_r)
-        spring_force = (fz_f if front else fz_r) - m_u * 9.81  # what the spring carries at rest
+        theta = theta_f if front else theta_r
+        side = 1.0 if y > 0 else -1.0
+        cos2 = math.cos(theta) ** 2
+        # what the spring carries at rest, along the slide (the joint takes the component across it)
+        spring_force = ((fz_f if front else fz_r) - m_u * 9.81) * math.cos(theta)
         carrier = chassis.add("body", name=f"carrier_{name}", pos=[x, y, r_e - h])
-        carrier.add("inertial", pos=[0, 0, 0], mass=m_carrier, diaginertia=[0.5, 0.5, 0.5])
-        # q > 0: the carrier moves up relative to the chassis (compression); springref sets the preload
-        carrier.add("joint", name=f"susp_{name}", type="slide", axis=[0, 0, 1], stiffness=k,
-                    springref=-spring_force / k, damping=c)
+        carrier.add("inertial", pos=[0, 0, 0], mass=m_carrier, diaginertia=[CARRIER_INERTIA_KGM2] * 3)
+        # q > 0: the carrier moves up (and out) relative to the chassis (compression); springref: the preload
+        carrier.add("joint", name=f"susp_{name}", type="slide",
+                    axis=[0, side * math.sin(theta), math.cos(theta)], stiffness=k * cos2,
+                    springref=-spring_force / (k * cos2), damping=c * cos2)
         if front:
             carrier.add("joint", name=f"steer_{name}", type="hinge", axis=[0, 0, 1],
                         armature=STEER_INERTIA_KGM2)
-            root.actuator.add("position", name=f"steer_{name}", joint=f"steer_{name}", kp=kp, kv=kv,
-                              ctrlrange=[-1.0, 1.0], ctrllimited=True)
         wheel = carrier.add("body", name=f"wheel_{name}")
         wheel.add("inertial", pos=[0, 0, 0], mass=m_wheel, diaginertia=[0.5 * i_w, i_w, 0.5 * i_w])
         wheel.add("joint", name=f"spin_{name}", type="hinge", axis=[0, 1, 0])
@@ -115,7 +127,6 @@ class VehicleLayout:
     steer_qpos: np.ndarray  # (n_veh, 4), -1 for rear corners
     spin_dof: np.ndarray  # (n_veh, 4)
     steer_dof: np.ndarray  # (n_veh, 4), -1 for rear corners
-    steer_act: np.ndarray  # (n_veh, 4), -1 for rear corners
     qpos_range: np.ndarray  # (n_veh, 2) [start, end) in qpos
     dof_range: np.ndarray  # (n_veh, 2) [start, end) in qvel
 
@@ -160,9 +171,6 @@ def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float
     def joint(i, name):
         return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"v{i}/{name}")
 
-    def act(i, name):
-        return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"v{i}/{name}")
-
     free_j = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name) for name in free_names]
     if min(free_j) < 0:
         raise RuntimeError("free joint of an attached vehicle not found")
@@ -182,8 +190,6 @@ def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float
                           dtype=np.int64),
         steer_dof=np.array([[model.jnt_dofadr[joint(i, f"steer_{c}")] if c[0] == "f" else -1
                              for c in CORNERS] for i in range(n)], dtype=np.int64),
-        steer_act=np.array([[act(i, f"steer_{c}") if c[0] == "f" else -1 for c in CORNERS]
-                            for i in range(n)], dtype=np.int64),
         qpos_range=np.zeros((n, 2), dtype=np.int64),
         dof_range=np.zeros((n, 2), dtype=np.int64),
     )
@@ -197,4 +203,4 @@ def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float
     return model, layout, model.dof_damping.copy()
 
 
-__all__ = ["CORNERS", "VehicleLayout", "build", "unloaded_radius_m", "vehicle_part"]
+__all__ = ["CORNERS", "VehicleLayout", "build", "steer_inertia_kgm2", "unloaded_radius_m", "vehicle_part"]

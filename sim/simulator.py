@@ -21,7 +21,7 @@ from velheal.models.vehicle import Vehicle
 
 from . import kernel as K
 from .maneuvers import KPH, Maneuver
-from .model import build, unloaded_radius_m
+from .model import build, steer_inertia_kgm2, unloaded_radius_m
 
 PHYSICS_DT_S = 0.0025  # 400 Hz: converged in flicks, on ice and at standstill (5 ms is not; see benchmarks)
 INPUT_DT_S = 0.005  # inputs are tabulated at 200 Hz and interpolated linearly inside the loop
@@ -133,7 +133,8 @@ def _vehicle_params(run: Run) -> np.ndarray:
     p[K.P_CAF], p[K.P_CAR] = v.c_alpha_front_n_per_rad, v.c_alpha_rear_n_per_rad
     p[K.P_FZF], p[K.P_FZR], p[K.P_FZ0] = fz_f, fz_r, v.tire_nominal_load_n
     p[K.P_CK] = v.c_kappa_n
-    p[K.P_ARBF], p[K.P_ARBR] = arb_f, arb_r
+    theta_f, theta_r = v.suspension_axis_angle_rad
+    p[K.P_ARBF], p[K.P_ARBR] = arb_f * math.cos(theta_f) ** 2, arb_r * math.cos(theta_r) ** 2  # along the slides
     p[K.P_TDRIVE], p[K.P_POWER], p[K.P_TBRAKE] = v.max_drive_torque_nm, v.max_power_w, v.max_brake_torque_nm
     p[K.P_DSPLIT], p[K.P_BSPLIT] = v.drive_split_front, v.brake_split_front
     p[K.P_FRR], p[K.P_CDA] = v.rolling_resistance, v.drag_area_m2
@@ -148,6 +149,9 @@ def _vehicle_params(run: Run) -> np.ndarray:
     p[K.P_STOP_FZ] = float(s.wheel_lift)
     p[K.P_END_T] = run.maneuver.duration_s
     p[K.P_IW] = v.wheel_inertia_kgm2
+    p[K.P_PKY2], p[K.P_MU_LOAD], p[K.P_SHAPE] = v.c_alpha_peak_load_ratio, v.friction_load_sensitivity, v.fiala_shape
+    p[K.P_REF] = K.REF_SPRUNG_CG if v.reference_point == "sprung_cg" else K.REF_CG
+    p[K.P_STEER_LAG], p[K.P_STEER_I] = v.steer_lag_s, steer_inertia_kgm2(v)
     return p
 
 
@@ -190,7 +194,7 @@ def _run_batch(runs: Sequence[Run], dt: float) -> tuple[list[SimResult], bool]:
         idx[i, K.I_SUSP_DOF:K.I_SUSP_DOF + 4] = lay.susp_dof[i]
         idx[i, K.I_SUSP_QPOS:K.I_SUSP_QPOS + 4] = lay.susp_qpos[i]
         idx[i, K.I_SPIN_DOF:K.I_SPIN_DOF + 4] = lay.spin_dof[i]
-        idx[i, K.I_STEER_ACT:K.I_STEER_ACT + 4] = lay.steer_act[i]
+        idx[i, K.I_STEER_DOF:K.I_STEER_DOF + 4] = lay.steer_dof[i]
         idx[i, K.I_STEER_QPOS:K.I_STEER_QPOS + 4] = lay.steer_qpos[i]
         idx[i, K.I_QPOS0:K.I_QPOS1 + 1] = lay.qpos_range[i]
         idx[i, K.I_DOF0:K.I_DOF1 + 1] = lay.dof_range[i]
@@ -214,9 +218,10 @@ def _run_batch(runs: Sequence[Run], dt: float) -> tuple[list[SimResult], bool]:
             data.qpos[lay.steer_qpos[i, c]] = delta0
     mujoco.mj_forward(model, data)
     freeze_qpos = data.qpos.copy()
-    K.run(model._address, data._address, n_steps, k_sample, dt, INPUT_DT_S, data.xpos, data.xmat, data.xipos,
-          data.cvel, data.subtree_com, data.qpos, data.qvel, data.xfrc_applied, data.qfrc_applied,
-          model.dof_damping, data.ctrl, body_range, idx, vp, vs, inp, out, freeze_qpos)
+    mj = K.MjArrays(data.xpos, data.xmat, data.xipos, data.cvel, data.subtree_com, data.qpos, data.qvel,
+                    data.qacc, data.xfrc_applied, data.qfrc_applied)
+    K.run(model._address, data._address, n_steps, k_sample, dt, INPUT_DT_S, mj,
+          K.Batch(body_range, idx, vp, vs, inp, out, freeze_qpos))
     reset = any(int(data.warning[w].number) > 0 for w in (mujoco.mjtWarning.mjWARN_BADQACC,
                                                           mujoco.mjtWarning.mjWARN_BADQPOS,
                                                           mujoco.mjtWarning.mjWARN_BADQVEL,
