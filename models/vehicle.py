@@ -180,6 +180,7 @@ class Vehicle:
         if self.wheel_radius_m > 1.0:
             raise VehicleError(f"vehicle field 'wheel_radius_m' = {self.wheel_radius_m} m is not a car wheel",
                                "wheel_radius_m")
+        given = {k for k in SIMULATOR_KEYS if getattr(self, k) is not None}
         set_ = lambda k, v: object.__setattr__(self, k, float(v))
         m, L = self.mass_kg, self.wheelbase_m
         if self.cg_height_m is None:
@@ -206,7 +207,7 @@ class Vehicle:
             set_("c_kappa_n", PKX1 * self.tire_nominal_load_n)
         if self.drive_split_front is None:
             set_("drive_split_front", {"fwd": 1.0, "rwd": 0.0, "awd": 0.4}[self.drivetrain])
-        for k in SIMULATOR_KEYS:
+        for k in sorted(SIMULATOR_KEYS, key=lambda k: k not in given):  # a given value before what it derives
             _check_simulator_value(k, getattr(self, k))
         for k in ("roll_centre_height_front_m", "roll_centre_height_rear_m"):
             if getattr(self, k) >= self.cg_height_m - 0.05:

@@ -7,8 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from velheal.models.tire import V_REG_MPS, alpha_sl, fiala_combined, fiala_lateral, slips
-from velheal.sim.kernel import _fiala
+from velheal.models.tire import (V_REG_MPS, alpha_sl, brush_magnitude, fiala_combined, fiala_lateral,
+                                 load_sensitive_mu, slips)
+from velheal.sim.kernel import _fiala, _tire_mu
 
 C_ALPHA = 80e3
 C_KAPPA = 100e3
@@ -96,3 +97,55 @@ def test_compiled_kernel_equals_numpy_reference(kappa, alpha, fz, mu):
     fx, fy, _ = _fiala(kappa, math.tan(alpha), fz, mu, C_KAPPA, C_ALPHA)
     assert fx == pytest.approx(float(fx_ref), rel=1e-12, abs=1e-9)
     assert fy == pytest.approx(float(fy_ref), rel=1e-12, abs=1e-9)
+
+
+# --- shape n of the brush curve, and load-sensitive friction ------------------------------------------------
+shapes = st.floats(1.2, 6.0)
+
+
+@pytest.mark.parametrize("shape", [1.2, 1.5, 2.0, 4.0, 6.0])
+def test_every_shape_keeps_the_cornering_stiffness_and_the_friction_limit(shape):
+    h = 1e-7
+    slope = -(fiala_lateral(h, FZ, 0.8, C_ALPHA, shape) - fiala_lateral(-h, FZ, 0.8, C_ALPHA, shape)) / (2 * h)
+    assert slope == pytest.approx(C_ALPHA, rel=1e-5)
+    a_sl = float(alpha_sl(0.8, FZ, C_ALPHA, shape))
+    assert math.tan(a_sl) == pytest.approx(shape * 0.8 * FZ / C_ALPHA)
+    assert fiala_lateral(a_sl * (1 - 1e-7), FZ, 0.8, C_ALPHA, shape) == pytest.approx(-0.8 * FZ, rel=1e-5)
+    a = np.linspace(0.0, a_sl, 300)
+    assert np.all(np.diff(fiala_lateral(a, FZ, 0.8, C_ALPHA, shape)) < 0)
+
+
+def test_shape_three_is_fialas_curve_and_a_lower_shape_rises_faster():
+    a = np.radians(np.linspace(0.2, 6.0, 30))
+    # n = 3 through the general formula equals Fiala's polynomial
+    s = C_ALPHA * np.tan(a) / (3 * 0.9 * FZ)
+    np.testing.assert_allclose(-0.9 * FZ * brush_magnitude(s, 3.0), fiala_lateral(a, FZ, 0.9, C_ALPHA), rtol=1e-12)
+    # the small-slip droop (n - 1) / (2 n) C^2 a^2 / (mu F_z) shrinks with n: more force at any slip below the peak
+    f2, f3 = (np.abs(fiala_lateral(a, FZ, 0.9, C_ALPHA, n)) for n in (2.0, 3.0))
+    below = a < float(alpha_sl(0.9, FZ, C_ALPHA, 2.0))
+    assert np.all(f2[below] > f3[below])
+    small = 1e-3
+    droop = C_ALPHA * math.tan(small) - abs(float(fiala_lateral(small, FZ, 0.9, C_ALPHA, 2.0)))
+    assert droop == pytest.approx(0.25 * (C_ALPHA * small) ** 2 / (0.9 * FZ), rel=2e-2)
+
+
+@settings(max_examples=300)
+@given(ratios, angles, loads, frictions, shapes)
+def test_compiled_kernel_equals_numpy_reference_for_any_shape(kappa, alpha, fz, mu, shape):
+    fx_ref, fy_ref = fiala_combined(kappa, alpha, fz, mu, C_KAPPA, C_ALPHA, shape)
+    fx, fy, _ = _fiala(kappa, math.tan(alpha), fz, mu, C_KAPPA, C_ALPHA, shape)
+    assert fx == pytest.approx(float(fx_ref), rel=1e-9, abs=1e-9)
+    assert fy == pytest.approx(float(fy_ref), rel=1e-9, abs=1e-9)
+    assert math.hypot(fx, fy) <= mu * fz * (1 + 1e-12)
+
+
+@given(st.floats(0.0, 0.6), st.floats(0.0, 3.0), frictions)
+def test_load_sensitive_friction_is_the_road_friction_at_static_load_and_falls_with_load(k, load_ratio, mu):
+    fz_s = 4000.0
+    assert float(load_sensitive_mu(mu, fz_s, fz_s, k)) == pytest.approx(mu)
+    m = float(load_sensitive_mu(mu, load_ratio * fz_s, fz_s, k))
+    expected = min(max(mu * (1 - k * (load_ratio - 1)), 0.1 * mu), (1 + k) * mu)
+    assert m == pytest.approx(expected)
+    assert _tire_mu(mu, load_ratio * fz_s, fz_s, k) == pytest.approx(m, rel=1e-12)
+    if k > 1e-3 and load_ratio > 1.01:
+        assert m < mu

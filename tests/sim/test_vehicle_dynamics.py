@@ -156,14 +156,21 @@ def test_steering_rate_limit_slows_the_road_wheel_angle(equinox):
 
 
 def test_independent_planar_model_agrees_on_a_moderate_double_lane_change(equinox):
-    """MuJoCo vy vs the solve_ivp two-track model (models.planar) with the same Fiala tires: 0.05 m/s RMS."""
+    """MuJoCo vs the solve_ivp two-track model (models.planar) with the same Fiala tires: 0.05 m/s RMS in vy.
+
+    The planar model has no roll motion, so its vy is compared with the lateral velocity of the point of the
+    roll axis under the CG, vy + (h - h_ra) p (the CG's own vy carries the roll-rate term -(h - h_ra) p).
+    """
     from velheal.models.planar import simulate_planar
 
     res = simulate(Run(equinox, M.lane_change(80, 45.0, double=True), Road.uniform(0.9)))
     f = res.frame
     assert f.ay.abs().max() > 4.0  # moderate: well into the non-linear range of the tire
     ref = simulate_planar(equinox, f.t.to_numpy(), f.swa.to_numpy(), 0.9, 80 / 3.6)
-    assert np.sqrt(np.mean((ref.vy.to_numpy() - f.vy.to_numpy()) ** 2)) <= 0.05
+    p = np.gradient(f.roll.to_numpy(), f.t.to_numpy())
+    vy_axis = f.vy.to_numpy() + (equinox.cg_height_m - equinox.roll_axis_height_m) * p
+    assert np.sqrt(np.mean((ref.vy.to_numpy() - vy_axis) ** 2)) <= 0.05
+    assert np.sqrt(np.mean((ref.yaw_rate.to_numpy() - f.yaw_rate.to_numpy()) ** 2)) <= 0.01
     assert np.sqrt(np.mean((ref.yaw_rate.to_numpy() - f.yaw_rate.to_numpy()) ** 2)) <= 0.02
 
 
