@@ -87,8 +87,8 @@ SIMULATOR_KEYS: dict[str, SimulatorKey] = {
     "roll_centre_height_rear_m": SimulatorKey("m", -0.3, 1.0, meaning="rear roll-centre height above the ground"),
     "reference_point": SimulatorKey("", choices=REFERENCE_POINTS, meaning="where vx, vy, ax, ay, yaw_rate are "
                                     "taken: 'cg' the whole car's CG, 'sprung_cg' the sprung mass's CG"),
-    "steer_lag_s": SimulatorKey("s", 5e-4, 0.2, meaning="lag of the road-wheel angle behind swa / "
-                                "steering_ratio on a ramp (critically damped implicit actuator)"),
+    "steer_lag_s": SimulatorKey("s", 0.0, 0.2, meaning="time constant of the first-order lag by which the "
+                                "road-wheel angle follows swa / steering_ratio (its delay on a ramp); 0: none"),
     "steer_rate_limit_rad_s": SimulatorKey("rad/s", 0.05, 50.0, optional=True, meaning="road-wheel angle rate "
                                            "limit of the steering actuator (absent: none)"),
     "drivetrain": SimulatorKey("", choices=DRIVETRAINS, meaning="driven axles"),

@@ -5,18 +5,19 @@ MuJoCo library through ctypes. Between the two calls the state is current (posit
 step), so tire forces use fresh kinematics (FIELD-NOTES: forces written between two plain ``mj_step`` calls
 lag a step). Per vehicle and step, in this order:
 
+  ``_steering``         road-wheel angle imposed on the steer hinges (before ``mj_step1``): the rate-limited
+                        command through a first-order lag of settable time constant
   ``_chassis_motion``   heading, velocity and yaw rate at the reference point (``P_REF``)
   ``_stop_code``        the stop conditions on that state (thesis 6.4.1; non-finite always)
-  ``_steering``         rate-limited road-wheel command and the implicit steering actuator
   ``_speed_driver``     feed-forward + PID speed controller with anti-windup -> drive / brake torque
   ``_corner``           one tire: normal load, slips, brush forces, drive / brake / TC / ABS, implicit spin
   ``_anti_roll_bars``   bar forces on the suspension travel difference
   ``_drag``             aerodynamic drag at the CG
   ``_record_state`` / ``_record_accelerometer``   the 40 Hz samples
 
-The stiff modes are integrated implicitly here, by scaling the torque a dof gets (backward Euler linearised on
-the dof's own inertia): the wheel spin (with the tire's d(torque)/d(omega) and the brake and rolling-resistance
-slopes near standstill) and the steering actuator; MuJoCo's own implicit damping (a second factorisation per
+The stiff wheel-spin mode is integrated implicitly here (backward Euler linearised with the tire's
+d(torque)/d(omega) and the brake and rolling-resistance slopes near standstill), by scaling the wheel's net
+torque; MuJoCo's own implicit damping (a second factorisation per
 step) is switched off, which halves the cost.
 
 Arguments are grouped in two named tuples: ``MjArrays`` (views of MuJoCo's ``mjData``) and ``Batch`` (the
@@ -59,13 +60,14 @@ NI = 36
 (P_MASS, P_RE, P_SR, P_KT, P_CT, P_R0F, P_R0R, P_CAF, P_CAR, P_FZF, P_FZR, P_FZ0, P_CK, P_ARBF, P_ARBR,
  P_TDRIVE, P_POWER, P_TBRAKE, P_DSPLIT, P_BSPLIT, P_FRR, P_CDA, P_STEER_RATE, P_KP, P_KI, P_KD, P_TC, P_ABS,
  P_STOP_VX, P_STOP_VY, P_STOP_R, P_STOP_FZ, P_END_T, P_IW, P_SLIP_ON, P_SLIP_BAND, P_PKY2, P_MU_LOAD,
- P_SHAPE, P_REF, P_STEER_LAG, P_STEER_I) = range(42)
-NP = 42
+ P_SHAPE, P_REF, P_STEER_LAG) = range(41)
+NP = 41
 REF_CG, REF_SPRUNG_CG = 0.0, 1.0  # values of P_REF
 
 # --- state columns -------------------------------------------------------------------------
-S_INT, S_DELTA, S_STOPPED, S_STOP_T, S_STOP_CODE, S_NOUT, S_SAT, S_PREV_E, S_DERIV, S_W0, S_W1, S_W2 = range(12)
-NS = 12  # S_W*: the chassis's local angular velocity at a sample, kept across mj_step2 for the accelerometer
+(S_INT, S_DELTA, S_STOPPED, S_STOP_T, S_STOP_CODE, S_NOUT, S_SAT, S_PREV_E, S_DERIV, S_STEER, S_W0, S_W1,
+ S_W2) = range(13)
+NS = 13  # S_W*: the chassis's local angular velocity at a sample, kept across mj_step2 for the accelerometer
 D_FILTER_S = 0.05  # time constant of the PID's derivative filter
 
 # --- input columns -------------------------------------------------------------------------
@@ -273,35 +275,34 @@ def _stop(mj, b, v, t, code):
 
 @numba.njit(cache=True, fastmath=False)
 def _steering(mj, b, v, t, dt, dt_in):
-    """Road-wheel command for the end of this step and the steering actuator's torque; returns swa at ``t``.
+    """Impose the road-wheel angle of time ``t`` on the steer hinges (before ``mj_step1``, kinematically).
 
-    The command delta' = swa(t + dt) / steering ratio, optionally rate limited (state S_DELTA). The actuator is
-    a critically damped PD of natural frequency w = 2 / lag on each steer hinge, stepped by backward Euler on
-    the hinge's inertia I (the diagonal of the mass matrix): with q' = q + dt qd',
-        I (qd' - qd) / dt = kp (delta' - q') - kv qd',   kp = I w^2, kv = 2 I w,
-    stable for any lag; on a ramp of rate rho the wheel trails the command by kv / kp = lag.
+    Command delta_c = swa / steering ratio, optionally rate limited (state S_DELTA); the wheels follow it
+    through a first-order lag of time constant tau = ``P_STEER_LAG`` (state S_STEER), tau delta' = delta_c -
+    delta, stepped exactly for a command linear over the step (first-order hold), so that on a ramp the wheels
+    trail the command by exactly tau at any step; tau = 0 imposes the command itself. The hinges get that
+    angle and its rate; their own dynamics never act (the steering actuator is taken as stiff).
     """
     vp, vs, idx = b.vp, b.vs, b.idx
-    swa = _interp(b.inp, v, IN_SWA, t, dt_in)
-    delta_des = _interp(b.inp, v, IN_SWA, t + dt, dt_in) / vp[v, P_SR]
+    cmd_prev = vs[v, S_DELTA]
+    cmd = _interp(b.inp, v, IN_SWA, t, dt_in) / vp[v, P_SR]
     rate = vp[v, P_STEER_RATE]
     if rate > 0.0:
         step_max = rate * dt
-        dd = min(max(delta_des - vs[v, S_DELTA], -step_max), step_max)
-        vs[v, S_DELTA] += dd
+        cmd = cmd_prev + min(max(cmd - cmd_prev, -step_max), step_max)
+    vs[v, S_DELTA] = cmd
+    tau = vp[v, P_STEER_LAG]
+    if tau > 0.0:
+        a = math.exp(-dt / tau)
+        delta = a * vs[v, S_STEER] + (1.0 - a) * cmd_prev + (cmd - cmd_prev) * (1.0 - tau * (1.0 - a) / dt)
+        delta_rate = (cmd - delta) / tau
     else:
-        vs[v, S_DELTA] = delta_des
-    inertia = vp[v, P_STEER_I]
-    w = 2.0 / vp[v, P_STEER_LAG]
-    kp = inertia * w * w
-    kv = 2.0 * inertia * w
+        delta = cmd
+        delta_rate = (cmd - cmd_prev) / dt
+    vs[v, S_STEER] = delta
     for c in range(2):
-        q = mj.qpos[idx[v, I_STEER_QPOS + c]]
-        d = idx[v, I_STEER_DOF + c]
-        qd = mj.qvel[d]
-        qd_new = (inertia * qd / dt + kp * (vs[v, S_DELTA] - q)) / (inertia / dt + kp * dt + kv)
-        mj.qfrc[d] = inertia * (qd_new - qd) / dt
-    return swa
+        mj.qpos[idx[v, I_STEER_QPOS + c]] = delta
+        mj.qvel[idx[v, I_STEER_DOF + c]] = delta_rate
 
 
 @numba.njit(cache=True, fastmath=False)
@@ -563,7 +564,7 @@ def _vehicle_step(mj, b, v, step, t, dt, dt_in, record, row):
     if code != STOP_NONE:
         _stop(mj, b, v, t, code)
         return False
-    swa = _steering(mj, b, v, t, dt, dt_in)
+    swa = _interp(b.inp, v, IN_SWA, t, dt_in)
     speed = math.sqrt(vwx * vwx + vwy * vwy)
     t_drive, t_brake, f_drag, vx_t = _speed_driver(b, v, t, dt, dt_in, step == 0, vx, speed)
     record = record and row < b.out.shape[1]
@@ -605,8 +606,11 @@ def run(mp, dp, n_steps, k_sample, dt, dt_in, mj, b):
     n_veh = b.idx.shape[0]
     recorded = np.zeros(n_veh, dtype=np.bool_)
     for step in range(n_steps):
-        _mj_step1(mp, dp)
         t = step * dt
+        for v in range(n_veh):
+            if b.vs[v, S_STOPPED] == 0.0:
+                _steering(mj, b, v, t, dt, dt_in)
+        _mj_step1(mp, dp)
         record = step % k_sample == 0
         row = step // k_sample
         for v in range(n_veh):

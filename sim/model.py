@@ -2,8 +2,8 @@
 
 One vehicle is a chassis (sprung mass at the CG frame; attached to the arena by a free joint, so it rolls,
 pitches and transfers load), four wheel carriers on slide joints (springs and dampers of the suspension; the
-anti-roll bars act in the tire kernel), front carriers steered by a hinge that the kernel drives (an implicit
-actuator of settable lag), and spinning wheels with inertia. Each slide leans inward by theta, tan theta =
+anti-roll bars act in the tire kernel), front carriers steered by a hinge whose angle the kernel imposes (the logged
+road-wheel angle through a settable lag), and spinning wheels with inertia. Each slide leans inward by theta, tan theta =
 2 h_rc / T_w (``Vehicle.suspension_axis_angle_rad``): a rising wheel moves outward, the body rolls about the
 axis through the front and rear roll centres and the lateral tire forces reach it there (h_rc = 0: vertical
 slides, the body rolls about the ground). Spring, damper and bar rates along a slide are the wheel rates
@@ -44,11 +44,6 @@ def unloaded_radius_m(vehicle: Vehicle) -> tuple[float, float]:
     k = vehicle.tire_vertical_stiffness_n_per_m
     fz_f, fz_r = vehicle.static_wheel_load_n
     return vehicle.wheel_radius_m + fz_f / k, vehicle.wheel_radius_m + fz_r / k
-
-
-def steer_inertia_kgm2(vehicle: Vehicle) -> float:
-    """Inertia about a steer hinge: its armature, the carrier and the wheel about the vertical (both on the axis)."""
-    return STEER_INERTIA_KGM2 + CARRIER_INERTIA_KGM2 + 0.5 * vehicle.wheel_inertia_kgm2
 
 
 def vehicle_part(vehicle: Vehicle, model_name: str = "vehicle"):
@@ -203,4 +198,4 @@ def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float
     return model, layout, model.dof_damping.copy()
 
 
-__all__ = ["CORNERS", "VehicleLayout", "build", "steer_inertia_kgm2", "unloaded_radius_m", "vehicle_part"]
+__all__ = ["CORNERS", "VehicleLayout", "build", "unloaded_radius_m", "vehicle_part"]

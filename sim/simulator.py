@@ -21,7 +21,7 @@ from velheal.models.vehicle import Vehicle
 
 from . import kernel as K
 from .maneuvers import KPH, Maneuver
-from .model import build, steer_inertia_kgm2, unloaded_radius_m
+from .model import build, unloaded_radius_m
 
 PHYSICS_DT_S = 0.0025  # 400 Hz: converged in flicks, on ice and at standstill (5 ms is not; see benchmarks)
 INPUT_DT_S = 0.005  # inputs are tabulated at 200 Hz and interpolated linearly inside the loop
@@ -151,7 +151,7 @@ def _vehicle_params(run: Run) -> np.ndarray:
     p[K.P_IW] = v.wheel_inertia_kgm2
     p[K.P_PKY2], p[K.P_MU_LOAD], p[K.P_SHAPE] = v.c_alpha_peak_load_ratio, v.friction_load_sensitivity, v.fiala_shape
     p[K.P_REF] = K.REF_SPRUNG_CG if v.reference_point == "sprung_cg" else K.REF_CG
-    p[K.P_STEER_LAG], p[K.P_STEER_I] = v.steer_lag_s, steer_inertia_kgm2(v)
+    p[K.P_STEER_LAG] = v.steer_lag_s
     return p
 
 
@@ -213,7 +213,7 @@ def _run_batch(runs: Sequence[Run], dt: float) -> tuple[list[SimResult], bool]:
         for c in range(4):
             data.qvel[lay.spin_dof[i, c]] = v0 / r.vehicle.wheel_radius_m
         delta0 = float(inp[i, 0, K.IN_SWA]) / r.vehicle.steering_ratio
-        vs[i, K.S_DELTA] = delta0
+        vs[i, K.S_DELTA] = vs[i, K.S_STEER] = delta0
         for c in range(2):
             data.qpos[lay.steer_qpos[i, c]] = delta0
     mujoco.mj_forward(model, data)
