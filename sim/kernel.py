@@ -20,6 +20,9 @@ d(torque)/d(omega) and the brake and rolling-resistance slopes near standstill),
 torque; MuJoCo's own implicit damping (a second factorisation per
 step) is switched off, which halves the cost.
 
+The helpers are inlined into ``run`` (numba ``inline="always"``): split for reading, one loop when compiled
+(calls with the two named tuples below cost a third of the speed otherwise).
+
 Arguments are grouped in two named tuples: ``MjArrays`` (views of MuJoCo's ``mjData``) and ``Batch`` (the
 vehicles' indices, parameters, state, inputs and output), with these layouts (n_veh vehicles, 4 corners FL, FR,
 RL, RR):
@@ -130,7 +133,7 @@ class Batch(NamedTuple):
     freeze_qpos: np.ndarray  # (nq,) where a stopped vehicle is held
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _interp(inp, v, col, t, dt_in):
     n = inp.shape[1]
     x = t / dt_in
@@ -143,13 +146,13 @@ def _interp(inp, v, col, t, dt_in):
     return inp[v, i, col] * (1.0 - f) + inp[v, i + 1, col] * f
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _load_curve(fz, fz0, pky2):
     """C_alpha(F_z) up to its scale: sin(2 atan(F_z / (PKY2 Fz0))) (Pacejka's MF load curve)."""
     return math.sin(2.0 * math.atan(max(fz, 0.0) / (pky2 * fz0)))
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _tire_mu(mu, fz, fz_static, k):
     """Load-sensitive friction of a tire (models.tire.load_sensitive_mu)."""
     if k == 0.0:
@@ -184,7 +187,7 @@ def _fiala(kappa, tan_alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE):
     return scale * sx, -scale * sy, slope
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _freeze(mj, b, v):
     """Hold a stopped vehicle where it stopped: positions back to ``freeze_qpos``, no motion, no forces."""
     idx = b.idx
@@ -198,7 +201,7 @@ def _freeze(mj, b, v):
             mj.xfrc[body, k] = 0.0
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _chassis_motion(mj, b, v):
     """Heading psi and, in the heading (yaw-only) frame, vx, vy of the reference point and the yaw rate r.
 
@@ -227,7 +230,7 @@ def _chassis_motion(mj, b, v):
     return psi, vx, vy, r, vwx, vwy
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _stop_code(mj, b, v, t, vx, vy, r, full_scan):
     """Which stop condition the current state meets (STOP_NONE if none).
 
@@ -261,7 +264,7 @@ def _stop_code(mj, b, v, t, vx, vy, r, full_scan):
     return STOP_NONE
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _stop(mj, b, v, t, code):
     """End vehicle ``v``'s run at ``t`` with ``code`` and freeze it (where it is, unless it diverged)."""
     b.vs[v, S_STOPPED] = 1.0
@@ -273,7 +276,7 @@ def _stop(mj, b, v, t, code):
     _freeze(mj, b, v)
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _steering(mj, b, v, t, dt, dt_in):
     """Impose the road-wheel angle of time ``t`` on the steer hinges (before ``mj_step1``, kinematically).
 
@@ -305,7 +308,7 @@ def _steering(mj, b, v, t, dt, dt_in):
         mj.qvel[idx[v, I_STEER_DOF + c]] = delta_rate
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _speed_driver(b, v, t, dt, dt_in, first, vx, speed):
     """Feed-forward + PID on the speed error -> total drive and brake torque (N m) within their limits.
 
@@ -346,7 +349,7 @@ def _speed_driver(b, v, t, dt, dt_in, first, vx, speed):
     return t_drive, t_brake, f_drag, vx_t
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _corner(mj, b, v, c, t, dt, dt_in, t_drive, t_brake, record, row):
     """One tire: normal load, slips, brush forces applied at the contact patch, and the wheel's spin torque.
 
@@ -451,7 +454,7 @@ def _corner(mj, b, v, c, t, dt, dt_in, t_drive, t_brake, record, row):
     return fwx_w, fwy_w, fz, td, tb
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _anti_roll_bars(mj, b, v):
     """Bar force -k_bar (q_left - q_right) on each axle's two slides (rates already along the slides)."""
     idx = b.idx
@@ -464,7 +467,7 @@ def _anti_roll_bars(mj, b, v):
         mj.qfrc[idx[v, I_SUSP_DOF + 2 * axle + 1]] = -f_bar
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _drag(mj, b, v, f_drag, vwx, vwy, speed):
     """Aerodynamic drag at the CG (chassis frame origin), moved to the chassis CoM."""
     if speed <= 1e-9:
@@ -483,7 +486,7 @@ def _drag(mj, b, v, f_drag, vwx, vwy, speed):
     xf[cb, 5] = ox * fdy - oy * fdx
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _record_state(mj, b, v, row, t, swa, psi, vx, vy, r, vx_t, t_drive, t_brake, fx_sum, fy_sum):
     """The 40 Hz sample of vehicle ``v`` at ``t`` (the tires' columns are written by ``_corner``).
 
@@ -520,7 +523,7 @@ def _record_state(mj, b, v, row, t, swa, psi, vx, vy, r, vx_t, t_drive, t_brake,
     b.vs[v, S_W2] = mj.qvel[fd + 5]
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _record_accelerometer(mj, b, v, row):
     """ax, ay of an accelerometer fixed at the sprung mass's CoM, after ``mj_step2`` (qacc of the sample).
 
@@ -552,7 +555,7 @@ def _record_accelerometer(mj, b, v, row):
     b.out[v, row, C_AY] = -sps * apx + cps * apy
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, inline="always")
 def _vehicle_step(mj, b, v, step, t, dt, dt_in, record, row):
     """Forces, torques and controls of vehicle ``v`` for one step; returns whether it recorded ``row``."""
     vp, vs = b.vp, b.vs
