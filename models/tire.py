@@ -110,7 +110,10 @@ def fiala_combined(kappa, alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE):
         sy = c_alpha * np.tan(alpha) * inv
         s = np.hypot(sx, sy)
         sc = np.minimum(s, 1.0)
-        mag = cap * (3.0 * sc - 3.0 * sc ** 2 + sc ** 3) if shape == FIALA_SHAPE else cap * brush_magnitude(s, shape)
+        if shape == FIALA_SHAPE:
+            mag = cap * (3.0 * sc - 3.0 * sc ** 2 + sc ** 3)
+        else:
+            mag = cap * brush_magnitude(s, shape)
         scale = np.where(s > 0, mag / s, 0.0)
     # below the normalisation the tire is linear: F = C * slip exactly at s -> 0
     fx = np.where(cap > 0, scale * sx, 0.0)

@@ -2,17 +2,18 @@
 
 One vehicle is a chassis (sprung mass at the CG frame; attached to the arena by a free joint, so it rolls,
 pitches and transfers load), four wheel carriers on slide joints (springs and dampers of the suspension; the
-anti-roll bars act in the tire kernel), front carriers steered by a hinge whose angle the kernel imposes (the logged
-road-wheel angle through a settable lag), and spinning wheels with inertia. Each slide leans inward by theta, tan theta =
-2 h_rc / T_w (``Vehicle.suspension_axis_angle_rad``): a rising wheel moves outward, the body rolls about the
-axis through the front and rear roll centres and the lateral tire forces reach it there (h_rc = 0: vertical
-slides, the body rolls about the ground). Spring, damper and bar rates along a slide are the wheel rates
-times cos^2 theta, so that the vertical wheel rates do not depend on the roll-centre heights.
+anti-roll bars act in the tire kernel), front carriers steered by a hinge whose angle the kernel imposes
+(the logged road-wheel angle through a settable lag), and spinning wheels with inertia.
 
-There is no MuJoCo contact: the tire kernel computes the normal load
-from a radial tire spring against the ground plane z = 0 and the Fiala forces, and applies them at the
-contact patch. Many vehicles can share one model (they do not interact); ``VehicleLayout`` holds the indices
-the kernel needs.
+Roll centres: each slide leans inward by theta, tan theta = 2 h_rc / T_w (``Vehicle.suspension_axis_angle_rad``),
+so that a rising wheel moves outward; the body then rolls about the axis through the front and rear roll
+centres, and the lateral tire forces reach it there (h_rc = 0: vertical slides, the body rolls about the
+ground). Spring, damper and bar rates along a slide are the wheel rates times cos^2 theta, so that the vertical
+wheel rates do not depend on the roll-centre heights.
+
+There is no MuJoCo contact: the tire kernel computes the normal load from a radial tire spring against the
+ground plane z = 0 and the Fiala forces, and applies them at the contact patch. Many vehicles can share one
+model (they do not interact); ``VehicleLayout`` holds the indices the kernel needs.
 """
 
 from __future__ import annotations
