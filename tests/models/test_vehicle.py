@@ -129,3 +129,37 @@ def test_cornering_stiffness_follows_its_load_peak_key():
     fz0 = base.tire_nominal_load_n
     ratio = math.sin(2 * math.atan(fz_f / fz0)) / math.sin(2 * math.atan(fz_f / (2.0127 * fz0)))
     assert early.c_alpha_front_n_per_rad / base.c_alpha_front_n_per_rad == pytest.approx(ratio)
+
+
+def test_new_keys_round_trip_through_a_written_sidecar(tmp_path):
+    import numpy as np
+    import pandas as pd
+
+    from velheal.models.logio import read_log, write_log
+
+    v = Vehicle.from_mapping({**EIGHT, "roll_centre_height_front_m": 0.08, "roll_centre_height_rear_m": 0.12,
+                              "reference_point": "sprung_cg", "steer_lag_s": 0.0, "fiala_shape": 1.8,
+                              "friction_load_sensitivity": 0.15, "c_alpha_peak_load_ratio": 1.6})
+    t = np.arange(40) * 0.025
+    frame = pd.DataFrame({"t": t, "swa": 0 * t, "vx": 10 + 0 * t})
+    back = read_log(write_log(tmp_path / "x.parquet", frame, v), require=["vx"]).vehicle
+    assert back == v
+
+
+def test_regen_refuses_a_log_whose_sidecar_has_an_unknown_simulator_key(tmp_path, capsys):
+    import numpy as np
+    import pandas as pd
+
+    from velheal.models.logio import sidecar_path, write_log
+    from velheal.pipelines.cli import main
+
+    t = np.arange(80) * 0.025
+    frame = pd.DataFrame({"t": t, "swa": 0 * t, "omega_fl": 30 + 0 * t, "omega_fr": 30 + 0 * t,
+                          "omega_rl": 30 + 0 * t, "omega_rr": 30 + 0 * t, "ax": 0 * t, "ay": 0 * t,
+                          "yaw_rate": 0 * t, "vx": 10 + 0 * t, "vy": 0 * t})
+    log = write_log(tmp_path / "run.parquet", frame, Vehicle.from_mapping(EIGHT))
+    side = sidecar_path(log)
+    side.write_text(side.read_text() + "\n[simulator]\nsteering_lag_s = 0.01\n")
+    assert main(["regen", str(log), "--mu", "0.5", "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    assert "steering_lag_s" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
