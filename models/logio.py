@@ -116,35 +116,15 @@ def read_sidecar(path: str | os.PathLike) -> tuple[Vehicle, dict[str, Any], dict
     for f in SIDECAR_FIELDS:
         if f not in data:
             raise LogError(path, "required vehicle field is missing", column=f)
-    mapping = {k: data[k] for k in ("name", *SIDECAR_FIELDS) if k in data}
-    sim = data.get("simulator", {})
-    if not isinstance(sim, dict):
-        raise LogError(path, "[simulator] must be a table", column="simulator")
     try:
-        vehicle = Vehicle.from_mapping({**mapping, **sim})
+        vehicle = Vehicle.from_sidecar(data)
     except VehicleError as exc:
         raise LogError(path, str(exc), column=getattr(exc, "field", None)) from None
-    except TypeError as exc:
-        key, value = _mistyped_simulator_key(sim)
-        if key is None:
-            raise LogError(path, f"[simulator]: {exc}", column="simulator") from None
-        raise LogError(path, f"[simulator] {key} must be a number, got {value!r}", column=f"simulator.{key}") \
-            from None
     test = data.get("test", {})
     if not isinstance(test, dict):
         raise LogError(path, "[test] must be a table", column="test")
     meta = {k: v for k, v in data.items() if k not in ("name", *SIDECAR_FIELDS, "test")}
     return vehicle, dict(test), meta
-
-
-def _mistyped_simulator_key(sim: Mapping[str, Any]) -> tuple[str | None, Any]:
-    """The first ``[simulator]`` key holding a non-number where the vehicle's parameter is a number."""
-    types = {f.name: str(f.type) for f in dataclasses.fields(Vehicle)}
-    for key, value in sim.items():
-        numeric = any(t in types.get(key, "").replace(" ", "").split("|") for t in ("float", "int"))
-        if numeric and (isinstance(value, bool) or not isinstance(value, (int, float))):
-            return key, value
-    return None, None
 
 
 def _read_table(path: Path) -> pd.DataFrame:
