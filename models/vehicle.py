@@ -88,6 +88,7 @@ class Vehicle:
     rolling_resistance: float = 0.012
     drag_area_m2: float = 0.7  # C_d * A
     steer_rate_limit_rad_s: float | None = None  # road-wheel angle rate limit of the steering actuator
+    mu: float | None = None  # road friction the car was calibrated on (``[simulator] mu``); None: not known
 
     def __post_init__(self) -> None:
         for f in SIDECAR_FIELDS:
@@ -144,6 +145,8 @@ class Vehicle:
         for k, v in checks.items():
             if not (math.isfinite(v) and v > 0):
                 raise VehicleError(f"vehicle field '{k}' must be positive, got {v}", k)
+        if self.mu is not None and not (math.isfinite(self.mu) and 0.0 < self.mu <= 2.0):
+            raise VehicleError(f"vehicle field 'mu' (road friction) must lie in (0, 2], got {self.mu}", "mu")
         for k in ("drive_split_front", "brake_split_front", "roll_stiffness_front_share"):
             v = getattr(self, k)
             if not 0.0 <= v <= 1.0:

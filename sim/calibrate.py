@@ -1,0 +1,524 @@
+"""Calibration: the simulator's parameters of one car, identified from its logged tests (issue 10).
+
+Only what a production car measures enters: the logged ``swa`` and ``vx`` drive the replay (the regen path:
+steering applied directly, speed tracked by the driver), and the residuals are the replay's ``yaw_rate``,
+``ay``, ``ax`` and four wheel speeds against the log's, each divided by that channel's noise. ``vy`` and the
+sideslip never enter: the logs are cut to ``USED_COLUMNS`` before anything else happens.
+
+Steps (``calibrate``):
+
+1. coarse start: a small grid of common cornering-stiffness scales (and frictions between the friction the
+   log proves and the prior) replayed as one batch; the best point is kept only if it clearly beats the prior;
+2. identifiability: the finite-difference Jacobian of the scaled residuals (the perturbed parameter sets are
+   parallel vehicles of one batched model) gives the Fisher information; candidates are dropped one by one,
+   worst first, until every kept parameter's standard deviation is below its ``resolution``. Friction also has
+   to be near the limit: the log must use at least ``NEAR_LIMIT`` of the fitted friction;
+3. ``scipy.optimize.least_squares`` (bounded, trust region) on the kept parameters, with the batched Jacobian;
+4. at the solution the Fisher information is evaluated again with each channel's variance set from its
+   residual (model error counts as noise), which gives the reported sigmas; a parameter that no longer passes
+   is returned to its prior and the rest refitted.
+
+A replay that diverges or ends early is a penalty (``PENALTY`` per missing sample and channel), never a crash.
+Candidates live in ``CANDIDATES``: one line per parameter (a ``[simulator]`` key or sidecar field, its bounds,
+scale, finite-difference step and the channels it acts on); a key the ``Vehicle`` does not know is skipped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from velheal.models.logio import LoggedTest
+from velheal.models.vehicle import G, Vehicle
+
+from .maneuvers import replay
+from .simulator import DriverSettings, Road, Run, StopConditions, simulate
+
+RESIDUAL_CHANNELS = ("yaw_rate", "ay", "ax", "omega_fl", "omega_fr", "omega_rl", "omega_rr")
+INPUT_COLUMNS = ("t", "swa", "vx")
+USED_COLUMNS = INPUT_COLUMNS + RESIDUAL_CHANNELS
+# Noise floors per channel (SI units): sensor bias and white noise of models.sensors' defaults, rounded up
+# (gyro 0.3 deg/s bias; accelerometer 0.1 m/s^2 bias + vibration; wheel-speed encoder at 40 Hz).
+NOISE_FLOOR = {"yaw_rate": 0.006, "ay": 0.12, "ax": 0.12, "omega_fl": 0.15, "omega_fr": 0.15,
+               "omega_rl": 0.15, "omega_rr": 0.15}
+PENALTY = 30.0  # scaled residual of a sample the replay did not reach (diverged or stopped early)
+NEAR_LIMIT = 0.85  # friction counts as identified only where the log uses this share of it
+FRICTION_SMOOTH_S = 0.25  # moving average of the acceleration vector before its peak is taken
+DEFAULT_MU = 1.0  # road friction assumed when neither the log nor the car states one (dry asphalt)
+FRICTION = "mu"
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One calibratable parameter.
+
+    ``scale`` "log": theta = ln(value / prior), bounds are factors of the prior; "linear": theta = value - prior,
+    bounds absolute. ``resolution`` (theta units) is the one-sigma uncertainty below which the parameter counts
+    as identified; it is also the finite-difference step and the optimiser's ``x_scale``.
+    """
+
+    key: str
+    lower: float
+    upper: float
+    scale: str
+    resolution: float
+    channels: tuple[str, ...]
+
+    def value(self, prior: float, theta: float) -> float:
+        return prior * math.exp(theta) if self.scale == "log" else prior + theta
+
+    def theta(self, prior: float, value: float) -> float:
+        return math.log(value / prior) if self.scale == "log" else value - prior
+
+    def theta_bounds(self, prior: float) -> tuple[float, float]:
+        if self.scale == "log":
+            return math.log(self.lower), math.log(self.upper)
+        return self.lower - prior, self.upper - prior
+
+
+LATERAL = ("yaw_rate", "ay")
+WHEELS = ("omega_fl", "omega_fr", "omega_rl", "omega_rr")
+CANDIDATES: tuple[Candidate, ...] = (
+    Candidate("c_alpha_front_n_per_rad", 0.4, 2.5, "log", 0.03, LATERAL),
+    Candidate("c_alpha_rear_n_per_rad", 0.4, 2.5, "log", 0.03, LATERAL),
+    Candidate(FRICTION, 0.1, 1.5, "linear", 0.03, (*LATERAL, "ax", *WHEELS)),
+    Candidate("yaw_inertia_kgm2", 0.6, 1.6, "log", 0.06, LATERAL),
+    Candidate("cg_height_m", 0.6, 1.5, "log", 0.05, (*LATERAL, "ax", *WHEELS)),
+    Candidate("roll_stiffness_front_share", 0.3, 0.8, "linear", 0.05, LATERAL),
+    Candidate("steering_ratio", 0.8, 1.25, "log", 0.01, LATERAL),
+    Candidate("max_drive_accel_g", 0.3, 2.5, "log", 0.05, ("ax", *WHEELS)),
+    Candidate("power_to_mass_w_per_kg", 0.3, 3.0, "log", 0.05, ("ax", *WHEELS)),
+    Candidate("max_brake_decel_g", 0.3, 2.0, "log", 0.05, ("ax", *WHEELS)),
+)
+COARSE_STIFFNESS_SCALES = (0.7, 0.85, 1.0, 1.2, 1.45)
+COARSE_GAIN = 0.98  # the coarse start replaces the prior only if it lowers the cost by more than 2 %
+
+
+class CalibrationError(ValueError):
+    """The logs cannot be calibrated together (e.g. not one car); ``field`` names what is wrong."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.field = field
+
+
+@dataclass
+class ParameterResult:
+    key: str
+    prior: float
+    value: float
+    identifiable: bool
+    sigma: float | None = None
+    lower_bound: float | None = None  # friction only: what the logs prove the road has
+    reason: str = ""  # why not identifiable
+
+
+@dataclass
+class Calibration:
+    """The outcome: the calibrated vehicle, per-parameter results, residual RMS per channel before/after."""
+
+    vehicle: Vehicle
+    mu: float
+    parameters: list[ParameterResult]
+    residuals_before: dict[str, float]
+    residuals_after: dict[str, float]
+    logs: list[str]
+    channels: tuple[str, ...]
+    n_replays: int = 0
+    failed_replays: int = 0
+    wall_s: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def fitted(self) -> list[str]:
+        return [p.key for p in self.parameters if p.identifiable]
+
+    def table(self) -> str:
+        """The parameter and residual tables as text (the terminal report)."""
+        lines = [f"{'parameter':28s} {'prior':>12s} {'value':>12s} {'sigma':>10s}  identifiable"]
+        for p in self.parameters:
+            sig = f"{p.sigma:10.4g}" if p.sigma is not None else " " * 10
+            extra = f"  lower bound {p.lower_bound:.3f}" if p.lower_bound is not None else ""
+            why = f" ({p.reason})" if p.reason and not p.identifiable else ""
+            lines.append(f"{p.key:28s} {p.prior:12.5g} {p.value:12.5g} {sig}  "
+                         f"{'yes' if p.identifiable else 'no'}{why}{extra}")
+        lines.append("")
+        lines.append(f"{'residual RMS':28s} {'before':>12s} {'after':>12s}")
+        for c in self.channels:
+            lines.append(f"{c:28s} {self.residuals_before[c]:12.5g} {self.residuals_after[c]:12.5g}")
+        return "\n".join(lines)
+
+
+def used_frame(test: LoggedTest) -> pd.DataFrame:
+    """The columns calibration may see (``USED_COLUMNS``), as float arrays; everything else is dropped."""
+    missing = [c for c in USED_COLUMNS if c not in test.frame.columns]
+    if missing:
+        raise CalibrationError(f"{test.name}: column '{missing[0]}' is needed for calibration", missing[0])
+    return test.frame.loc[:, list(USED_COLUMNS)].astype(float).reset_index(drop=True)
+
+
+def channel_noise(frame: pd.DataFrame) -> dict[str, float]:
+    """Noise standard deviation per residual channel: white noise seen in the second differences, with a floor.
+
+    For white noise of std s the second difference has std s sqrt(6); the median absolute deviation makes it
+    blind to the manoeuvre's own (smooth) changes.
+    """
+    out = {}
+    for c in RESIDUAL_CHANNELS:
+        d2 = np.diff(frame[c].to_numpy(float), 2)
+        white = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6.0) if len(d2) else 0.0
+        out[c] = math.hypot(white, NOISE_FLOOR[c])
+    return out
+
+
+def friction_lower_bound(frame: pd.DataFrame) -> float:
+    """Friction the log proves the road has: the peak of the smoothed |(ax, ay)| / g, less the accelerometer bias.
+
+    The tires' horizontal forces sum to m |a| at most mu m g (no downforce); a 0.25 s moving average takes the
+    sensor noise out, and the floor of the accelerometer channel (its bias) is subtracted, so that noise
+    alone never proves grip.
+    """
+    a = np.hypot(frame["ax"].to_numpy(float), frame["ay"].to_numpy(float))
+    w = max(1, int(round(FRICTION_SMOOTH_S / float(np.median(np.diff(frame["t"].to_numpy(float)))))))
+    smooth = np.convolve(a, np.ones(w) / w, mode="valid") if len(a) >= w else a
+    return max(0.0, (float(np.max(smooth)) - NOISE_FLOOR["ay"]) / G)
+
+
+@dataclass
+class _Problem:
+    """The logs, their replays' inputs and the bookkeeping of one calibration."""
+
+    base: Vehicle
+    logs: list[pd.DataFrame]
+    names: list[str]
+    mu_prior: float
+    candidates: list[Candidate]
+    priors: np.ndarray
+    sigma: list[dict[str, float]]
+    driver: DriverSettings
+    progress: Callable[[str], None] | None
+    n_replays: int = 0
+    failed: int = 0
+    cache: dict = field(default_factory=dict)
+
+    def params(self, theta: np.ndarray) -> tuple[Vehicle, float]:
+        values = {c.key: c.value(p, t) for c, p, t in zip(self.candidates, self.priors, theta)}
+        mu = values.pop(FRICTION, self.mu_prior)
+        changes = {k: v for k, v in values.items() if v != getattr(self.base, k)}
+        return (self.base.replace(**changes) if changes else self.base), mu
+
+    def replays(self, thetas: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """Scaled residual vectors, one per parameter set; all sets and logs run as one batch."""
+        keys = [tuple(np.round(np.asarray(t, float), 12)) for t in thetas]
+        todo = [k for k in dict.fromkeys(keys) if k not in self.cache]
+        if todo:
+            runs = []
+            for k in todo:
+                vehicle, mu = self.params(np.array(k))
+                for i, f in enumerate(self.logs):
+                    man = replay(f["t"].to_numpy(), f["swa"].to_numpy(), f["vx"].to_numpy(),
+                                 name=f"calibration replay of {self.names[i]}")
+                    runs.append(Run(vehicle, man, Road.uniform(float(mu)), StopConditions.none(), self.driver,
+                                    name=self.names[i]))
+            results = simulate(runs)
+            self.n_replays += len(runs)
+            it = iter(results)
+            for k in todo:
+                parts = []
+                for i, f in enumerate(self.logs):
+                    res = next(it)
+                    if res.failed:
+                        self.failed += 1
+                    parts.append(self._residual(i, res.frame, res.failed))
+                self.cache[k] = np.concatenate(parts)
+        return [self.cache[k] for k in keys]
+
+    def _residual(self, i: int, sim: pd.DataFrame, failed: bool) -> np.ndarray:
+        log = self.logs[i]
+        n_log = len(log)
+        n = 0 if failed else min(len(sim), n_log)
+        out = np.full((len(RESIDUAL_CHANNELS), n_log), PENALTY)
+        for j, c in enumerate(RESIDUAL_CHANNELS):
+            if n:
+                d = (sim[c].to_numpy(float)[:n] - log[c].to_numpy(float)[:n]) / self.sigma[i][c]
+                out[j, :n] = np.where(np.isfinite(d), d, PENALTY)
+        return out.ravel()
+
+    def channel_rms(self, theta: np.ndarray) -> dict[str, float]:
+        """RMS of replay minus log per channel (SI units), over all logs."""
+        r = self.replays([theta])[0]
+        sums = dict.fromkeys(RESIDUAL_CHANNELS, 0.0)
+        count = 0
+        start = 0
+        for i, f in enumerate(self.logs):
+            block = r[start:start + len(RESIDUAL_CHANNELS) * len(f)].reshape(len(RESIDUAL_CHANNELS), len(f))
+            start += block.size
+            for j, c in enumerate(RESIDUAL_CHANNELS):
+                sums[c] += float(np.sum((block[j] * self.sigma[i][c]) ** 2))
+            count += len(f)
+        return {c: math.sqrt(sums[c] / count) for c in RESIDUAL_CHANNELS}
+
+    def channel_blocks(self) -> list[np.ndarray]:
+        """Row indices of each channel in a residual vector (all logs)."""
+        idx = {c: [] for c in RESIDUAL_CHANNELS}
+        start = 0
+        for f in self.logs:
+            for c in RESIDUAL_CHANNELS:
+                idx[c].append(np.arange(start, start + len(f)))
+                start += len(f)
+        return [np.concatenate(idx[c]) for c in RESIDUAL_CHANNELS]
+
+    def jacobian(self, theta: np.ndarray, which: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Residual at ``theta`` and its forward-difference Jacobian in the candidates ``which`` (one batch)."""
+        steps = []
+        lo_hi = [self.candidates[j].theta_bounds(self.priors[j]) for j in range(len(self.candidates))]
+        sets = [theta]
+        for j in which:
+            h = self.candidates[j].resolution
+            if theta[j] + h > lo_hi[j][1]:
+                h = -h  # at the upper bound: step back
+            t = theta.copy()
+            t[j] += h
+            sets.append(t)
+            steps.append(h)
+        out = self.replays(sets)
+        r0 = out[0]
+        jac = np.empty((len(r0), len(which)))
+        for col, (h, r) in enumerate(zip(steps, out[1:])):
+            jac[:, col] = (r - r0) / h
+        return r0, jac
+
+    def say(self, text: str) -> None:
+        if self.progress is not None:
+            self.progress(text)
+
+
+def _correlation_time(x: np.ndarray, max_lag: int = 40) -> float:
+    """Integrated autocorrelation time of ``x`` in samples (1 for white noise): 1 + 2 sum of rho_k up to the
+    first lag where rho falls below 0.05 (at most ``max_lag``)."""
+    x = x - np.mean(x)
+    var = float(np.dot(x, x))
+    if var <= 0.0 or len(x) < 4:
+        return 1.0
+    tau = 1.0
+    for k in range(1, min(max_lag, len(x) - 1) + 1):
+        rho = float(np.dot(x[:-k], x[k:])) / var
+        if rho < 0.05:
+            break
+        tau += 2.0 * rho
+    return tau
+
+
+def residual_weights(r: np.ndarray, blocks: Sequence[np.ndarray]) -> np.ndarray:
+    """Weights of the scaled residuals in the Fisher information at a solution: per channel 1 / (s2 tau).
+
+    s2 (at least 1) is the channel's mean squared scaled residual, so model error counts as noise; tau is its
+    correlation time, so that a bias or a slow model error is not taken for many independent samples.
+    """
+    w = np.empty(len(r))
+    for rows in blocks:
+        w[rows] = 1.0 / (max(1.0, float(np.mean(r[rows] ** 2))) * _correlation_time(r[rows]))
+    return w
+
+
+def _selection(jac: np.ndarray, which: list[int], resolution: np.ndarray, weights: np.ndarray | None,
+               names: Sequence[str]) -> tuple[list[int], dict[int, float], dict[int, str]]:
+    """Forward selection on the Fisher information J^T W J, in the order of ``which`` (the registry's order is
+    the priority): a parameter is kept if, with it, every kept parameter's sigma stays below its resolution.
+
+    ``jac`` columns follow ``which``. Returns kept indices, their sigmas, and the reason for each one left out.
+    """
+    w = np.ones(jac.shape[0]) if weights is None else weights
+    fim_all = jac.T @ (jac * w[:, None])
+    keep: list[int] = []
+    reasons: dict[int, str] = {}
+    sig: dict[int, float] = {}
+    for k in which:
+        col = which.index(k)
+        alone = 1.0 / math.sqrt(fim_all[col, col]) if fim_all[col, col] > 0 else math.inf
+        if alone > resolution[k]:
+            reasons[k] = "the logs do not excite it"
+            continue
+        trial = keep + [k]
+        cols = [which.index(j) for j in trial]
+        fim = fim_all[np.ix_(cols, cols)]
+        d = 1.0 / np.sqrt(np.diag(fim))
+        cov = np.linalg.pinv(fim * d[:, None] * d[None, :], rcond=1e-12) * d[:, None] * d[None, :]
+        s = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        if np.all(s <= resolution[trial]):
+            keep, sig = trial, {j: float(s[i]) for i, j in enumerate(trial)}
+            continue
+        corr = cov[-1, :-1] / (s[-1] * s[:-1] + 1e-300)
+        partner = names[keep[int(np.argmax(np.abs(corr)))]]
+        reasons[k] = f"not separable from {partner} on these logs"
+    return keep, sig, reasons
+
+
+def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None = None,
+              candidates: Sequence[Candidate] = CANDIDATES, driver: DriverSettings | None = None,
+              max_nfev: int = 20, progress: Callable[[str], None] | None = None) -> Calibration:
+    """Identify ``vehicle``'s simulator parameters from ``tests`` (logged tests of that car).
+
+    ``mu``: the road friction prior when the logs do not state one (``[test] mu``); all logs must share one
+    friction prior, since one road friction is fitted. Returns a ``Calibration``; never raises on a diverging
+    replay (it is a penalty).
+    """
+    t_start = time.perf_counter()
+    if not tests:
+        raise CalibrationError("calibration needs at least one log", "logs")
+    frames = [used_frame(t) for t in tests]
+    names = [t.path.name if t.path is not None else t.name for t in tests]
+    priors_mu = [t.mu if t.mu is not None else (mu if mu is not None else (vehicle.mu or DEFAULT_MU))
+                 for t in tests]
+    if len({round(m, 9) for m in priors_mu}) > 1:
+        raise CalibrationError("the logs state different road frictions "
+                               f"({', '.join(f'{n}: {m:g}' for n, m in zip(names, priors_mu))}); calibrate logs "
+                               "of one road together", "mu")
+    mu_prior = float(priors_mu[0])
+    known = {f.name for f in dataclasses.fields(Vehicle)} | {FRICTION}
+    cands = [c for c in candidates if c.key in known]
+    priors = np.array([mu_prior if c.key == FRICTION else float(getattr(vehicle, c.key)) for c in cands])
+    for c, p in zip(cands, priors):
+        if c.scale == "linear" and not c.lower <= p <= c.upper:
+            raise CalibrationError(f"prior {c.key} = {p} lies outside its calibration bounds "
+                                   f"[{c.lower}, {c.upper}]", c.key)
+    prob = _Problem(vehicle, frames, names, mu_prior, cands, priors, [channel_noise(f) for f in frames],
+                    driver or DriverSettings(), progress)
+    n = len(cands)
+    lower_bound = max(friction_lower_bound(f) for f in frames)
+    i_mu = next((j for j, c in enumerate(cands) if c.key == FRICTION), None)
+    res_tol = np.array([c.resolution for c in cands])
+    lo = np.array([c.theta_bounds(p)[0] for c, p in zip(cands, priors)])
+    hi = np.array([c.theta_bounds(p)[1] for c, p in zip(cands, priors)])
+    if i_mu is not None:  # the road has at least the friction the logs used
+        lo[i_mu] = max(lo[i_mu], min(lower_bound - mu_prior, hi[i_mu] - 1e-6))
+    notes: list[str] = []
+    keys = [c.key for c in cands]
+
+    theta_prior = np.zeros(n)
+    cost = lambda th: float(np.sum(prob.replays([th])[0] ** 2))
+    prob.say(f"calibrate: {len(frames)} log(s), {sum(len(f) for f in frames)} samples, {n} candidates, "
+             f"friction prior {mu_prior:g}, the logs prove friction >= {lower_bound:.3f}")
+    cost_prior = cost(theta_prior)
+    rms_before = prob.channel_rms(theta_prior)
+
+    # 1. coarse start: common stiffness scale (x friction between the proven lower bound and the prior)
+    theta0 = theta_prior
+    i_cf = next((j for j, c in enumerate(cands) if c.key == "c_alpha_front_n_per_rad"), None)
+    i_cr = next((j for j, c in enumerate(cands) if c.key == "c_alpha_rear_n_per_rad"), None)
+    grid = []
+    mus = [0.0]
+    if i_mu is not None and lower_bound > 0.3 * mu_prior:
+        mus = sorted({0.0, *(m - mu_prior for m in np.linspace(max(lower_bound, lo[i_mu] + mu_prior),
+                                                                1.1 * max(mu_prior, lower_bound), 4)[:3])})
+    for s in COARSE_STIFFNESS_SCALES:
+        for dm in mus:
+            th = np.zeros(n)
+            for j in (i_cf, i_cr):
+                if j is not None:
+                    th[j] = math.log(s)
+            if i_mu is not None:
+                th[i_mu] = float(np.clip(dm, lo[i_mu], hi[i_mu]))
+            grid.append(th)
+    if len(grid) > 1:
+        costs = [float(np.sum(r ** 2)) for r in prob.replays(grid)]
+        best = int(np.argmin(costs))
+        if costs[best] < COARSE_GAIN * cost_prior:
+            theta0 = grid[best]
+        prob.say(f"  coarse start: {len(grid)} replays, cost {cost_prior:.4g} at the prior, "
+                 f"{min(costs):.4g} at the best grid point{'' if theta0 is grid[best] else ' (prior kept)'}")
+
+    all_idx = list(range(n))
+    theta = theta0.copy()
+    kept: list[int] = []
+    sigmas: dict[int, float] = {}
+    reasons: dict[int, str] = {}
+    active = all_idx
+    for rnd in range(3):
+        # 2. identifiability at the current point, channel variances from the sensor noise
+        r0, jac = prob.jacobian(theta, active)
+        kept, _, why = _selection(jac, active, res_tol, None, keys)
+        reasons.update(why)
+        prob.say(f"  round {rnd + 1}: identifiable {[cands[k].key for k in kept] or 'nothing'}")
+        theta = np.where(np.isin(np.arange(n), kept), theta, 0.0)  # what is not fitted keeps its prior
+        if not kept:
+            theta = theta_prior.copy()  # nothing to fit: the car is left as it was
+            break
+        # 3. least squares on the kept parameters
+        free = np.array(kept)
+
+        def fun(x, _free=free):
+            th = theta.copy()
+            th[_free] = x
+            return prob.replays([th])[0]
+
+        def jac_fun(x, _free=free):
+            th = theta.copy()
+            th[_free] = x
+            return prob.jacobian(th, list(_free))[1]
+
+        from scipy.optimize import least_squares
+
+        x0 = np.clip(theta[free], lo[free] + 1e-9, hi[free] - 1e-9)
+        sol = least_squares(fun, x0, jac=jac_fun, bounds=(lo[free], hi[free]), x_scale=res_tol[free],
+                            method="trf", max_nfev=max_nfev, xtol=1e-3, ftol=1e-4)
+        theta = theta.copy()
+        theta[free] = sol.x
+        prob.say(f"  least squares: cost {cost_prior:.4g} (prior) -> {2 * sol.cost:.4g} in {sol.nfev} evaluations "
+                 f"({prob.n_replays} replays so far)")
+        # 4. sigmas at the solution, each channel's variance from its residual (model error counts as noise)
+        r1, jac1 = prob.jacobian(theta, kept)
+        w = residual_weights(r1, prob.channel_blocks())
+        kept2, sigmas, why2 = _selection(jac1, kept, res_tol, w, keys)
+        if i_mu is not None and i_mu in kept2:
+            mu_fit = cands[i_mu].value(priors[i_mu], theta[i_mu])
+            if lower_bound < NEAR_LIMIT * mu_fit:
+                kept2.remove(i_mu)
+                why2[i_mu] = f"the logs use {lower_bound / mu_fit:.0%} of the friction (< {NEAR_LIMIT:.0%})"
+        dropped = [k for k in kept if k not in kept2]
+        reasons.update(why2)
+        if not dropped:
+            if set(kept2) != set(sigmas):
+                _, sigmas, _ = _selection(jac1, kept2, res_tol, w, keys)
+            break
+        prob.say(f"  not identifiable at the solution: {[cands[k].key for k in dropped]}; refitting the rest")
+        for k in dropped:
+            theta[k] = 0.0
+        active = kept2
+        kept = kept2
+        if not kept:
+            theta = theta_prior.copy()
+            break
+    else:
+        notes.append("identifiable set still changing after 3 rounds")
+
+    if kept and cost(theta) > cost_prior:
+        notes.append("the fit did not beat the prior; the prior is kept")
+        theta = theta_prior.copy()
+        kept = []
+    rms_after = prob.channel_rms(theta)
+    vehicle_out, mu_out = prob.params(theta)
+    results = []
+    for j, c in enumerate(cands):
+        ident = j in kept
+        value = c.value(priors[j], theta[j]) if ident else float(priors[j])
+        sigma = None
+        if ident and j in sigmas:
+            sigma = sigmas[j] * (value if c.scale == "log" else 1.0)
+        results.append(ParameterResult(c.key, float(priors[j]), float(value), ident, sigma,
+                                       lower_bound if c.key == FRICTION else None,
+                                       "" if ident else reasons.get(j, "the logs do not excite it")))
+    if not kept:
+        vehicle_out, mu_out = vehicle, mu_prior
+    return Calibration(vehicle_out, float(mu_out), results, rms_before, rms_after, names, RESIDUAL_CHANNELS,
+                       prob.n_replays, prob.failed, time.perf_counter() - t_start, notes)
+
+
+__all__ = ["CANDIDATES", "Calibration", "CalibrationError", "Candidate", "ParameterResult", "RESIDUAL_CHANNELS",
+           "USED_COLUMNS", "calibrate", "channel_noise", "friction_lower_bound", "used_frame"]
