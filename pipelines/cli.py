@@ -24,7 +24,9 @@ def _bad_input_types() -> tuple[type[BaseException], ...]:
     from velheal.models.logio import LogError
     from velheal.models.vehicle import VehicleError
 
-    types: list[type[BaseException]] = [UsageError, LogError, VehicleError]
+    from velheal.sim.calibrate import CalibrationError
+
+    types: list[type[BaseException]] = [UsageError, LogError, VehicleError, CalibrationError]
     try:
         from velheal.estimator.store import StoreError
 
@@ -54,10 +56,13 @@ def _ensure_output_dir(path: Path, flag: str = "--out") -> None:
 def cmd_regen(args: argparse.Namespace) -> int:
     from velheal.pipelines.regen import regenerate
 
+    from velheal.models.logio import load_vehicle
+
     out = Path(args.out)
     _ensure_output_dir(out)
+    vehicle = load_vehicle(args.vehicle) if args.vehicle else None
     paths = regenerate(Path(args.log), mus=args.mu or [0.3, 0.5, 0.7, 0.9], out_dir=out,
-                       stops=not args.no_stop, progress=not args.quiet)
+                       stops=not args.no_stop, progress=not args.quiet, vehicle=vehicle)
     for p in paths:
         print(p)
     return 0
@@ -181,6 +186,24 @@ def cmd_vehicles(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from velheal.pipelines.calibrate import run_calibration
+
+    if args.max_evaluations < 1:
+        raise UsageError(f"--max-evaluations must be >= 1, got {args.max_evaluations}")
+    out = Path(args.out)
+    cal = run_calibration([Path(p) for p in args.logs], args.vehicle, out, mu=args.mu,
+                          max_nfev=args.max_evaluations, progress=not args.quiet)
+    print(cal.table())
+    if cal.failed_replays:
+        print(f"{cal.failed_replays} of {cal.n_replays} replays diverged during the fit (counted as penalties)")
+    for note in cal.notes:
+        print(f"note: {note}")
+    print(f"{out}: fitted {', '.join(cal.fitted) or 'nothing (no parameter identifiable)'} "
+          f"({cal.n_replays} replays, {cal.wall_s:.1f} s)")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from velheal.pipelines.demo import run_demo
 
@@ -197,6 +220,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "heal": cmd_heal,
     "estimate": cmd_estimate,
     "compare": cmd_compare,
+    "calibrate": cmd_calibrate,
     "vehicles": cmd_vehicles,
     "demo": cmd_demo,
 }
@@ -211,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mu", type=_positive_mu, action="append",
                    help="road friction (repeat; default 0.3 0.5 0.7 0.9)")
     r.add_argument("--out", required=True, help="output directory (one logged test per mu)")
+    r.add_argument("--vehicle", help="car to simulate instead of the log's sidecar: preset name or (calibrated) "
+                                     "sidecar path")
     r.add_argument("--no-stop", action="store_true", help="disable the stop conditions (vx, vy, r, wheel lift)")
     r.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -265,6 +291,17 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--config", choices=("default", "thesis"), default="default")
     c.add_argument("--out", required=True, help="output folder: metrics.csv/json, figures/, report.html")
     c.add_argument("--quiet", action="store_true")
+
+    k = sub.add_parser("calibrate", help="identify the simulator's parameters of one car from its logged tests "
+                                         "(measured channels only, never vy)")
+    k.add_argument("logs", nargs="+", help="logged tests of the car (.parquet or .csv with sidecars)")
+    k.add_argument("--vehicle", required=True, help="prior car: preset name or sidecar path")
+    k.add_argument("--out", required=True, help="calibrated sidecar to write (CAR.vehicle.toml)")
+    k.add_argument("--mu", type=_positive_mu, help="road friction prior for logs whose sidecar states none "
+                                                   "(default: the car's [simulator] mu, else 1.0)")
+    k.add_argument("--max-evaluations", type=int, default=20,
+                   help="least-squares evaluations per round (default 20)")
+    k.add_argument("--quiet", action="store_true", help="no progress output")
 
     v = sub.add_parser("vehicles", help="list the vehicle presets")
     v.add_argument("--assumptions", action="store_true", help="also print every derived parameter")

@@ -6,7 +6,8 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from velheal.estimator.store import file_sha256
-from velheal.models.logio import REGEN_COLUMNS, read_log, write_log
+from velheal.models.logio import REGEN_COLUMNS, LoggedTest, read_log, write_log
+from velheal.models.vehicle import Vehicle
 from velheal.sim.regen import regenerate as simulate_regen
 from velheal.sim.simulator import StopConditions
 
@@ -16,10 +17,15 @@ def regen_name(stem: str, mu: float) -> str:
 
 
 def regenerate(log: Path, mus: Iterable[float], out_dir: Path, stops: bool = True,
-               progress: bool = True) -> list[Path]:
-    """Write ``<stem>_mu<mu>.parquet`` (+ sidecar) per friction into ``out_dir``; returns the paths."""
+               progress: bool = True, vehicle: Vehicle | None = None) -> list[Path]:
+    """Write ``<stem>_mu<mu>.parquet`` (+ sidecar) per friction into ``out_dir``; returns the paths.
+
+    ``vehicle`` (e.g. a calibrated car) replaces the log's own sidecar car.
+    """
     mus = list(dict.fromkeys(float(m) for m in mus))
     test = read_log(log, require=REGEN_COLUMNS)  # every check before anything is written
+    if vehicle is not None:
+        test = LoggedTest(test.frame, vehicle, test.test, test.metadata, test.path)
     if progress:
         print(f"regen {log.name}: {len(test.frame)} samples, {test.vehicle.name}, mu {mus}", flush=True)
     results = simulate_regen(test, mus, StopConditions() if stops else StopConditions.none())

@@ -47,6 +47,10 @@ USED_COLUMNS = INPUT_COLUMNS + RESIDUAL_CHANNELS
 # (gyro 0.3 deg/s bias; accelerometer 0.1 m/s^2 bias + vibration; wheel-speed encoder at 40 Hz).
 NOISE_FLOOR = {"yaw_rate": 0.006, "ay": 0.12, "ax": 0.12, "omega_fl": 0.15, "omega_fr": 0.15,
                "omega_rl": 0.15, "omega_rr": 0.15}
+# The four wheel speeds measure one motion (speed and yaw of the body) and share their errors (rolling radius,
+# slip): together they weigh as one channel, each wheel's scaled residual is halved.
+CHANNEL_WEIGHT = {"yaw_rate": 1.0, "ay": 1.0, "ax": 1.0, "omega_fl": 0.5, "omega_fr": 0.5, "omega_rl": 0.5,
+                  "omega_rr": 0.5}
 PENALTY = 30.0  # scaled residual of a sample the replay did not reach (diverged or stopped early)
 NEAR_LIMIT = 0.85  # friction counts as identified only where the log uses this share of it
 FRICTION_SMOOTH_S = 0.25  # moving average of the acceleration vector before its peak is taken
@@ -164,30 +168,30 @@ def used_frame(test: LoggedTest) -> pd.DataFrame:
 
 
 def channel_noise(frame: pd.DataFrame) -> dict[str, float]:
-    """Noise standard deviation per residual channel: white noise seen in the second differences, with a floor.
+    """Noise standard deviation per residual channel: the white noise seen in the log, with the channel's floor."""
+    return {c: math.hypot(_white_noise(frame[c].to_numpy(float)), NOISE_FLOOR[c]) for c in RESIDUAL_CHANNELS}
 
-    For white noise of std s the second difference has std s sqrt(6); the median absolute deviation makes it
-    blind to the manoeuvre's own (smooth) changes.
-    """
-    out = {}
-    for c in RESIDUAL_CHANNELS:
-        d2 = np.diff(frame[c].to_numpy(float), 2)
-        white = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6.0) if len(d2) else 0.0
-        out[c] = math.hypot(white, NOISE_FLOOR[c])
-    return out
+
+def _white_noise(x: np.ndarray) -> float:
+    """Standard deviation of the white noise on ``x``: for white noise of std s the second difference has std
+    s sqrt(6); the median absolute deviation makes it blind to the manoeuvre's own (smooth) changes."""
+    d2 = np.diff(np.asarray(x, float), 2)
+    return 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6.0) if len(d2) else 0.0
 
 
 def friction_lower_bound(frame: pd.DataFrame) -> float:
-    """Friction the log proves the road has: the peak of the smoothed |(ax, ay)| / g, less the accelerometer bias.
+    """Friction the log proves the road has: the peak of the smoothed |(ax, ay)| / g, less what noise can add.
 
-    The tires' horizontal forces sum to m |a| at most mu m g (no downforce); a 0.25 s moving average takes the
-    sensor noise out, and the floor of the accelerometer channel (its bias) is subtracted, so that noise
-    alone never proves grip.
+    The tires' horizontal forces sum to m |a|, at most mu m g (no downforce). A 0.25 s moving average takes most
+    of the white noise out; from its peak are subtracted three standard deviations of the noise left after
+    averaging and the accelerometer's bias floor, so that noise alone never proves grip.
     """
-    a = np.hypot(frame["ax"].to_numpy(float), frame["ay"].to_numpy(float))
+    ax, ay = frame["ax"].to_numpy(float), frame["ay"].to_numpy(float)
+    a = np.hypot(ax, ay)
     w = max(1, int(round(FRICTION_SMOOTH_S / float(np.median(np.diff(frame["t"].to_numpy(float)))))))
     smooth = np.convolve(a, np.ones(w) / w, mode="valid") if len(a) >= w else a
-    return max(0.0, (float(np.max(smooth)) - NOISE_FLOOR["ay"]) / G)
+    allowance = NOISE_FLOOR["ay"] + 3.0 * max(_white_noise(ax), _white_noise(ay)) / math.sqrt(w)
+    return max(0.0, (float(np.max(smooth)) - allowance) / G)
 
 
 @dataclass
@@ -246,7 +250,8 @@ class _Problem:
         out = np.full((len(RESIDUAL_CHANNELS), n_log), PENALTY)
         for j, c in enumerate(RESIDUAL_CHANNELS):
             if n:
-                d = (sim[c].to_numpy(float)[:n] - log[c].to_numpy(float)[:n]) / self.sigma[i][c]
+                d = (sim[c].to_numpy(float)[:n] - log[c].to_numpy(float)[:n]) * (CHANNEL_WEIGHT[c]
+                                                                                   / self.sigma[i][c])
                 out[j, :n] = np.where(np.isfinite(d), d, PENALTY)
         return out.ravel()
 
@@ -260,7 +265,7 @@ class _Problem:
             block = r[start:start + len(RESIDUAL_CHANNELS) * len(f)].reshape(len(RESIDUAL_CHANNELS), len(f))
             start += block.size
             for j, c in enumerate(RESIDUAL_CHANNELS):
-                sums[c] += float(np.sum((block[j] * self.sigma[i][c]) ** 2))
+                sums[c] += float(np.sum((block[j] * self.sigma[i][c] / CHANNEL_WEIGHT[c]) ** 2))
             count += len(f)
         return {c: math.sqrt(sums[c] / count) for c in RESIDUAL_CHANNELS}
 

@@ -1,0 +1,212 @@
+"""Fidelity after calibration (issue 10 item 4): the shipped CommonRoad logs and held-out CommonRoad logs.
+
+Run: ``.venv/bin/python benchmarks/calibration.py`` (needs ``pip install '.[logs]'`` for the held-out logs;
+without it only the shipped logs are used). Writes ``benchmarks/results/calibration.md``.
+
+* per log: calibrate on the log itself (its noisy variant; measured channels only), replay it at its own
+  friction before (the sidecar's car) and after (the calibrated car): yaw-rate and ay relative RMS, and the vy
+  correlation and standard-deviation ratio against the log's ground truth (vy never enters the fit);
+* cross-log: per car, calibrate on its step steer and lane change at mu 1 (one shipped, one generated), then
+  replay every other log of that car at its own friction and compare with that log's own per-log fit.
+
+The held-out logs are generated here with ``pipelines.commonroad_logs`` (other maneuvers and speeds than the
+shipped ones) into ``out/calibration_logs`` and were never used to design the calibration.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import numpy as np
+import pandas as pd
+
+from velheal.models.logio import LoggedTest, data_root, read_log
+from velheal.sim.calibrate import calibrate
+from velheal.sim.regen import regenerate
+from velheal.sim.simulator import StopConditions
+
+HERE = Path(__file__).parent
+GEN = HERE.parent / "out" / "calibration_logs"
+TARGETS = {"yaw_rel": 0.08, "ay_rel": 0.10, "vy_corr": 0.97, "vy_std": (0.85, 1.15)}
+
+
+def held_out_maneuvers():
+    from velheal.pipelines import commonroad_logs as cr
+
+    M = cr.Maneuver
+    return [
+        M("ho_bmw_dlc_100kph", 2, 1.0, 12.0, "double lane change at 100 kph", "held out",
+          "BMW 320i at 100 kph, dry, 25 deg pulses", swa_deg=cr._dlc(25.0, 2.0, 1.1, 1.0),
+          speed_kph=cr._const(100.0)),
+        M("ho_bmw_sine_80kph", 2, 1.0, 12.0, "sine steer at 80 kph", "held out",
+          "BMW 320i at 80 kph, dry, 40 deg 0.7 Hz sine", swa_deg=lambda t: 40.0 * cr.tapered_sine(t, 2.0, 8.0, 0.7),
+          speed_kph=cr._const(80.0)),
+        M("ho_vanagon_step_70kph", 3, 1.0, 12.0, "step steer at 70 kph", "held out",
+          "VW Vanagon at 70 kph, dry, 40 deg step at 2 s released at 8 s",
+          swa_deg=lambda t: 40.0 * (cr.smooth_step(t, 2.0, 0.35) - cr.smooth_step(t, 8.0, 0.5)),
+          speed_kph=cr._const(70.0)),
+        M("ho_vanagon_sine_60kph", 3, 1.0, 12.0, "sine steer at 60 kph", "held out",
+          "VW Vanagon at 60 kph, dry, 50 deg 0.5 Hz sine", swa_deg=lambda t: 50.0 * cr.tapered_sine(t, 2.0, 8.0, 0.5),
+          speed_kph=cr._const(60.0)),
+    ]
+
+
+def generated_logs() -> list[Path]:
+    try:
+        from velheal.pipelines import commonroad_logs as cr
+        from velheal.models.sensors import SensorNoise
+
+        cr._vehiclemodels()
+    except Exception as exc:  # the optional extra is missing: say so, use the shipped logs only
+        print(f"held-out logs skipped: {exc}")
+        return []
+    out = []
+    for m in held_out_maneuvers():
+        noisy = GEN / f"{m.name}_noisy.parquet"
+        if not noisy.exists():
+            cr.write_maneuver(m, GEN, SensorNoise())
+        out.append(noisy)
+    return out
+
+
+def replay_metrics(test: LoggedTest, vehicle) -> dict:
+    """Replay ``test`` on ``vehicle`` at the log's own friction; relative RMS of r and ay, vy agreement."""
+    t = LoggedTest(test.frame, vehicle, test.test, test.metadata, test.path)
+    res = regenerate(t, [test.mu if test.mu is not None else 1.0], StopConditions.none())[0]
+    n = min(len(res.frame), len(test.frame))
+    sim, log = res.frame.iloc[:n], test.frame.iloc[:n]
+    rel = lambda c: float(np.sqrt(np.mean((sim[c].to_numpy() - log[c].to_numpy()) ** 2))
+                          / np.sqrt(np.mean(log[c].to_numpy() ** 2)))
+    vy_s, vy_l = sim["vy"].to_numpy(), log["vy"].to_numpy()
+    return {"yaw_rel": rel("yaw_rate"), "ay_rel": rel("ay"), "vy_corr": float(np.corrcoef(vy_s, vy_l)[0, 1]),
+            "vy_std": float(np.std(vy_s) / np.std(vy_l)), "status": res.status, "n": n, "n_log": len(test.frame)}
+
+
+def main() -> None:
+    shipped = sorted(p for p in (data_root() / "logs").glob("*_noisy.parquet"))
+    logs = shipped + generated_logs()
+    tests = {p.name.removesuffix("_noisy.parquet"): read_log(p, require=["vx", "vy"]) for p in logs}
+    rows, params, per_log_car = [], [], {}
+    t_all = time.perf_counter()
+    for name, test in tests.items():
+        prior = test.vehicle
+        t0 = time.perf_counter()
+        cal = calibrate([test], prior)
+        wall = time.perf_counter() - t0
+        per_log_car[name] = cal.vehicle
+        before, after = replay_metrics(test, prior), replay_metrics(test, cal.vehicle)
+        rows.append({"log": name, "car": prior.name.removeprefix("CommonRoad "), "mu": test.mu,
+                     "held_out": name.startswith("ho_"),
+                     **{f"{k}_before": before[k] for k in ("yaw_rel", "ay_rel", "vy_corr", "vy_std")},
+                     **{f"{k}_after": after[k] for k in ("yaw_rel", "ay_rel", "vy_corr", "vy_std")},
+                     "fitted": ", ".join(cal.fitted) or "-", "calib_s": wall})
+        for p in cal.parameters:
+            if p.identifiable or p.key == "mu":
+                params.append({"log": name, "parameter": p.key, "prior": p.prior, "value": p.value,
+                               "ratio": p.value / p.prior if p.prior else float("nan"),
+                               "sigma": p.sigma, "identifiable": p.identifiable,
+                               "lower_bound": p.lower_bound})
+        print(f"{name}: {rows[-1]['fitted']} ({wall:.1f} s); yaw {before['yaw_rel']:.3f} -> {after['yaw_rel']:.3f}, "
+              f"ay {before['ay_rel']:.3f} -> {after['ay_rel']:.3f}, vy corr {before['vy_corr']:.3f} -> "
+              f"{after['vy_corr']:.3f}, vy std {before['vy_std']:.2f} -> {after['vy_std']:.2f}", flush=True)
+    table = pd.DataFrame(rows)
+
+    # cross-log: calibrated on a step steer and a lane change of the car at mu 1, replayed on its other logs
+    cross_rows = []
+    sets = {"BMW 320i": ["lat2_step_steer_70kph", "ho_bmw_dlc_100kph"],
+            "VW Vanagon": ["ho_vanagon_step_70kph", "lat1_dlc_85kph_dry"]}
+    for car, names in sets.items():
+        names = [n for n in names if n in tests]
+        if len(names) < 1:
+            continue
+        cal = calibrate([tests[n] for n in names], tests[names[0]].vehicle)
+        print(f"cross-log {car}: calibrated on {names}: {', '.join(cal.fitted)}", flush=True)
+        for p in cal.parameters:
+            if p.identifiable:
+                params.append({"log": " + ".join(names), "parameter": p.key, "prior": p.prior, "value": p.value,
+                               "ratio": p.value / p.prior, "sigma": p.sigma, "identifiable": True,
+                               "lower_bound": p.lower_bound})
+        for other, test in tests.items():
+            if other in names or test.vehicle.name.removeprefix("CommonRoad ") != car:
+                continue
+            m = replay_metrics(test, cal.vehicle)
+            own = table.set_index("log").loc[other]
+            cross_rows.append({"car": car, "calibrated_on": " + ".join(names), "replayed": other, "mu": test.mu,
+                               "yaw_rel": m["yaw_rel"], "yaw_rel_own_fit": own["yaw_rel_after"],
+                               "yaw_ratio": m["yaw_rel"] / own["yaw_rel_after"], "ay_rel": m["ay_rel"],
+                               "ay_rel_own_fit": own["ay_rel_after"], "ay_ratio": m["ay_rel"] / own["ay_rel_after"],
+                               "vy_corr": m["vy_corr"], "vy_std": m["vy_std"]})
+    cross = pd.DataFrame(cross_rows)
+    ptable = pd.DataFrame(params)
+    total = time.perf_counter() - t_all
+    write_report(table, ptable, cross, total)
+
+
+def _met(table: pd.DataFrame, suffix: str) -> dict:
+    lo, hi = TARGETS["vy_std"]
+    return {"yaw": int((table[f"yaw_rel_{suffix}"] <= TARGETS["yaw_rel"]).sum()),
+            "ay": int((table[f"ay_rel_{suffix}"] <= TARGETS["ay_rel"]).sum()),
+            "vy_corr": int((table[f"vy_corr_{suffix}"] >= TARGETS["vy_corr"]).sum()),
+            "vy_std": int(table[f"vy_std_{suffix}"].between(lo, hi).sum())}
+
+
+def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame, total_s: float) -> None:
+    try:
+        import tabulate  # noqa: F401  (pandas' to_markdown needs it)
+
+        fmt = lambda df: df.to_markdown(index=False, floatfmt=".3f")
+    except ImportError:
+        fmt = lambda df: "```\n" + df.to_string(index=False, float_format=lambda x: f"{x:.3f}") + "\n```"
+    n = len(table)
+    b, a = _met(table, "before"), _met(table, "after")
+    lines = [
+        "# Calibration: fidelity before and after (`velheal calibrate`, issue 10)",
+        "",
+        "Made by `benchmarks/calibration.py`. Each log's noisy variant is calibrated on itself from its measured "
+        "channels (yaw rate, ay, ax, four wheel speeds; swa and vx as the replay's inputs; never vy), then "
+        "replayed at its own friction on the sidecar's car (before) and on the calibrated car (after). "
+        "vy columns compare the replay's lateral velocity with the log's ground truth, which the fit never saw. "
+        "Logs `ho_*` are held out: generated with the CommonRoad multi-body model for this check only. "
+        "Today's simulator form (no roll centres, 25 Hz steering servo, Fiala tires) is calibrated; the form "
+        "changes of issue 10 item 1 are not in it.",
+        "",
+        f"Targets (issue 10 item 4): yaw-rate relative RMS <= {TARGETS['yaw_rel']}, ay <= {TARGETS['ay_rel']}, "
+        f"vy correlation >= {TARGETS['vy_corr']}, vy std ratio {TARGETS['vy_std'][0]}-{TARGETS['vy_std'][1]}.",
+        "",
+        f"Logs meeting each target, of {n}: yaw rate {b['yaw']} before, {a['yaw']} after; ay {b['ay']} -> "
+        f"{a['ay']}; vy correlation {b['vy_corr']} -> {a['vy_corr']}; vy std ratio {b['vy_std']} -> "
+        f"{a['vy_std']}.",
+        "",
+        "## Per log",
+        "",
+        fmt(table.drop(columns=["held_out"])),
+        "",
+        "## Parameters (identifiable ones, and friction always)",
+        "",
+        "`ratio` = value / prior. A parameter not listed for a log was not identifiable on it and kept its prior.",
+        "",
+        fmt(ptable),
+        "",
+        "## Cross-log",
+        "",
+        "Calibrated on one car's step steer and lane change (mu 1), replayed on that car's other logs at their "
+        "own friction; `*_ratio` = cross-log relative RMS / the replayed log's own per-log fit (target <= 1.5).",
+        "",
+        fmt(cross) if len(cross) else "(no cross-log sets available)",
+        "",
+        f"Total time of this benchmark: {total_s:.0f} s (2-core machine shared with other work).",
+        "",
+    ]
+    out = HERE / "results" / "calibration.md"
+    out.write_text("\n".join(lines), encoding="utf-8")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,119 @@
+"""``velheal calibrate``: the calibrated sidecar, blind to vy, read back by regen and sweep; bad input exit 2."""
+
+import tomllib
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from velheal.healing.sweep import SweepSpec
+from velheal.models.logio import load_vehicle, read_log, read_sidecar, write_log
+from velheal.models.sensors import SensorNoise
+from velheal.pipelines.cli import main
+from velheal.sim import maneuvers as M
+from velheal.sim.simulator import Road, Run, simulate
+
+
+@pytest.fixture(scope="module")
+def planted(tmp_path_factory):
+    """A short noisy lane change of a d_class whose front axle is 20 % stiffer than the preset's."""
+    v = load_vehicle("d_class")
+    true = v.replace(c_alpha_front_n_per_rad=1.2 * v.c_alpha_front_n_per_rad)
+    res = simulate(Run(true, M.lane_change(70, 45.0, double=False), Road.uniform(0.9),
+                       sensor_noise=SensorNoise(), seed=5))
+    d = tmp_path_factory.mktemp("logs")
+    return write_log(d / "slc70.parquet", res.frame, v, test={"mu": 0.9}), true
+
+
+def _calibrate(log, out, *extra):
+    return main(["calibrate", str(log), "--vehicle", "d_class", "--out", str(out), "--quiet",
+                 "--max-evaluations", "4", *extra])
+
+
+@pytest.fixture(scope="module")
+def calibrated(planted, tmp_path_factory):
+    log, _ = planted
+    out = tmp_path_factory.mktemp("cal") / "car.vehicle.toml"
+    assert _calibrate(log, out) == 0
+    return out
+
+
+def test_the_calibrated_sidecar_holds_fitted_values_and_how_they_were_found(calibrated, planted):
+    _, true = planted
+    doc = tomllib.loads(calibrated.read_text())
+    cal = doc["calibration"]
+    assert cal["logs"] == ["slc70.parquet"]
+    assert "vy" not in cal["channels"] and set(cal["channels"]) >= {"yaw_rate", "ay", "ax", "omega_fl"}
+    front = cal["parameters"]["c_alpha_front_n_per_rad"]
+    prior = load_vehicle("d_class")
+    assert front["prior"] == pytest.approx(prior.c_alpha_front_n_per_rad, rel=1e-5)
+    assert front["identifiable"] and front["sigma"] > 0
+    assert doc["simulator"]["c_alpha_front_n_per_rad"] == front["value"]
+    assert front["value"] == pytest.approx(true.c_alpha_front_n_per_rad, rel=0.1)
+    mu = cal["parameters"]["mu"]
+    assert "lower_bound" in mu
+    for p in cal["parameters"].values():
+        assert p["identifiable"] == ("sigma" in p)
+        if not p["identifiable"]:
+            assert p["value"] == p["prior"]
+    for c in cal["channels"]:
+        assert cal["residuals"][c]["before"] >= 0 and cal["residuals"][c]["after"] >= 0
+    assert cal["residuals"]["yaw_rate"]["after"] < cal["residuals"]["yaw_rate"]["before"]
+    # the eight numbers are the prior car's
+    assert doc["mass_kg"] == prior.mass_kg and doc["name"] == prior.name
+
+
+def test_changing_vy_leaves_the_output_byte_identical(planted, tmp_path):
+    log, _ = planted
+    frame = pd.read_parquet(log)
+    other = tmp_path / "slc70.parquet"
+    vehicle = read_log(log).vehicle
+    changed = frame.assign(vy=frame["vy"] * -3.0 + 0.7, beta=0.0)
+    write_log(other, changed, vehicle, test={"mu": 0.9})
+    assert not np.allclose(pd.read_parquet(other)["vy"], frame["vy"])
+    a, b = tmp_path / "a.vehicle.toml", tmp_path / "b.vehicle.toml"
+    assert _calibrate(log, a) == 0
+    assert _calibrate(other, b) == 0
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_regen_and_sweep_take_the_calibrated_car(calibrated, planted, tmp_path):
+    log, _ = planted
+    car = load_vehicle(str(calibrated))
+    fitted = tomllib.loads(calibrated.read_text())["simulator"]["c_alpha_front_n_per_rad"]
+    assert car.c_alpha_front_n_per_rad == fitted
+    assert SweepSpec(vehicle=str(calibrated), drivetrain=None).resolved_vehicle() == car
+    assert SweepSpec(vehicle=str(calibrated)).resolved_vehicle().c_alpha_front_n_per_rad == fitted
+    a, b = tmp_path / "own", tmp_path / "calibrated"
+    assert main(["regen", str(log), "--mu", "0.9", "--out", str(a), "--quiet"]) == 0
+    assert main(["regen", str(log), "--mu", "0.9", "--out", str(b), "--quiet", "--vehicle", str(calibrated)]) == 0
+    own, cal = read_log(a / "slc70_mu0.9.parquet"), read_log(b / "slc70_mu0.9.parquet")
+    assert cal.vehicle.c_alpha_front_n_per_rad == fitted != own.vehicle.c_alpha_front_n_per_rad
+    truth = read_log(log).frame
+    err = lambda t: float(np.sqrt(np.mean((t.frame.yaw_rate.to_numpy() - truth.yaw_rate.to_numpy()) ** 2)))
+    assert err(cal) < err(own)
+
+
+def test_a_calibrated_value_out_of_bounds_is_refused_with_the_key_named(calibrated, planted, tmp_path, capsys):
+    log, _ = planted
+    bad = tmp_path / "bad.vehicle.toml"
+    bad.write_text(calibrated.read_text().replace("[simulator]\n", "[simulator]\nmu = 7.0\n", 1))
+    capsys.readouterr()
+    assert main(["regen", str(log), "--mu", "0.9", "--out", str(tmp_path / "r"), "--vehicle", str(bad)]) == 2
+    assert "'mu'" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_bad_input_is_refused_with_exit_2_and_nothing_written(planted, tmp_path, capsys):
+    log, _ = planted
+    out = tmp_path / "car.vehicle.toml"
+    assert main(["calibrate", str(tmp_path / "missing.parquet"), "--vehicle", "d_class", "--out", str(out)]) == 2
+    assert main(["calibrate", str(log), "--vehicle", "no_such_car", "--out", str(out)]) == 2
+    assert main(["calibrate", str(log), "--vehicle", "d_class", "--out", str(tmp_path)]) == 2
+    frame = pd.read_parquet(log).drop(columns=["omega_fl"])
+    broken = tmp_path / "broken.parquet"
+    write_log(broken, frame, read_sidecar(log.with_name("slc70.vehicle.toml"))[0], test={"mu": 0.9})
+    capsys.readouterr()
+    assert main(["calibrate", str(broken), "--vehicle", "d_class", "--out", str(out)]) == 2
+    assert "omega_fl" in capsys.readouterr().err
+    assert not out.exists()

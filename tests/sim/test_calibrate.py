@@ -1,0 +1,147 @@
+"""Calibration recovers parameters planted in the project's own simulator, from noisy measured channels only."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from velheal.models.logio import LoggedTest, load_vehicle
+from velheal.models.sensors import SensorNoise
+from velheal.models.vehicle import G
+from velheal.sim import calibrate as C
+from velheal.sim import maneuvers as M
+from velheal.sim.simulator import Road, Run, simulate
+
+
+def _subset(*keys):
+    return tuple(c for c in C.CANDIDATES if c.key in keys)
+
+
+def _logged(vehicle, man, mu, prior_mu, seed=3):
+    res = simulate(Run(vehicle, man, Road.uniform(mu), sensor_noise=SensorNoise(), seed=seed))
+    assert res.status == "ok"
+    return LoggedTest(res.frame, vehicle, {"mu": prior_mu}, {}, None)
+
+
+@pytest.fixture(scope="module")
+def prior():
+    return load_vehicle("d_class")
+
+
+def test_friction_lower_bound_is_the_peak_use_of_the_friction_circle_and_never_above_it():
+    t = np.arange(400) * 0.025
+    rng = np.random.default_rng(0)
+    ay = 0.5 * G * np.clip(np.sin(2 * np.pi * 0.2 * t) * 1.5, -1, 1) + rng.normal(0, 0.3, t.size)
+    ax = 0.1 * G * np.ones_like(t)
+    lb = C.friction_lower_bound(pd.DataFrame({"t": t, "ax": ax, "ay": ay}))
+    true_peak = math.hypot(0.5, 0.1)
+    assert true_peak - 0.04 < lb <= true_peak
+    # noise alone does not prove grip: a car standing still with a noisy accelerometer proves almost nothing
+    still = pd.DataFrame({"t": t, "ax": rng.normal(0, 0.3, t.size), "ay": rng.normal(0, 0.3, t.size)})
+    assert C.friction_lower_bound(still) < 0.02
+
+
+def test_channel_noise_finds_white_noise_on_a_smooth_signal():
+    t = np.arange(800) * 0.025
+    rng = np.random.default_rng(1)
+    frame = pd.DataFrame({c: 3.0 * np.sin(2 * np.pi * 0.3 * t) for c in C.RESIDUAL_CHANNELS})
+    frame["ay"] = frame["ay"] + rng.normal(0, 0.5, t.size)
+    noise = C.channel_noise(frame)
+    assert noise["ay"] == pytest.approx(math.hypot(0.5, C.NOISE_FLOOR["ay"]), rel=0.1)
+    assert noise["ax"] == pytest.approx(C.NOISE_FLOOR["ax"], rel=0.05)  # smooth: only the floor
+
+
+def test_planted_stiffness_and_inertia_are_recovered_from_a_noisy_sine_steer(prior):
+    true = prior.replace(c_alpha_front_n_per_rad=1.15 * prior.c_alpha_front_n_per_rad,
+                         c_alpha_rear_n_per_rad=0.9 * prior.c_alpha_rear_n_per_rad,
+                         yaw_inertia_kgm2=1.12 * prior.yaw_inertia_kgm2)
+    log = _logged(true, M.sine_steer(80, 60.0, 0.8, cycles=4), 0.9, 0.9)
+    cal = C.calibrate([log], prior, candidates=_subset("c_alpha_front_n_per_rad", "c_alpha_rear_n_per_rad",
+                                                       "yaw_inertia_kgm2"))
+    got = {p.key: p for p in cal.parameters}
+    assert all(p.identifiable for p in got.values())
+    for key, tol in (("c_alpha_front_n_per_rad", 0.05), ("c_alpha_rear_n_per_rad", 0.05),
+                     ("yaw_inertia_kgm2", 0.10)):
+        assert got[key].value == pytest.approx(getattr(true, key), rel=tol), key
+        assert got[key].sigma is not None and got[key].sigma > 0
+    assert cal.vehicle.c_alpha_front_n_per_rad == pytest.approx(got["c_alpha_front_n_per_rad"].value)
+    assert cal.residuals_after["yaw_rate"] < 0.5 * cal.residuals_before["yaw_rate"]
+
+
+def test_planted_friction_is_recovered_on_a_limit_maneuver(prior):
+    """Friction 0.6 on a sine steer that uses about 95 % of it; the prior says 0.8."""
+    true = prior.replace(c_alpha_front_n_per_rad=1.1 * prior.c_alpha_front_n_per_rad)
+    log = _logged(true, M.sine_steer(60, 95.0, 0.5, cycles=2), 0.6, 0.8)
+    cal = C.calibrate([log], prior, candidates=_subset("c_alpha_front_n_per_rad", "c_alpha_rear_n_per_rad",
+                                                       "mu"))
+    mu = next(p for p in cal.parameters if p.key == "mu")
+    assert mu.identifiable
+    assert abs(mu.value - 0.6) <= 0.05
+    assert mu.lower_bound <= 0.6 + 1e-9  # what the log proves never exceeds the road
+    assert cal.mu == pytest.approx(mu.value)
+    front = next(p for p in cal.parameters if p.key == "c_alpha_front_n_per_rad")
+    assert front.value == pytest.approx(true.c_alpha_front_n_per_rad, rel=0.05)
+
+
+def test_friction_below_the_limit_is_only_a_lower_bound(prior):
+    log = _logged(prior, M.sine_steer(80, 30.0, 0.8, cycles=2), 0.9, 0.9)
+    cal = C.calibrate([log], prior, candidates=_subset("c_alpha_front_n_per_rad", "mu"))
+    mu = next(p for p in cal.parameters if p.key == "mu")
+    assert not mu.identifiable and mu.sigma is None
+    assert mu.value == 0.9 and cal.mu == 0.9
+    peak = float(np.max(np.hypot(log.frame.ax, log.frame.ay))) / G
+    assert 0.5 * peak < mu.lower_bound <= peak
+
+
+def test_a_log_that_excites_nothing_identifies_nothing_and_changes_nothing(prior):
+    log = _logged(prior, M.straight(60, 4.0), 0.9, 0.9)
+    cal = C.calibrate([log], prior)
+    assert cal.fitted == []
+    assert all(not p.identifiable and p.value == p.prior and p.sigma is None for p in cal.parameters)
+    assert cal.vehicle == prior and cal.mu == 0.9
+
+
+def test_vy_and_sideslip_are_not_seen(prior):
+    log = _logged(prior, M.lane_change(70, 40.0, double=False), 0.9, 0.9)
+    frame = C.used_frame(log)
+    assert "vy" not in frame.columns and "beta" not in frame.columns
+    assert set(frame.columns) == set(C.USED_COLUMNS)
+
+
+def test_a_diverging_replay_is_a_penalty_not_a_crash(prior, monkeypatch):
+    log = _logged(prior, M.sine_steer(70, 40.0, 0.8, cycles=2), 0.9, 0.9)
+    real = C.simulate
+
+    def failing(runs):
+        results = real(runs)
+        for r in results:  # every stiffer front axle "diverges" half-way
+            if r.run.vehicle.c_alpha_front_n_per_rad > 1.001 * prior.c_alpha_front_n_per_rad:
+                r.frame = r.frame.iloc[: len(r.frame) // 2]
+                r.status = "failed"
+        return results
+
+    monkeypatch.setattr(C, "simulate", failing)
+    cal = C.calibrate([log], prior, candidates=_subset("c_alpha_front_n_per_rad"), max_nfev=4)
+    assert cal.failed_replays > 0
+    assert cal.vehicle.c_alpha_front_n_per_rad <= 1.001 * prior.c_alpha_front_n_per_rad
+
+
+def test_logs_on_different_roads_are_refused(prior):
+    a = _logged(prior, M.straight(60, 2.0), 0.9, 0.9)
+    b = _logged(prior, M.straight(60, 2.0), 0.5, 0.5)
+    with pytest.raises(C.CalibrationError) as err:
+        C.calibrate([a, b], prior)
+    assert err.value.field == "mu"
+
+
+def test_every_candidate_names_a_vehicle_field_or_friction_and_holds_its_prior_in_bounds(prior):
+    import dataclasses
+
+    fields = {f.name for f in dataclasses.fields(prior)}
+    for c in C.CANDIDATES:
+        assert c.key in fields or c.key == C.FRICTION
+        p = 0.9 if c.key == C.FRICTION else getattr(prior, c.key)
+        lo, hi = c.theta_bounds(p)
+        assert lo < 0.0 < hi, c.key
+        assert c.value(p, c.theta(p, 1.1 * p)) == pytest.approx(1.1 * p)
