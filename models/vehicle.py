@@ -284,6 +284,8 @@ class Vehicle:
         for f in dataclasses.fields(self):
             if f.name in SIDECAR_FIELDS or f.name == "name" or f.name in explicit:
                 continue
+            if f.name == "mu" and self.mu is None:  # road friction: known from a calibration, never assumed
+                continue
             out[f.name] = getattr(self, f.name)
         return out
 
