@@ -1,7 +1,8 @@
 """``velheal calibrate``: fit the simulator's car to its logs and write the calibrated sidecar (CONTRACT.md 1).
 
-The output is the prior car's sidecar (its eight numbers unchanged) with the fitted values in ``[simulator]``
-and a ``[calibration]`` table: logs and channels used, per candidate parameter its value, sigma, whether it
+The output is the prior car's sidecar with the fitted values in ``[simulator]`` (a fitted one of the eight
+numbers, e.g. the yaw inertia, in its top-level place: ``[simulator]`` never repeats them) and a
+``[calibration]`` table: logs and channels used, per candidate parameter its value, sigma, whether it
 was identifiable, its prior (friction also the lower bound the logs prove), and the residual RMS per channel
 before and after. Nothing in it depends on the clock or on a log's ``vy``: same inputs, same bytes.
 """
@@ -55,7 +56,9 @@ def calibrated_sidecar(cal: Calibration, prior: Vehicle, source_doc: dict[str, A
         if p.reason:
             entry["reason"] = p.reason
         params[p.key] = entry
-        if p.identifiable:
+        if p.identifiable and p.key in SIDECAR_FIELDS:  # one of the eight numbers: fitted in place
+            doc[p.key] = _round(p.value)
+        elif p.identifiable:
             sim[p.key] = _round(p.value)
     if sim:
         doc["simulator"] = sim

@@ -9,7 +9,10 @@ import pytest
 from velheal.healing.sweep import SweepSpec
 from velheal.models.logio import load_vehicle, read_log, read_sidecar, write_log
 from velheal.models.sensors import SensorNoise
+from velheal.models.vehicle import SIDECAR_FIELDS, Vehicle
+from velheal.pipelines.calibrate import calibrated_sidecar
 from velheal.pipelines.cli import main
+from velheal.sim.calibrate import Calibration, ParameterResult
 from velheal.sim import maneuvers as M
 from velheal.sim.simulator import Road, Run, simulate
 
@@ -59,8 +62,25 @@ def test_the_calibrated_sidecar_holds_fitted_values_and_how_they_were_found(cali
     for c in cal["channels"]:
         assert cal["residuals"][c]["before"] >= 0 and cal["residuals"][c]["after"] >= 0
     assert cal["residuals"]["yaw_rate"]["after"] < cal["residuals"]["yaw_rate"]["before"]
-    # the eight numbers are the prior car's
+    # the eight numbers are the prior car's (nothing fitted among them here), never repeated in [simulator]
     assert doc["mass_kg"] == prior.mass_kg and doc["name"] == prior.name
+    assert not set(doc["simulator"]) & {"name", *SIDECAR_FIELDS}
+
+
+def test_a_fitted_one_of_the_eight_numbers_is_written_in_its_top_level_place():
+    prior = load_vehicle("d_class")
+    fitted = 1.1 * prior.yaw_inertia_kgm2
+    params = [ParameterResult("yaw_inertia_kgm2", prior.yaw_inertia_kgm2, fitted, True, 20.0),
+              ParameterResult("mu", 0.9, 0.62, True, 0.01, lower_bound=0.6),
+              ParameterResult("cg_height_m", prior.cg_height_m, prior.cg_height_m, False, reason="not excited")]
+    cal = Calibration(prior.replace(yaw_inertia_kgm2=fitted, mu=0.62), 0.62, params, dict.fromkeys(["ay"], 0.2),
+                      dict.fromkeys(["ay"], 0.1), ["x.parquet"], ("ay",))
+    doc = calibrated_sidecar(cal, prior, {})
+    assert doc["yaw_inertia_kgm2"] == pytest.approx(fitted) and doc["simulator"]["mu"] == 0.62
+    assert "yaw_inertia_kgm2" not in doc["simulator"] and "cg_height_m" not in doc["simulator"]
+    assert doc["calibration"]["parameters"]["yaw_inertia_kgm2"]["prior"] == pytest.approx(prior.yaw_inertia_kgm2)
+    car = Vehicle.from_mapping({**{k: doc[k] for k in ("name", *SIDECAR_FIELDS)}, **doc["simulator"]})
+    assert car.yaw_inertia_kgm2 == pytest.approx(fitted) and car.mu == 0.62
 
 
 def test_changing_vy_leaves_the_output_byte_identical(planted, tmp_path):
