@@ -401,20 +401,25 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
     res_tol = np.array([c.resolution for c in cands])
     lo = np.array([c.theta_bounds(p)[0] for c, p in zip(cands, priors)])
     hi = np.array([c.theta_bounds(p)[1] for c, p in zip(cands, priors)])
+    notes: list[str] = []
     if i_mu is not None:  # the road has at least the friction the logs used
         lo[i_mu] = max(lo[i_mu], min(lower_bound - mu_prior, hi[i_mu] - 1e-6))
-    notes: list[str] = []
     keys = [c.key for c in cands]
 
     theta_prior = np.zeros(n)
     cost = lambda th: float(np.sum(prob.replays([th])[0] ** 2))
     prob.say(f"calibrate: {len(frames)} log(s), {sum(len(f) for f in frames)} samples, {n} candidates, "
              f"friction prior {mu_prior:g}, the logs prove friction >= {lower_bound:.3f}")
-    cost_prior = cost(theta_prior)
     rms_before = prob.channel_rms(theta_prior)
+    # where an unfitted parameter rests: its prior, except a friction prior below what the logs prove
+    theta_base = theta_prior.copy()
+    if i_mu is not None and lower_bound > mu_prior:
+        theta_base[i_mu] = lo[i_mu]
+        notes.append(f"the friction prior {mu_prior:g} is below what the logs prove ({lower_bound:.3f}): raised to it")
+    cost_prior = cost(theta_base)
 
     # 1. coarse start: common stiffness scale (x friction between the proven lower bound and the prior)
-    theta0 = theta_prior
+    theta0 = theta_base
     i_cf = next((j for j, c in enumerate(cands) if c.key == "c_alpha_front_n_per_rad"), None)
     i_cr = next((j for j, c in enumerate(cands) if c.key == "c_alpha_rear_n_per_rad"), None)
     grid = []
@@ -424,7 +429,7 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
                                                                 1.1 * max(mu_prior, lower_bound), 4)[:3])})
     for s in COARSE_STIFFNESS_SCALES:
         for dm in mus:
-            th = np.zeros(n)
+            th = theta_base.copy()
             for j in (i_cf, i_cr):
                 if j is not None:
                     th[j] = math.log(s)
@@ -451,9 +456,9 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
         kept, _, why = _selection(jac, active, res_tol, None, keys)
         reasons.update(why)
         prob.say(f"  round {rnd + 1}: identifiable {[cands[k].key for k in kept] or 'nothing'}")
-        theta = np.where(np.isin(np.arange(n), kept), theta, 0.0)  # what is not fitted keeps its prior
+        theta = np.where(np.isin(np.arange(n), kept), theta, theta_base)  # what is not fitted keeps its prior
         if not kept:
-            theta = theta_prior.copy()  # nothing to fit: the car is left as it was
+            theta = theta_base.copy()  # nothing to fit: the car is left as it was
             break
         # 3. least squares on the kept parameters
         free = np.array(kept)
@@ -494,25 +499,25 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
             break
         prob.say(f"  not identifiable at the solution: {[cands[k].key for k in dropped]}; refitting the rest")
         for k in dropped:
-            theta[k] = 0.0
+            theta[k] = theta_base[k]
         active = kept2
         kept = kept2
         if not kept:
-            theta = theta_prior.copy()
+            theta = theta_base.copy()
             break
     else:
         notes.append("identifiable set still changing after 3 rounds")
 
     if kept and cost(theta) > cost_prior:
         notes.append("the fit did not beat the prior; the prior is kept")
-        theta = theta_prior.copy()
+        theta = theta_base.copy()
         kept = []
     rms_after = prob.channel_rms(theta)
     vehicle_out, mu_out = prob.params(theta)
     results = []
     for j, c in enumerate(cands):
         ident = j in kept
-        value = c.value(priors[j], theta[j]) if ident else float(priors[j])
+        value = c.value(priors[j], theta[j] if ident else theta_base[j])
         sigma = None
         if ident and j in sigmas:
             sigma = sigmas[j] * (value if c.scale == "log" else 1.0)
@@ -520,7 +525,7 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
                                        lower_bound if c.key == FRICTION else None,
                                        "" if ident else reasons.get(j, "the logs do not excite it")))
     if not kept:
-        vehicle_out, mu_out = vehicle, mu_prior
+        vehicle_out, mu_out = vehicle, prob.params(theta_base)[1]
     return Calibration(vehicle_out, float(mu_out), results, rms_before, rms_after, names, RESIDUAL_CHANNELS,
                        prob.n_replays, prob.failed, time.perf_counter() - t_start, notes)
 

@@ -145,3 +145,11 @@ def test_every_candidate_names_a_vehicle_field_or_friction_and_holds_its_prior_i
         lo, hi = c.theta_bounds(p)
         assert lo < 0.0 < hi, c.key
         assert c.value(p, c.theta(p, 1.1 * p)) == pytest.approx(1.1 * p)
+
+
+def test_a_friction_prior_below_what_the_log_proves_is_raised_to_the_lower_bound(prior):
+    log = _logged(prior, M.sine_steer(60, 70.0, 0.5, cycles=2), 0.9, 0.3)
+    cal = C.calibrate([log], prior, candidates=_subset("mu"), max_nfev=3)
+    mu = next(p for p in cal.parameters if p.key == "mu")
+    assert mu.prior == 0.3 and mu.lower_bound > 0.4
+    assert mu.value >= mu.lower_bound - 1e-9 and cal.mu >= mu.lower_bound - 1e-9
