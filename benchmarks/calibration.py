@@ -27,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from velheal.models.logio import LoggedTest, data_root, read_log
-from velheal.sim.calibrate import calibrate
+from velheal.sim.calibrate import calibrate, friction_lower_bound
 from velheal.sim.regen import regenerate
 from velheal.sim.simulator import StopConditions
 
@@ -143,9 +143,26 @@ def main() -> None:
                                "ay_rel_own_fit": own["ay_rel_after"], "ay_ratio": m["ay_rel"] / own["ay_rel_after"],
                                "vy_corr": m["vy_corr"], "vy_std": m["vy_std"]})
     cross = pd.DataFrame(cross_rows)
+
+    # friction with the truth hidden: logs that reach at least 85 % of their road's friction, calibrated with
+    # the sidecar's mu removed (prior DEFAULT_MU = 1.0); the estimate against the log's own mu
+    friction_rows = []
+    for name, test in tests.items():
+        peak = friction_lower_bound(test.frame)
+        if test.mu is None or peak < 0.85 * test.mu:
+            continue
+        blind = LoggedTest(test.frame, test.vehicle, {k: v for k, v in test.test.items() if k != "mu"},
+                           test.metadata, test.path)
+        cal = calibrate([blind], test.vehicle)
+        mu = next(p for p in cal.parameters if p.key == "mu")
+        friction_rows.append({"log": name, "true_mu": test.mu, "prior": mu.prior, "identifiable": mu.identifiable,
+                              "value": mu.value, "sigma": mu.sigma, "lower_bound": mu.lower_bound,
+                              "error": mu.value - test.mu, "fitted": ", ".join(cal.fitted) or "-"})
+        print(f"friction blind {name}: {friction_rows[-1]}", flush=True)
+    friction = pd.DataFrame(friction_rows)
     ptable = pd.DataFrame(params)
     total = time.perf_counter() - t_all
-    write_report(table, ptable, cross, total)
+    write_report(table, ptable, cross, friction, total)
 
 
 def _met(table: pd.DataFrame, suffix: str) -> dict:
@@ -156,7 +173,8 @@ def _met(table: pd.DataFrame, suffix: str) -> dict:
             "vy_std": int(table[f"vy_std_{suffix}"].between(lo, hi).sum())}
 
 
-def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame, total_s: float) -> None:
+def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame, friction: pd.DataFrame,
+                 total_s: float) -> None:
     try:
         import tabulate  # noqa: F401  (pandas' to_markdown needs it)
 
@@ -199,6 +217,15 @@ def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame,
         "own friction; `*_ratio` = cross-log relative RMS / the replayed log's own per-log fit (target <= 1.5).",
         "",
         fmt(cross) if len(cross) else "(no cross-log sets available)",
+        "",
+        "## Friction with the truth hidden",
+        "",
+        "Logs whose peak use of the friction circle reaches at least 85 % of their road's friction, calibrated "
+        "again with the sidecar's `mu` removed (prior 1.0). `value` is the fitted friction when identifiable, "
+        "otherwise the prior (raised to `lower_bound` when the log proves more); `error` = value - true mu "
+        "(target: within 0.1 where identifiable).",
+        "",
+        fmt(friction) if len(friction) else "(no log near its friction limit)",
         "",
         f"Total time of this benchmark: {total_s:.0f} s (2-core machine shared with other work).",
         "",

@@ -20,7 +20,8 @@ Steps (``calibrate``):
 
 A replay that diverges or ends early is a penalty (``PENALTY`` per missing sample and channel), never a crash.
 Candidates live in ``CANDIDATES``: one line per parameter (a ``[simulator]`` key or sidecar field, its bounds,
-scale, finite-difference step and the channels it acts on); a key the ``Vehicle`` does not know is skipped.
+scale, finite-difference step and the channels it acts on), in the order of priority; a key the ``Vehicle``
+does not know (yet) is skipped, and a parameter set the ``Vehicle`` refuses counts as a failed replay.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ import numpy as np
 import pandas as pd
 
 from velheal.models.logio import LoggedTest
-from velheal.models.vehicle import G, Vehicle
+from velheal.models.vehicle import G, Vehicle, VehicleError
 
 from .maneuvers import replay
 from .simulator import DriverSettings, Road, Run, StopConditions, simulate
@@ -93,8 +94,14 @@ CANDIDATES: tuple[Candidate, ...] = (
     Candidate("c_alpha_rear_n_per_rad", 0.4, 2.5, "log", 0.03, LATERAL),
     Candidate(FRICTION, 0.1, 1.5, "linear", 0.03, (*LATERAL, "ax", *WHEELS)),
     Candidate("yaw_inertia_kgm2", 0.6, 1.6, "log", 0.06, LATERAL),
+    Candidate("steer_lag_s", 0.25, 20.0, "log", 0.15, LATERAL),
     Candidate("cg_height_m", 0.6, 1.5, "log", 0.05, (*LATERAL, "ax", *WHEELS)),
     Candidate("roll_stiffness_front_share", 0.3, 0.8, "linear", 0.05, LATERAL),
+    Candidate("roll_centre_height_front_m", -0.1, 0.3, "linear", 0.03, LATERAL),
+    Candidate("roll_centre_height_rear_m", -0.1, 0.3, "linear", 0.03, LATERAL),
+    Candidate("fiala_shape", 0.5, 1.6, "log", 0.05, LATERAL),
+    Candidate("friction_load_sensitivity", 0.0, 0.4, "linear", 0.03, LATERAL),
+    Candidate("c_alpha_peak_load_ratio", 0.5, 2.0, "log", 0.05, LATERAL),
     Candidate("steering_ratio", 0.8, 1.25, "log", 0.01, LATERAL),
     Candidate("max_drive_accel_g", 0.3, 2.5, "log", 0.05, ("ax", *WHEELS)),
     Candidate("power_to_mass_w_per_kg", 0.3, 3.0, "log", 0.05, ("ax", *WHEELS)),
@@ -222,18 +229,27 @@ class _Problem:
         keys = [tuple(np.round(np.asarray(t, float), 12)) for t in thetas]
         todo = [k for k in dict.fromkeys(keys) if k not in self.cache]
         if todo:
-            runs = []
+            runs, refused = [], set()
             for k in todo:
-                vehicle, mu = self.params(np.array(k))
+                try:
+                    vehicle, mu = self.params(np.array(k))
+                except VehicleError:  # e.g. a roll centre above the CG: no car, a penalty like a divergence
+                    refused.add(k)
+                    continue
                 for i, f in enumerate(self.logs):
                     man = replay(f["t"].to_numpy(), f["swa"].to_numpy(), f["vx"].to_numpy(),
                                  name=f"calibration replay of {self.names[i]}")
                     runs.append(Run(vehicle, man, Road.uniform(float(mu)), StopConditions.none(), self.driver,
                                     name=self.names[i]))
-            results = simulate(runs)
+            results = simulate(runs) if runs else []
             self.n_replays += len(runs)
             it = iter(results)
             for k in todo:
+                if k in refused:
+                    self.failed += len(self.logs)
+                    self.cache[k] = np.concatenate([self._residual(i, pd.DataFrame(), True)
+                                                    for i in range(len(self.logs))])
+                    continue
                 parts = []
                 for i, f in enumerate(self.logs):
                     res = next(it)
@@ -471,7 +487,10 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
         def jac_fun(x, _free=free):
             th = theta.copy()
             th[_free] = x
-            return prob.jacobian(th, list(_free))[1]
+            r, jac = prob.jacobian(th, list(_free))
+            prob.say(f"    iteration: cost {float(np.sum(r ** 2)):.4g}, "
+                     + ", ".join(f"{cands[k].key} {cands[k].value(priors[k], th[k]):.4g}" for k in _free))
+            return jac
 
         from scipy.optimize import least_squares
 

@@ -135,15 +135,16 @@ def test_logs_on_different_roads_are_refused(prior):
     assert err.value.field == "mu"
 
 
-def test_every_candidate_names_a_vehicle_field_or_friction_and_holds_its_prior_in_bounds(prior):
+def test_every_known_candidate_holds_its_prior_in_bounds(prior):
     import dataclasses
 
     fields = {f.name for f in dataclasses.fields(prior)}
     for c in C.CANDIDATES:
-        assert c.key in fields or c.key == C.FRICTION
+        if c.key not in fields and c.key != C.FRICTION:
+            continue  # a key of a simulator form not in this Vehicle: skipped by calibrate
         p = 0.9 if c.key == C.FRICTION else getattr(prior, c.key)
         lo, hi = c.theta_bounds(p)
-        assert lo < 0.0 < hi, c.key
+        assert lo <= 0.0 < hi, c.key
         assert c.value(p, c.theta(p, 1.1 * p)) == pytest.approx(1.1 * p)
 
 
@@ -153,3 +154,12 @@ def test_a_friction_prior_below_what_the_log_proves_is_raised_to_the_lower_bound
     mu = next(p for p in cal.parameters if p.key == "mu")
     assert mu.prior == 0.3 and mu.lower_bound > 0.4
     assert mu.value >= mu.lower_bound - 1e-9 and cal.mu >= mu.lower_bound - 1e-9
+
+
+def test_a_parameter_set_the_vehicle_refuses_is_a_penalty_not_a_crash(prior):
+    """Bounds wider than the Vehicle allows: the finite-difference step reaches a front roll share of 1.1."""
+    log = _logged(prior, M.sine_steer(70, 40.0, 0.8, cycles=2), 0.9, 0.9)
+    wide = C.Candidate("roll_stiffness_front_share", -0.5, 1.5, "linear", 0.5, ("yaw_rate", "ay"))
+    cal = C.calibrate([log], prior, candidates=(wide,), max_nfev=3)
+    assert cal.failed_replays > 0
+    assert 0.0 <= cal.vehicle.roll_stiffness_front_share <= 1.0
