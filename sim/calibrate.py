@@ -14,9 +14,10 @@ Steps (``calibrate``):
    worst first, until every kept parameter's standard deviation is below its ``resolution``. Friction also has
    to be near the limit: the log must use at least ``NEAR_LIMIT`` of the fitted friction;
 3. ``scipy.optimize.least_squares`` (bounded, trust region) on the kept parameters, with the batched Jacobian;
-4. at the solution the Fisher information is evaluated again with each channel's variance set from its
-   residual (model error counts as noise), which gives the reported sigmas; a parameter that no longer passes
-   is returned to its prior and the rest refitted.
+4. at the fit the Fisher information is evaluated again with each channel's variance set from its residual
+   and its correlation time (model error counts as noise), which gives the reported sigmas; a parameter whose
+   sigma then exceeds ``AT_FIT_FACTOR`` times its resolution (or friction the log does not near) is returned to
+   its prior and the rest refitted once.
 
 A replay that diverges or ends early is a penalty (``PENALTY`` per missing sample and channel), never a crash.
 Candidates live in ``CANDIDATES``: one line per parameter (a ``[simulator]`` key or sidecar field, its bounds,
@@ -107,6 +108,9 @@ CANDIDATES: tuple[Candidate, ...] = (
     Candidate("power_to_mass_w_per_kg", 0.3, 3.0, "log", 0.05, ("ax", *WHEELS)),
     Candidate("max_brake_decel_g", 0.3, 2.0, "log", 0.05, ("ax", *WHEELS)),
 )
+# At the fit, where model error counts as noise, a parameter must still be known to within this many times its
+# resolution to stay fitted (the sensor-noise test at the start uses the resolution itself).
+AT_FIT_FACTOR = 3.0
 COARSE_STIFFNESS_SCALES = (0.7, 0.85, 1.0, 1.2, 1.45)
 COARSE_GAIN = 0.98  # the coarse start replaces the prior only if it lowers the cost by more than 2 %
 
@@ -440,7 +444,7 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
     i_cr = next((j for j, c in enumerate(cands) if c.key == "c_alpha_rear_n_per_rad"), None)
     grid = []
     mus = [0.0]
-    if i_mu is not None and lower_bound > 0.3 * mu_prior:
+    if i_mu is not None and lower_bound >= 0.1:  # the logs used some friction: try frictions down to it
         mus = sorted({0.0, *(m - mu_prior for m in np.linspace(max(lower_bound, lo[i_mu] + mu_prior),
                                                                 1.1 * max(mu_prior, lower_bound), 4)[:3])})
     for s in COARSE_STIFFNESS_SCALES:
@@ -460,77 +464,72 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
         prob.say(f"  coarse start: {len(grid)} replays, cost {cost_prior:.4g} at the prior, "
                  f"{min(costs):.4g} at the best grid point{'' if theta0 is grid[best] else ' (prior kept)'}")
 
-    all_idx = list(range(n))
-    theta = theta0.copy()
-    kept: list[int] = []
-    sigmas: dict[int, float] = {}
-    reasons: dict[int, str] = {}
-    active = all_idx
-    for rnd in range(3):
-        # 2. identifiability at the current point, channel variances from the sensor noise
-        r0, jac = prob.jacobian(theta, active)
-        kept, _, why = _selection(jac, active, res_tol, None, keys)
-        reasons.update(why)
-        prob.say(f"  round {rnd + 1}: identifiable {[cands[k].key for k in kept] or 'nothing'}")
-        theta = np.where(np.isin(np.arange(n), kept), theta, theta_base)  # what is not fitted keeps its prior
-        if not kept:
-            theta = theta_base.copy()  # nothing to fit: the car is left as it was
-            break
-        # 3. least squares on the kept parameters
-        free = np.array(kept)
+    from scipy.optimize import least_squares
 
-        def fun(x, _free=free):
-            th = theta.copy()
-            th[_free] = x
+    def fit(theta_start: np.ndarray, free_idx: list[int]) -> np.ndarray:
+        """Bounded least squares on ``free_idx``, the others held at ``theta_start``."""
+        free = np.array(free_idx)
+
+        def fun(x):
+            th = theta_start.copy()
+            th[free] = x
             return prob.replays([th])[0]
 
-        def jac_fun(x, _free=free):
-            th = theta.copy()
-            th[_free] = x
-            r, jac = prob.jacobian(th, list(_free))
+        def jac_fun(x):
+            th = theta_start.copy()
+            th[free] = x
+            r, jac = prob.jacobian(th, free_idx)
             prob.say(f"    iteration: cost {float(np.sum(r ** 2)):.4g}, "
-                     + ", ".join(f"{cands[k].key} {cands[k].value(priors[k], th[k]):.4g}" for k in _free))
+                     + ", ".join(f"{keys[k]} {cands[k].value(priors[k], th[k]):.4g}" for k in free_idx))
             return jac
 
-        from scipy.optimize import least_squares
-
-        x0 = np.clip(theta[free], lo[free] + 1e-9, hi[free] - 1e-9)
+        x0 = np.clip(theta_start[free], lo[free] + 1e-9, hi[free] - 1e-9)
         sol = least_squares(fun, x0, jac=jac_fun, bounds=(lo[free], hi[free]), x_scale=res_tol[free],
                             method="trf", max_nfev=max_nfev, xtol=1e-3, ftol=1e-4)
-        theta = theta.copy()
-        theta[free] = sol.x
-        prob.say(f"  least squares: cost {cost_prior:.4g} (prior) -> {2 * sol.cost:.4g} in {sol.nfev} evaluations "
-                 f"({prob.n_replays} replays so far)")
-        # 4. sigmas at the solution, each channel's variance from its residual (model error counts as noise)
+        out = theta_start.copy()
+        out[free] = sol.x
+        prob.say(f"  least squares on {[keys[k] for k in free_idx]}: cost {cost_prior:.4g} (prior) -> "
+                 f"{2 * sol.cost:.4g} in {sol.nfev} evaluations ({prob.n_replays} replays so far)")
+        return out
+
+    # 2. identifiability at the coarse start, channel variances from the sensor noise
+    _, jac0 = prob.jacobian(theta0, list(range(n)))
+    kept, _, reasons = _selection(jac0, list(range(n)), res_tol, None, keys)
+    prob.say(f"  identifiable at the start: {[keys[k] for k in kept] or 'nothing'}")
+    sigmas: dict[int, float] = {}
+    theta = np.where(np.isin(np.arange(n), kept), theta0, theta_base)  # what is not fitted keeps its prior
+    if kept:
+        # 3. least squares on them
+        theta = fit(theta, kept)
+        # 4. at that best fit, each channel's variance from its residual (model error counts as noise): the
+        # weights of the Fisher information that decides what stays identified and gives the sigmas
         r1, jac1 = prob.jacobian(theta, kept)
         w = residual_weights(r1, prob.channel_blocks())
-        kept2, sigmas, why2 = _selection(jac1, kept, res_tol, w, keys)
+        kept2, sigmas, why = _selection(jac1, kept, AT_FIT_FACTOR * res_tol, w, keys)
         if i_mu is not None and i_mu in kept2:
             mu_fit = cands[i_mu].value(priors[i_mu], theta[i_mu])
             if lower_bound < NEAR_LIMIT * mu_fit:
                 kept2.remove(i_mu)
-                why2[i_mu] = f"the logs use {lower_bound / mu_fit:.0%} of the friction (< {NEAR_LIMIT:.0%})"
-        dropped = [k for k in kept if k not in kept2]
-        reasons.update(why2)
-        if not dropped:
-            if set(kept2) != set(sigmas):
-                _, sigmas, _ = _selection(jac1, kept2, res_tol, w, keys)
-            break
-        prob.say(f"  not identifiable at the solution: {[cands[k].key for k in dropped]}; refitting the rest")
-        for k in dropped:
-            theta[k] = theta_base[k]
-        active = kept2
-        kept = kept2
-        if not kept:
-            theta = theta_base.copy()
-            break
-    else:
-        notes.append("identifiable set still changing after 3 rounds")
+                why[i_mu] = f"the logs use {lower_bound / mu_fit:.0%} of the friction (< {NEAR_LIMIT:.0%})"
+        reasons.update(why)
+        if kept2 != kept:
+            prob.say(f"  not identifiable at the fit: {[keys[k] for k in kept if k not in kept2]}; "
+                     "those return to their priors, the rest is refitted")
+            theta = np.where(np.isin(np.arange(n), kept2), theta, theta_base)
+            kept = kept2
+            if kept:
+                theta = fit(theta, kept)
+                _, jac2 = prob.jacobian(theta, kept)
+                _, sigmas, _ = _selection(jac2, kept, np.full(n, np.inf), w, keys)
 
     if kept and cost(theta) > cost_prior:
         notes.append("the fit did not beat the prior; the prior is kept")
         theta = theta_base.copy()
         kept = []
+    for k in kept:
+        if theta[k] <= lo[k] + 1e-6 or theta[k] >= hi[k] - 1e-6:
+            side = "lower" if theta[k] <= lo[k] + 1e-6 else "upper"
+            notes.append(f"{keys[k]} ended at its {side} calibration bound (compensating for the model's form?)")
     rms_after = prob.channel_rms(theta)
     vehicle_out, mu_out = prob.params(theta)
     results = []
