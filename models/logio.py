@@ -6,7 +6,6 @@ One test is ``<stem>.parquet`` (or ``.csv`` on input) plus ``<stem>.vehicle.toml
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import tomllib

@@ -99,6 +99,8 @@ SIMULATOR_KEYS: dict[str, SimulatorKey] = {
     "brake_split_front": SimulatorKey("-", 0.0, 1.0, meaning="share of brake torque on the front axle"),
     "rolling_resistance": SimulatorKey("-", 0.0, 0.1, meaning="rolling-resistance coefficient"),
     "drag_area_m2": SimulatorKey("m^2", 0.0, 10.0, meaning="C_d A"),
+    "mu": SimulatorKey("-", 0.05, 2.0, optional=True, meaning="road friction the car was calibrated on "
+                       "(`velheal calibrate`; absent: not known)"),
 }
 
 
@@ -160,6 +162,7 @@ class Vehicle:
     drag_area_m2: float = 0.7  # C_d * A
     steer_rate_limit_rad_s: float | None = None  # road-wheel angle rate limit of the steering actuator
     steer_lag_s: float = 0.002  # the road wheels follow the logged swa within 2 ms
+    mu: float | None = None  # road friction the car was calibrated on (``[simulator] mu``); None: not known
 
     def __post_init__(self) -> None:
         for k, key in SIMULATOR_KEYS.items():  # types first: derivations below do arithmetic on them
@@ -385,6 +388,8 @@ class Vehicle:
         explicit = self._overrides
         for f in dataclasses.fields(self):
             if f.name in SIDECAR_FIELDS or f.name == "name" or f.name in explicit:
+                continue
+            if f.name == "mu" and self.mu is None:  # road friction: known from a calibration, never assumed
                 continue
             out[f.name] = getattr(self, f.name)
         return out

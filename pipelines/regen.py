@@ -6,7 +6,8 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from velheal.estimator.store import file_sha256
-from velheal.models.logio import REGEN_COLUMNS, LogError, read_log, write_log
+from velheal.models.logio import REGEN_COLUMNS, LogError, LoggedTest, read_log, write_log
+from velheal.models.vehicle import Vehicle
 from velheal.sim.regen import regenerate as simulate_regen
 from velheal.sim.simulator import StopConditions
 
@@ -19,13 +20,16 @@ MIN_REGEN_SAMPLES = 2  # a regeneration that stops before its second sample is n
 
 
 def regenerate(log: Path, mus: Iterable[float], out_dir: Path, stops: bool = True,
-               progress: bool = True, trust_log: bool = False) -> list[Path]:
+               progress: bool = True, trust_log: bool = False, vehicle: Vehicle | None = None) -> list[Path]:
     """Write ``<stem>_mu<mu>.parquet`` (+ sidecar) per friction into ``out_dir``; returns the paths.
 
-    A regeneration that stops at its start (fewer than 2 samples) is a ``LogError`` naming the friction and the
-    stop reason, raised before any file is written."""
+    ``vehicle`` (e.g. a calibrated car) replaces the log's own sidecar car. A regeneration that stops at its
+    start (fewer than 2 samples) is a ``LogError`` naming the friction and the stop reason, raised before any
+    file is written."""
     mus = list(dict.fromkeys(float(m) for m in mus))
     test = read_log(log, require=REGEN_COLUMNS, trust_log=trust_log)  # every check before anything is written
+    if vehicle is not None:
+        test = LoggedTest(test.frame, vehicle, test.test, test.metadata, test.path)
     if progress:
         print(f"regen {log.name}: {len(test.frame)} samples, {test.vehicle.name}, mu {mus}", flush=True)
     results = simulate_regen(test, mus, StopConditions() if stops else StopConditions.none())
