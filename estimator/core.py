@@ -331,6 +331,10 @@ class EstimatorStream:
             raise FloatingPointError("non-finite estimate")
         return StepResult(t, float(value), lower, upper, int(n_ell), len(idx), True, extrapolating)
 
+    def set_previous(self, value: float) -> None:
+        """Replace the previous-target value fed to the next step (the fused filter feeds its own estimate)."""
+        self._fed = float(value)
+
     def _feed(self, value: float) -> None:
         if not self._guard:
             self._fed = value

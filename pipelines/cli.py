@@ -118,12 +118,17 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     if args.method != "kf":
         if not args.reference:
             raise UsageError(f"--method {args.method} needs --reference STORE")
-        estimator = fitted_estimator(ReferenceStore.load(args.reference), args.target, args.method, args.config)
+        estimator = fitted_estimator(ReferenceStore.load(args.reference), args.target, args.method, args.config,
+                                     kernel=args.kernel)
     est = run_estimation(test, args.target, args.method, estimator)
     write_estimate(out, est)
+    label = f"fused ({args.kernel})" if args.method == "fused" else args.method
+    if args.method == "fused":
+        print(f"fused noise settings (fitted on simulator data): {est.frame.attrs['noise']}")
+        print(f"corrections refused by the slip and model gates: {est.frame.attrs['rejected']}")
     if args.target in test.frame.columns:
         m = metrics_of(test, est)
-        print(f"{test.name} {args.method} {args.target}: RMSE {m['rmse']:.4f}, r2 {m['r2']:.4f}, "
+        print(f"{test.name} {label} {args.target}: RMSE {m['rmse']:.4f}, r2 {m['r2']:.4f}, "
               f"max |err| {m['max_abs_err']:.4f}, {m['n_points']} points, {m['per_point_ms']:.3f} ms/estimate"
               + (f", 95 % coverage {m['coverage']:.3f}" if m['coverage'] == m['coverage'] else ""))
     print(out)
@@ -137,14 +142,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
     _ensure_output_dir(out)
     methods = list(dict.fromkeys(args.method))
     if any(m != "kf" for m in methods) and not args.reference:
-        raise UsageError("--method nw/gpr needs at least one --reference STORE")
+        raise UsageError("--method nw/gpr/fused needs at least one --reference STORE")
     try:
         inputs = load_inputs([Path(p) for p in args.logs], [Path(r) for r in args.reference or []], args.target)
     except ValueError as exc:
         if isinstance(exc, _bad_input_types()):
             raise
         raise UsageError(str(exc)) from None
-    table = compare(inputs, methods, args.target, out, config=args.config, progress=not args.quiet)
+    kernels = list(dict.fromkeys(args.kernel or ["nw"]))
+    table = compare(inputs, methods, args.target, out, config=args.config, progress=not args.quiet, kernels=kernels)
     print(format_table(table))
     print(f"wrote {out / 'metrics.csv'}, {out / 'metrics.json'}, {out / 'report.html'}")
     return 0
@@ -252,7 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("log")
     e.add_argument("--reference", help="reference store (not needed for --method kf)")
     e.add_argument("--target", choices=("vx", "vy"), required=True)
-    e.add_argument("--method", choices=("nw", "gpr", "kf"), required=True)
+    e.add_argument("--method", choices=("nw", "gpr", "kf", "fused"), required=True)
+    e.add_argument("--kernel", choices=("nw", "gpr"), default="nw",
+                   help="--method fused: the kernel estimator whose vy the filter takes (default nw)")
     e.add_argument("--config", choices=("default", "thesis"), default="default",
                    help="estimator configuration: ours (default) or the thesis's as published")
     e.add_argument("--out", required=True, help="output Parquet file")
@@ -260,7 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("compare", help="the thesis's comparison tables and figures (logs x methods x stores)")
     c.add_argument("logs", nargs="+", help="logged tests with ground truth")
     c.add_argument("--reference", action="append", help="reference store (repeat)")
-    c.add_argument("--method", action="append", choices=("nw", "gpr", "kf"), required=True, help="repeat")
+    c.add_argument("--method", action="append", choices=("nw", "gpr", "kf", "fused"), required=True, help="repeat")
+    c.add_argument("--kernel", action="append", choices=("nw", "gpr"),
+                   help="--method fused: the kernel inside the filter (repeat for both; default nw)")
     c.add_argument("--target", choices=("vx", "vy"), required=True)
     c.add_argument("--config", choices=("default", "thesis"), default="default")
     c.add_argument("--out", required=True, help="output folder: metrics.csv/json, figures/, report.html")

@@ -22,10 +22,10 @@ from velheal.estimator import ReferenceStore
 from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
 
 from .estimate import fitted_estimator, metrics_of, run_estimation, write_estimate
-from .figures import estimation_panels, worst_point_distribution
+from .figures import estimation_panels, methods_overlay, worst_point_distribution
 
 METRIC_COLUMNS = ("log", "method", "reference", "target", "n_points", "total_s", "per_point_ms", "rmse", "r2",
-                  "max_abs_err", "coverage", "beta_rmse_deg")
+                  "max_abs_err", "coverage", "beta_rmse_deg", "kernel")
 
 
 @dataclass
@@ -69,24 +69,30 @@ def _beta_rmse_deg(test: LoggedTest, estimate: np.ndarray, valid: np.ndarray) ->
 
 
 def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Path, config: str = "default",
-            progress: bool = True) -> pd.DataFrame:
-    """Run every (log, method, reference); write estimates, metrics.csv/json, figures and report.html."""
+            progress: bool = True, kernels: Sequence[str] = ("nw",)) -> pd.DataFrame:
+    """Run every (log, method, reference); write estimates, metrics.csv/json, figures and report.html.
+
+    ``kernels``: the kernel(s) inside ``fused`` (one fused row per kernel, its name in the ``kernel`` column)."""
     from tqdm import tqdm
 
     jobs = []
     for m in methods:
         if m == "kf":
-            jobs.append((m, "-", None))
+            jobs.append((m, "", "-", None))
+        elif m == "fused":
+            jobs.extend((m, k, name, store) for k in kernels for name, store in inputs.stores)
         else:
-            jobs.extend((m, name, store) for name, store in inputs.stores)
+            jobs.extend((m, "", name, store) for name, store in inputs.stores)
     rows = []
     figures: list[tuple[str, str]] = []
+    curves: dict[str, list[tuple[str, pd.DataFrame]]] = {t.name: [] for t in inputs.tests}
     bar = tqdm(total=len(jobs) * len(inputs.tests), desc="compare", unit="estimate", disable=not progress)
-    for method, ref_name, store in jobs:
-        est = fitted_estimator(store, target, method, config) if store is not None else None
+    for method, kernel, ref_name, store in jobs:
+        est = fitted_estimator(store, target, method, config, kernel=kernel or "nw") if store is not None else None
+        label = f"{method}-{kernel}" if kernel else method
         for test in inputs.tests:
             res = run_estimation(test, target, method, est)
-            tag = f"{test.name}__{method}__{ref_name if store is not None else 'none'}"
+            tag = f"{test.name}__{label}__{ref_name if store is not None else 'none'}"
             path = write_estimate(out / "estimates" / f"{tag}.parquet", res)
             res.frame = pd.read_parquet(path)  # the metrics are those of the file a user gets
             m = metrics_of(test, res)
@@ -95,21 +101,29 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
             rows.append({"log": test.name, "method": method, "reference": ref_name, "target": target,
                          "n_points": m["n_points"], "total_s": res.total_s, "per_point_ms": res.per_point_ms,
                          "rmse": m["rmse"], "r2": m["r2"], "max_abs_err": m["max_abs_err"],
-                         "coverage": m["coverage"], "beta_rmse_deg": beta})
+                         "coverage": m["coverage"], "beta_rmse_deg": beta, "kernel": kernel})
+            curves[test.name].append((f"{label} / {ref_name}", res.frame))
             fig = estimation_panels(test, res, out / "figures" / f"{tag}.png",
-                                    title=f"{test.name}: {method.upper()} on {ref_name}, {target}")
-            figures.append((f"{test.name} — {method} — {ref_name}", str(fig.relative_to(out))))
-            if store is not None:
+                                    title=f"{test.name}: {label.upper()} on {ref_name}, {target}")
+            figures.append((f"{test.name} — {label} — {ref_name}", str(fig.relative_to(out))))
+            if store is not None and method != "fused":
                 worst = worst_point_distribution(test, res, est, store, out / "figures" / f"{tag}__worst.png")
                 if worst is not None:
                     figures.append((f"{test.name} — {method} — {ref_name}: reference points at the worst estimate",
                                     str(worst.relative_to(out))))
             bar.update()
     bar.close()
+    overlays = []
+    for test in inputs.tests:
+        fig = methods_overlay(test, curves[test.name], target, out / "figures" / f"{test.name}__all.png",
+                              title=f"{test.name}: every method and reference, {target}")
+        overlays.append((f"{test.name} — every method", str(fig.relative_to(out))))
+    figures = overlays + figures
     table = pd.DataFrame(rows, columns=list(METRIC_COLUMNS))
     _atomic_text(out / "metrics.csv", table.to_csv(index=False))
     _atomic_text(out / "metrics.json", json.dumps(_json_rows(table), indent=1))
-    _atomic_text(out / "report.html", report_html(table, figures, target))
+    stores = {name: store.manifest.get("inputs", []) for name, store in inputs.stores}
+    _atomic_text(out / "report.html", report_html(table, figures, target, stores))
     return table
 
 
@@ -123,17 +137,53 @@ def _json_rows(table: pd.DataFrame) -> list[dict]:
 def format_table(table: pd.DataFrame) -> str:
     """The thesis's table layout: test points, total run time, per-estimate time, RMSE, r^2, max error."""
     unit = "m/s"
-    lines = [f"{'log':34s} {'method':6s} {'reference':22s} {'points':>6s} {'total s':>8s} {'ms/pt':>7s} "
+    lines = [f"{'log':34s} {'method':9s} {'reference':22s} {'points':>6s} {'total s':>8s} {'ms/pt':>7s} "
              f"{'RMSE ' + unit:>10s} {'r2':>7s} {'max err':>8s} {'beta deg':>8s}"]
     for r in table.itertuples():
-        lines.append(f"{r.log[:34]:34s} {r.method:6s} {str(r.reference)[:22]:22s} {r.n_points:6d} "
+        method = f"{r.method}-{r.kernel}" if isinstance(r.kernel, str) and r.kernel else r.method
+        lines.append(f"{r.log[:34]:34s} {method:9s} {str(r.reference)[:22]:22s} {r.n_points:6d} "
                      f"{r.total_s:8.2f} {r.per_point_ms:7.3f} {r.rmse:10.4f} {r.r2:7.3f} {r.max_abs_err:8.3f} "
                      f"{r.beta_rmse_deg:8.3f}")
     return "\n".join(lines)
 
 
-def report_html(table: pd.DataFrame, figures: list[tuple[str, str]], target: str) -> str:
-    """One page: the metrics table, then every figure (relative paths, so the folder can move)."""
+def best_table(table: pd.DataFrame) -> pd.DataFrame:
+    """RMSE per log (rows) x method/reference (columns), with sideslip RMSE (deg) for vy: the summary at a glance."""
+    t = table.assign(column=[f"{m}-{k}" if isinstance(k, str) and k else m for m, k in zip(table["method"],
+                                                                                            table["kernel"])])
+    t["column"] = t["column"] + " / " + t["reference"].astype(str)
+    return t.pivot_table(index="log", columns="column", values="rmse", sort=False)
+
+
+def _summary_html(table: pd.DataFrame, target: str) -> str:
+    pivot = best_table(table)
+    beta = None
+    if target == "vy":
+        t = table.assign(column=[f"{m}-{k}" if isinstance(k, str) and k else m for m, k in zip(table["method"],
+                                                                                                table["kernel"])])
+        t["column"] = t["column"] + " / " + t["reference"].astype(str)
+        beta = t.pivot_table(index="log", columns="column", values="beta_rmse_deg", sort=False)
+    head = "<tr><th>log</th>" + "".join(f"<th>{html.escape(str(c))}</th>" for c in pivot.columns) + "</tr>"
+    body = []
+    for log, row in pivot.iterrows():
+        best = np.nanmin(row.to_numpy(float)) if np.isfinite(row.to_numpy(float)).any() else math.nan
+        cells = []
+        for col, v in row.items():
+            if not math.isfinite(v):
+                cells.append("<td></td>")
+                continue
+            text = f"{v:.4f}"
+            if beta is not None and col in beta.columns and math.isfinite(beta.loc[log, col]):
+                text += f" <small>({beta.loc[log, col]:.2f}°)</small>"
+            cells.append(f"<td><b>{text}</b></td>" if v == best else f"<td>{text}</td>")
+        body.append(f"<tr><th>{html.escape(str(log))}</th>{''.join(cells)}</tr>")
+    return f"<table>{head}{''.join(body)}</table>"
+
+
+def report_html(table: pd.DataFrame, figures: list[tuple[str, str]], target: str,
+                stores: dict[str, list] | None = None) -> str:
+    """One page: RMSE per log x method/reference (best in bold, sideslip in degrees), what each store was built
+    from, the full metrics table, then every figure (relative paths, so the folder can move)."""
     head = "".join(f"<th>{html.escape(c)}</th>" for c in table.columns)
     body = []
     for rec in table.itertuples(index=False):
@@ -144,6 +194,13 @@ def report_html(table: pd.DataFrame, figures: list[tuple[str, str]], target: str
             else:
                 cells.append(f"<td>{html.escape(str(v))}</td>")
         body.append("<tr>" + "".join(cells) + "</tr>")
+    store_list = ""
+    if stores:
+        items = []
+        for name, inputs in stores.items():
+            what = "; ".join(f"{i.get('path', '?')} ({i.get('rows', '?')} rows)" for i in inputs) or "unknown"
+            items.append(f"<li><b>{html.escape(name)}</b>: built from {html.escape(what)}</li>")
+        store_list = "<h2>Reference stores</h2><ul>" + "".join(items) + "</ul>"
     figs = "\n".join(f'<figure><img src="{html.escape(src)}" alt="{html.escape(cap)}">'
                      f"<figcaption>{html.escape(cap)}</figcaption></figure>" for cap, src in figures)
     return f"""<!doctype html>
@@ -152,13 +209,18 @@ def report_html(table: pd.DataFrame, figures: list[tuple[str, str]], target: str
 td,th{{border:1px solid #bbb;padding:3px 8px;text-align:right}} th{{background:#eee}}
 figure{{display:inline-block;margin:1em}} img{{max-width:900px}}</style></head>
 <body><h1>velheal compare — target {html.escape(target)}</h1>
+<h2>RMSE (m/s) per log; best per log in bold{"; sideslip RMSE in degrees in brackets" if target == "vy" else ""}</h2>
+{_summary_html(table, target)}
+{store_list}
+<h2>Every row</h2>
 <p>RMSE, r², max |error| in m/s; beta in degrees (sideslip from the estimate and the logged vx).</p>
 <table><tr>{head}</tr>
 {''.join(body)}
 </table>
+<h2>Figures</h2>
 {figs}
 </body></html>
 """
 
 
-__all__ = ["METRIC_COLUMNS", "compare", "format_table", "load_inputs", "report_html"]
+__all__ = ["METRIC_COLUMNS", "best_table", "compare", "format_table", "load_inputs", "report_html"]

@@ -1,7 +1,8 @@
 """One code path from a logged test to estimates and their metrics, shared by ``estimate`` and ``compare``.
 
-Methods: ``nw`` and ``gpr`` (the kernel estimators on a reference store) and ``kf`` (the model-based
-baselines, no store: a linear bicycle-model Kalman filter for vy, the wheel-speed estimate for vx).
+Methods: ``nw`` and ``gpr`` (the kernel estimators on a reference store), ``kf`` (the model-based
+baselines, no store: a linear bicycle-model Kalman filter for vy, the wheel-speed estimate for vx) and ``fused``
+(``estimator.fused``: IMU kinematics corrected by the wheels, the bicycle model and a kernel, ``--kernel nw|gpr``).
 """
 
 from __future__ import annotations
@@ -19,11 +20,13 @@ import pandas as pd
 
 from velheal.estimator import KernelEstimator, ReferenceStore, evaluate
 from velheal.estimator.core import OUTPUT_COLUMNS
+from velheal.estimator.fused import FUSED_COLUMNS, FusedEstimator
 from velheal.healing.reference import vehicle_constants
 from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest
 from velheal.models.observers import BicycleKalmanFilter, WheelSpeedVx
 
-METHODS = ("nw", "gpr", "kf")
+METHODS = ("nw", "gpr", "kf", "fused")
+KERNELS = ("nw", "gpr")
 TARGETS = ("vx", "vy")
 
 
@@ -39,12 +42,17 @@ class Estimation:
         return 1e3 * self.total_s / max(len(self.frame), 1)
 
 
-def fitted_estimator(store: ReferenceStore, target: str, method: str, config: str = "default") -> KernelEstimator:
+def fitted_estimator(store: ReferenceStore, target: str, method: str, config: str = "default", kernel: str = "nw"
+                     ) -> KernelEstimator | FusedEstimator:
+    """A fitted estimator for nw/gpr (``target``'s kernel) or fused (the vy ``kernel`` inside the filter)."""
+    if method == "fused":
+        return FusedEstimator(kernel, config).fit(store)
     return KernelEstimator(target, method, config).fit(store)
 
 
-def run_estimation(test: LoggedTest, target: str, method: str, estimator: KernelEstimator | None = None) -> Estimation:
-    """Estimate ``target`` on every sample of ``test`` with ``method`` (``estimator`` fitted for nw/gpr)."""
+def run_estimation(test: LoggedTest, target: str, method: str,
+                   estimator: KernelEstimator | FusedEstimator | None = None) -> Estimation:
+    """Estimate ``target`` on every sample of ``test`` with ``method`` (``estimator`` fitted for nw/gpr/fused)."""
     if target not in TARGETS:
         raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
     if method not in METHODS:
@@ -61,6 +69,10 @@ def run_estimation(test: LoggedTest, target: str, method: str, estimator: Kernel
         return Estimation(out, total, method, target)
     if estimator is None:
         raise ValueError(f"method {method!r} needs a fitted estimator (a reference store)")
+    if method == "fused":
+        out = estimator.predict(frame, vehicle_constants(test.vehicle), target=target,
+                                axle_stiffness_n_per_rad=test.vehicle.axle_cornering_stiffness)
+        return Estimation(out, float(out.attrs["elapsed_s"]), method, target)
     out = estimator.predict(frame, vehicle_constants(test.vehicle))
     return Estimation(out, float(out.attrs.get("elapsed_s", math.nan)), method, target)
 
@@ -77,7 +89,8 @@ def write_estimate(path: Path, estimation: Estimation) -> Path:
     """Atomic Parquet write of the contract's estimate file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
-    estimation.frame[list(OUTPUT_COLUMNS)].to_parquet(buf, index=False)
+    cols = list(OUTPUT_COLUMNS) + [c for c in FUSED_COLUMNS if c in estimation.frame.columns]
+    estimation.frame[cols].to_parquet(buf, index=False)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
@@ -93,6 +106,7 @@ def write_estimate(path: Path, estimation: Estimation) -> Path:
 REQUIRED = ESTIMATION_COLUMNS
 
 __all__ = [
+    "KERNELS",
     "METHODS",
     "REQUIRED",
     "TARGETS",

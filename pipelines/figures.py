@@ -45,6 +45,47 @@ def regen_overlay(original: pd.DataFrame, regenerated: Mapping[str, pd.DataFrame
     return _save(fig, path)
 
 
+def methods_overlay(test, curves: list[tuple[str, pd.DataFrame]], target: str, path: Path, title: str = "") -> Path:
+    """One log, every method x reference: truth and each estimate over time, the fused 95 % intervals shaded,
+    and the sideslip (deg, from each estimate and the logged vx) below for vy."""
+    f = test.frame
+    t = f["t"].to_numpy(float)
+    truth = f[target].to_numpy(float) if target in f else None
+    panels = 2 if target == "vy" and "vx" in f else 1
+    fig, axes = plt.subplots(panels, 1, figsize=(10, 4 + 2.5 * (panels - 1)), sharex=True, squeeze=False)
+    ax = axes[0, 0]
+    for label, frame in curves:
+        if label.startswith("fused"):
+            ax.fill_between(frame["t"], frame["lower"], frame["upper"], alpha=0.18, lw=0, label=f"{label} 95 %")
+    if truth is not None:
+        ax.plot(t, truth, "k", lw=1.6, label="ground truth")
+    for label, frame in curves:
+        ax.plot(frame["t"], frame["estimate"], lw=1.3 if label.startswith("fused") else 0.8, label=label)
+    values = np.concatenate([fr["estimate"].to_numpy(float) for _, fr in curves] + ([truth] if truth is not None else []))
+    values = values[np.isfinite(values)]
+    if values.size:
+        a, b = np.percentile(values, [0.5, 99.5])
+        pad = 0.25 * max(b - a, 0.1)
+        ax.set_ylim(a - pad, b + pad)
+    ax.set_ylabel(f"{target} (m/s)")
+    ax.legend(fontsize=7, loc="upper right", ncol=2)
+    if panels == 2:
+        vx = f["vx"].to_numpy(float)
+        bx = axes[1, 0]
+        if truth is not None:
+            bx.plot(t, np.degrees(np.arctan2(truth, vx)), "k", lw=1.6, label="ground truth")
+        for label, frame in curves:
+            bx.plot(frame["t"], np.degrees(np.arctan2(frame["estimate"].to_numpy(float), vx)), lw=0.8, label=label)
+        bx.set_ylabel("sideslip (deg)")
+    for a_ in axes[:, 0]:
+        a_.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("t (s)")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def estimation_panels(test, estimation, path: Path, title: str = "") -> Path:
     """The thesis's three panels (Figures 5.2, 6.2, 6.5): counts in the ellipsoid and used; truth vs estimate
     (with the GPR 95 % band); error."""

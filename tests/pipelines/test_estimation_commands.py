@@ -43,7 +43,7 @@ def _tree_digest(folder):
             for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-@pytest.mark.parametrize("method", ["nw", "gpr", "kf"])
+@pytest.mark.parametrize("method", ["nw", "gpr", "kf", "fused"])
 def test_estimate_writes_the_contract_columns(world, tmp_path, method):
     _, store, logs = world
     out = tmp_path / "est.parquet"
@@ -53,7 +53,7 @@ def test_estimate_writes_the_contract_columns(world, tmp_path, method):
     assert list(f.columns[:7]) == ["t", "estimate", "lower", "upper", "n_ellipsoid", "n_used", "valid"]
     assert len(f) == len(pd.read_parquet(logs[0]))
     assert f["valid"].all()
-    if method == "gpr":
+    if method in ("gpr", "fused"):
         assert (f["upper"] > f["lower"]).all()
     else:
         assert f["lower"].isna().all()
@@ -65,16 +65,18 @@ def test_compare_rmse_equals_rmse_of_estimate_output(world, tmp_path):
     _, store, logs = world
     out = tmp_path / "cmp"
     assert main(["compare", *map(str, logs), "--reference", str(store), "--method", "nw", "--method", "kf",
-                 "--target", "vy", "--out", str(out), "--quiet"]) == 0
+                 "--method", "fused", "--target", "vy", "--out", str(out), "--quiet"]) == 0
     table = pd.read_csv(out / "metrics.csv")
     assert set(table.columns) >= {"log", "method", "reference", "n_points", "total_s", "per_point_ms", "rmse",
                                   "r2", "max_abs_err"}
-    assert len(table) == 4  # 2 logs x (nw on one store + kf)
+    assert len(table) == 6  # 2 logs x (nw and fused-nw on one store + kf)
+    assert (table[table["method"] == "fused"]["kernel"] == "nw").all()
     assert json.loads((out / "metrics.json").read_text())[0]["log"] == table["log"][0]
     html = (out / "report.html").read_text()
     for img in [p.name for p in (out / "figures").glob("*.png")]:
         assert img in html
-    for method in ("nw", "kf"):
+    assert "<b>" in html and "sine__all.png" in html  # best per log marked; one overlay figure per log
+    for method in ("nw", "kf", "fused"):
         est = tmp_path / f"{method}.parquet"
         assert main(["estimate", str(logs[1]), "--reference", str(store), "--target", "vy", "--method", method,
                      "--out", str(est)]) == 0

@@ -1,0 +1,187 @@
+"""The fused filter: exact answer with known biases and bank, the bicycle correction against eq. 4.4, NaN recovery,
+batch equals stream, and the truth columns never read."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from velheal.estimator.features import DT_S, G_MPS2, VehicleConstants
+from velheal.estimator.fused import FusedEstimator, FusedFilter, FusedNoise
+from velheal.estimator.synthetic import THESIS_VEHICLES
+
+VEHICLE = THESIS_VEHICLES["C-class"]
+
+
+def kinematic_log(vehicle: VehicleConstants, *, b_ax: float, b_ay_sensor: float, bank_rad: float, b_r: float,
+                  duration_s: float = 24.0) -> tuple[pd.DataFrame, float]:
+    """A log whose vx, vy follow the filter's discrete kinematics exactly (the truth is recoverable), with constant
+    accelerometer and gyro offsets and a road bank read by the accelerometer (its gravity component). Wheels roll
+    without slip. Returns the log and the lumped lateral offset the filter must find."""
+    n = int(round(duration_s / DT_S))
+    t = np.arange(n) * DT_S
+    ax = 0.8 * np.sin(2 * np.pi * t / 12.0) + 0.4  # speed swings 10 -> 25 m/s
+    r = 0.25 * np.sin(2 * np.pi * 0.3 * t) + 0.05 * np.sin(2 * np.pi * 0.07 * t)
+    ay = 3.0 * np.sin(2 * np.pi * 0.3 * t + 0.4)
+    vx, vy = np.empty(n), np.empty(n)
+    vx[0], vy[0] = 10.0, vehicle.cg_to_rear_m * r[0]
+    for k in range(1, n):  # explicit Euler with the sample's own IMU: the filter's prediction
+        vx[k] = vx[k - 1] + DT_S * (ax[k] + r[k] * vy[k - 1])
+        vy[k] = vy[k - 1] + DT_S * (ay[k] - r[k] * vx[k - 1])
+    swa = np.zeros(n)
+    half, R = 0.5 * vehicle.track_m, vehicle.wheel_radius_m
+    lumped_b_ay = b_ay_sensor + G_MPS2 * math.sin(bank_rad)
+    f = pd.DataFrame({
+        "t": t, "swa": swa,
+        "omega_fl": (vx - r * half) / R, "omega_fr": (vx + r * half) / R,
+        "omega_rl": (vx - r * half) / R, "omega_rr": (vx + r * half) / R,
+        "ax": ax + b_ax, "ay": ay + lumped_b_ay, "yaw_rate": r + b_r, "vx": vx, "vy": vy,
+    })
+    return f, lumped_b_ay
+
+
+def test_filter_recovers_constant_biases_and_bank_then_coasts_on_them():
+    f, lumped = kinematic_log(VEHICLE, b_ax=0.12, b_ay_sensor=-0.08, bank_rad=math.radians(3.0), b_r=0.004)
+    filt = FusedFilter(VEHICLE, FusedNoise(q_v_mps=1e-4, q_bias_a_mps2_rts=1e-4, q_bias_r_radps_rts=1e-5))
+    vy_seen_until = 14.0  # vy pseudo-measurements (the truth, as a perfect kernel) only before this time
+    err_after = []
+    for row in f.itertuples():
+        omega = [row.omega_fl, row.omega_fr, row.omega_rl, row.omega_rr]
+        if not filt.started:
+            filt.start(omega, 0.0, row.yaw_rate)
+            filt.x[1] = row.vy + 0.3  # a wrong start the pseudo-measurements must correct
+        else:
+            filt.predict(row.ax, row.ay, row.yaw_rate)
+        filt.update_wheels(omega, 0.0, row.yaw_rate, row.ax)
+        if row.t < vy_seen_until:
+            filt.update_vy(row.vy, 0.05)
+        else:
+            err_after.append(filt.x[1] - row.vy)
+    _vx, _vy, b_ax, b_ay, b_r = filt.x
+    assert b_ax == pytest.approx(0.12, abs=0.01)
+    assert b_ay == pytest.approx(lumped, abs=0.01)  # sensor offset + g sin(bank), 0.43 m/s^2
+    assert b_r == pytest.approx(0.004, abs=2e-4)
+    # 10 s with no vy information at all: the integration on the learned offsets stays on the truth
+    assert np.max(np.abs(err_after)) < 0.05
+    assert abs(filt.x[0] - f["vx"].iloc[-1]) < 0.01
+
+
+def test_filter_without_bias_states_learned_drifts_away():
+    """The same log with the pseudo-measurements but gyro and accelerometer offsets frozen at zero: the coasting
+    part drifts by metres per second, so the test above checks the bias states, not an easy log."""
+    f, _ = kinematic_log(VEHICLE, b_ax=0.12, b_ay_sensor=-0.08, bank_rad=math.radians(3.0), b_r=0.004)
+    filt = FusedFilter(VEHICLE, FusedNoise(q_v_mps=1e-4, q_bias_a_mps2_rts=1e-12, q_bias_r_radps_rts=1e-12,
+                                           p0_bias_a_mps2=1e-9, p0_bias_r_radps=1e-9))
+    worst = 0.0
+    for row in f.itertuples():
+        omega = [row.omega_fl, row.omega_fr, row.omega_rl, row.omega_rr]
+        if not filt.started:
+            filt.start(omega, 0.0, row.yaw_rate)
+        else:
+            filt.predict(row.ax, row.ay, row.yaw_rate)
+        filt.update_wheels(omega, 0.0, row.yaw_rate, row.ax)
+        if row.t < 14.0:
+            filt.update_vy(row.vy, 0.05)
+        else:
+            worst = max(worst, abs(filt.x[1] - row.vy))
+    assert worst > 1.0
+
+
+def test_bicycle_correction_is_the_linear_single_track_model():
+    """The filter's predicted a_y equals A[0] x + B[0] delta + u r of models.bicycle (eq. 4.4), independently coded."""
+    from velheal.healing.reference import vehicle_constants
+    from velheal.models.bicycle import state_matrices
+    from velheal.models.logio import load_vehicle
+
+    car = load_vehicle("d_class")
+    filt = FusedFilter(vehicle_constants(car), FusedNoise(), axle_stiffness_n_per_rad=car.axle_cornering_stiffness)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        u, vy, r, delta = rng.uniform(5, 35), rng.uniform(-1, 1), rng.uniform(-0.5, 0.5), rng.uniform(-0.05, 0.05)
+        filt.x[:] = [u, vy, 0.0, 0.0, 0.0]
+        A, B = state_matrices(car, u)
+        expected = float(A[0] @ np.array([vy, r]) + B[0, 0] * delta + u * r)
+        P0 = filt.P.copy()
+        filt.noise = FusedNoise(gate_sigmas=1e9)
+        # zero innovation leaves the state where it is: feed the model's own a_y
+        before = filt.x.copy()
+        assert filt.update_bicycle(delta, expected, r)
+        np.testing.assert_allclose(filt.x, before, atol=1e-12)
+        filt.P = P0
+
+
+def test_wheel_rejected_while_it_spins_up():
+    """A wheel whose acceleration disagrees with a_x is not used: vx follows the IMU, not the spinning wheel."""
+    filt = FusedFilter(VEHICLE, FusedNoise())
+    R = VEHICLE.wheel_radius_m
+    filt.start([20.0 / R] * 4, 0.0, 0.0)
+    for k in range(40):
+        filt.predict(0.0, 0.0, 0.0)
+        spin = 20.0 + 0.5 * (k + 1)  # the rear-left wheel spins up at 20 m/s^2
+        filt.update_wheels([20.0 / R, 20.0 / R, spin / R, 20.0 / R], 0.0, 0.0, 0.0)
+    assert filt.x[0] == pytest.approx(20.0, abs=0.02)
+
+
+@pytest.fixture(scope="module")
+def fused(store):
+    return FusedEstimator("nw").fit(store)
+
+
+def _held_out(held_out_logs):
+    _name, df, v = held_out_logs[0]
+    return df, v
+
+
+def test_batch_equals_stream(fused, held_out_logs):
+    df, v = _held_out(held_out_logs)
+    batch = fused.predict(df, v, axle_stiffness_n_per_rad=(9e4, 1e5))
+    stream = fused.stream(v, axle_stiffness_n_per_rad=(9e4, 1e5))
+    rows = [stream.step(dict(r._asdict())) for r in df.itertuples(index=False)]
+    np.testing.assert_array_equal(batch["vy_est"].to_numpy(), np.array([r.vy for r in rows]))
+    np.testing.assert_array_equal(batch["vx_est"].to_numpy(), np.array([r.vx for r in rows]))
+    np.testing.assert_array_equal(batch["upper"].to_numpy(), np.array([r.vy_upper for r in rows]))
+
+
+def test_truth_columns_are_never_read(fused, held_out_logs):
+    df, v = _held_out(held_out_logs)
+    a = fused.predict(df, v, axle_stiffness_n_per_rad=(9e4, 1e5))
+    changed = df.assign(vy=df["vy"] * -3.0 + 1.0, vx=df["vx"] + 7.0)
+    b = fused.predict(changed, v, axle_stiffness_n_per_rad=(9e4, 1e5))
+    pd.testing.assert_frame_equal(a, b)
+    c = fused.predict(df.drop(columns=["vx", "vy"]), v, axle_stiffness_n_per_rad=(9e4, 1e5))
+    pd.testing.assert_frame_equal(a, c)
+
+
+def test_nan_samples_are_flagged_predicted_through_and_recovered(fused, held_out_logs):
+    df, v = _held_out(held_out_logs)
+    clean = fused.predict(df, v, axle_stiffness_n_per_rad=(9e4, 1e5))
+    broken = df.copy()
+    gap = slice(60, 66)
+    broken.loc[broken.index[gap], "ay"] = np.nan
+    broken.loc[broken.index[62], "omega_fl"] = np.inf
+    out = fused.predict(broken, v, axle_stiffness_n_per_rad=(9e4, 1e5))
+    assert not out["valid"].iloc[gap].any()
+    assert out["valid"].drop(out.index[gap]).all()
+    assert np.isfinite(out["estimate"].iloc[gap]).all()  # predicted through, not held at NaN
+    width = (out["upper"] - out["lower"]).to_numpy()
+    assert width[65] > width[59]  # uncertainty grows while coasting
+    assert abs(out["estimate"].iloc[-1] - clean["estimate"].iloc[-1]) < 0.02
+    assert abs(out["vx_est"].iloc[-1] - clean["vx_est"].iloc[-1]) < 0.01
+
+
+def test_fused_vy_beats_kernel_alone_on_held_out_vehicle(fused, held_out_logs, store):
+    """On the held-out vehicle's bicycle-model logs, the fused vy is at least as good as the NW kernel it uses."""
+    from velheal.estimator import KernelEstimator
+
+    nw = KernelEstimator("vy", "nw").fit(store)
+    for _name, df, v in held_out_logs:
+        m, L = v.mass_kg, v.cg_to_front_m + v.cg_to_rear_m
+        c = (10.0 * m * G_MPS2 * v.cg_to_rear_m / L, 11.5 * m * G_MPS2 * v.cg_to_front_m / L)  # synthetic's tires
+        f = fused.predict(df, v, axle_stiffness_n_per_rad=c)
+        k = nw.predict(df, v)
+        e_f = np.sqrt(np.mean((f["estimate"] - df["vy"]) ** 2))
+        e_k = np.sqrt(np.mean((k["estimate"] - df["vy"]) ** 2))
+        assert e_f <= e_k * 1.05
+        covered = ((f["lower"] <= df["vy"]) & (df["vy"] <= f["upper"])).mean()
+        assert covered > 0.8

@@ -1,0 +1,138 @@
+"""Fit the fused estimator's noise settings (``estimator.fused.FusedNoise``) on simulator data only.
+
+Leave-vehicles-out: a reference store is built from the base maneuver library of four Table 6.1 vehicles; the
+fit runs are the other two vehicles' library maneuvers (another seed, so other speeds and levels) and a few of
+their harsh flicks, with automotive-grade sensor noise. No shipped or real log is read. Coordinate descent over a
+few settings on a log grid, objective: mean vy RMSE + mean vx RMSE over the runs, then a common scale of the
+kernel's and the bicycle model's standard deviations chosen for 95 % interval coverage of vy on the runs.
+
+    .venv/bin/python tools/fit_fused_noise.py --store-dir /work/stores/fused_fit --out benchmarks/results/fused_noise_fit.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+import warnings
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+from velheal.estimator import ReferenceStore
+from velheal.estimator.fused import FusedEstimator, FusedNoise
+from velheal.healing.library import LibrarySpec, library_runs
+from velheal.healing.reference import build_reference, noise_seed, vehicle_constants
+from velheal.healing.sweep import SweepSpec, grid
+from velheal.models.logio import load_vehicle
+from velheal.models.sensors import SensorNoise, apply_sensor_noise
+from velheal.sim.simulator import Road, Run, StopConditions, simulate
+
+STORE_VEHICLES = ("d_class", "chevrolet_equinox", "e_class", "c_class_hatchback")
+FIT_VEHICLES = ("c_class", "cadillac_escalade")
+SEARCH = {
+    "bicycle_ay_mps2": (0.05, 0.1, 0.2, 0.4),
+    "bicycle_ay_growth": (0.1, 0.25, 0.5, 1.0, 2.0),
+    "kernel_floor_mps": (0.03, 0.06, 0.1, 0.2, 0.4),
+    "kernel_count_mps": (0.0, 0.25, 0.5, 1.0),
+    "q_v_mps": (0.003, 0.006, 0.01, 0.02),
+    "wheel_slip_per_mps2": (0.0025, 0.005, 0.01, 0.02),
+}
+
+
+def fit_runs(seed: int = 11, every: int = 4) -> list[tuple]:
+    """(name, noisy frame, vehicle) of the fit runs: library maneuvers and flicks of FIT_VEHICLES."""
+    runs = library_runs(LibrarySpec(vehicles=FIT_VEHICLES, seed=seed))[::every]
+    for key in FIT_VEHICLES:
+        spec = SweepSpec(vehicle=key, drivetrain=None, mus=(0.6, 0.9), flick_speeds_kph=(50.0, 80.0),
+                         flick_limit_ratios=(0.8, 1.2), ait_cross_kph=())
+        v = load_vehicle(key)
+        runs += [Run(v, r.build(), Road.uniform(r.mu), StopConditions(), name=f"{key}_{r.id}") for r in grid(spec)
+                 if r.maneuver == "flick"]
+    noise = SensorNoise()
+    out = []
+    for res in simulate(runs):
+        if res.failed or len(res.frame) < 40:
+            continue
+        f = apply_sensor_noise(res.frame, noise, noise_seed(res.run.name, seed),
+                               wheel_radius_m=res.run.vehicle.wheel_radius_m)
+        out.append((res.run.name, f, res.run.vehicle))
+    return out
+
+
+def score(est: FusedEstimator, runs) -> dict:
+    vy_err, vx_err, cover = [], [], []
+    for _name, f, v in runs:
+        r = est.predict(f, vehicle_constants(v), axle_stiffness_n_per_rad=v.axle_cornering_stiffness)
+        ok = r["valid"].to_numpy(bool)
+        vy, vx = f["vy"].to_numpy(float)[ok], f["vx"].to_numpy(float)[ok]
+        vy_err.append(math.sqrt(np.mean((r["vy_est"].to_numpy(float)[ok] - vy) ** 2)))
+        vx_err.append(math.sqrt(np.mean((r["vx_est"].to_numpy(float)[ok] - vx) ** 2)))
+        lo, hi = r["vy_lower"].to_numpy(float)[ok], r["vy_upper"].to_numpy(float)[ok]
+        cover.append(float(np.mean((lo <= vy) & (vy <= hi))))
+    return {"vy": float(np.mean(vy_err)), "vx": float(np.mean(vx_err)), "coverage": float(np.mean(cover)),
+            "objective": float(np.mean(vy_err) + np.mean(vx_err))}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--store-dir", required=True, help="where the leave-vehicles-out store is (built if absent)")
+    p.add_argument("--out", required=True, help="markdown file with the fitted settings and the search")
+    p.add_argument("--passes", type=int, default=2)
+    args = p.parse_args()
+    warnings.simplefilter("ignore")
+    store_dir = Path(args.store_dir)
+    if not (store_dir / "_manifest.json").exists():
+        build_reference(store_dir, LibrarySpec(vehicles=STORE_VEHICLES), progress=False)
+    store = ReferenceStore.load(store_dir)
+    t0 = time.perf_counter()
+    runs = fit_runs()
+    print(f"{len(runs)} fit runs simulated in {time.perf_counter() - t0:.0f} s", flush=True)
+    est = FusedEstimator("nw").fit(store)
+    noise = FusedNoise()
+    log = []
+
+    def evaluate(n: FusedNoise) -> dict:
+        est.noise = n
+        return score(est, runs)
+
+    best = evaluate(noise)
+    log.append(("start", "", best))
+    print("start", best, flush=True)
+    for _ in range(args.passes):
+        for name, values in SEARCH.items():
+            for value in values:
+                if value == getattr(noise, name):
+                    continue
+                cand = replace(noise, **{name: value})
+                s = evaluate(cand)
+                log.append((name, value, s))
+                if s["objective"] < best["objective"]:
+                    noise, best = cand, s
+                    print(f"  {name}={value}: {s}", flush=True)
+    scale_log = []
+    for scale in (0.5, 0.7, 1.0, 1.4, 2.0):
+        cand = replace(noise, kernel_floor_mps=noise.kernel_floor_mps * scale,
+                       kernel_count_mps=noise.kernel_count_mps * scale,
+                       bicycle_ay_mps2=noise.bicycle_ay_mps2 * scale, bicycle_ay_growth=noise.bicycle_ay_growth * scale)
+        scale_log.append((scale, evaluate(cand)))
+    print("final", noise.describe(), best, flush=True)
+    lines = ["# Fused estimator noise settings, fitted on simulator data (tools/fit_fused_noise.py)", "",
+             f"Store: base library of {', '.join(STORE_VEHICLES)}; fit runs: {len(runs)} noisy simulator runs of "
+             f"{', '.join(FIT_VEHICLES)} (library maneuvers, seed 11, every 4th; flicks at 50/80 kph, mu 0.6/0.9).",
+             "No shipped or real log is read.", "", "Fitted settings:", "", "```",
+             *[f"{k} = {v!r}" for k, v in asdict(noise).items()], "```", "",
+             f"Fit-set figures: vy RMSE {best['vy']:.4f} m/s, vx RMSE {best['vx']:.4f} m/s, vy 95 % coverage "
+             f"{best['coverage']:.3f}.", "", "Common scale of the vy pseudo-measurement standard deviations:", "",
+             "| scale | vy RMSE | vx RMSE | coverage |", "|---|---|---|---|",
+             *[f"| {sc:g} | {s['vy']:.4f} | {s['vx']:.4f} | {s['coverage']:.3f} |" for sc, s in scale_log], "",
+             "Search (coordinate descent):", "", "| setting | value | vy RMSE | vx RMSE | coverage |",
+             "|---|---|---|---|---|",
+             *[f"| {n} | {v} | {s['vy']:.4f} | {s['vx']:.4f} | {s['coverage']:.3f} |" for n, v, s in log]]
+    Path(args.out).write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print(args.out)
+
+
+if __name__ == "__main__":
+    main()
