@@ -23,7 +23,7 @@ Scalar corrections, each a pseudo-measurement with its own variance (extended Ka
   ``kernel_count_mps / sqrt(n_ellipsoid)`` (a thin neighbourhood), for GPR its own predictive one, times
   ``kernel_extrapolation_factor`` outside the store's bounds.
 
-The 95 % interval of each target is +-1.96 sigma of the state covariance. A sample with a missing or non-finite
+The 95 % interval of each target is +-1.96 sigma of the state covariance times ``interval_scale``. A sample with a missing or non-finite
 channel is flagged ``valid=False``: the filter predicts through it with the last good IMU sample and recovers.
 The noise settings (:class:`FusedNoise` defaults) were fitted once on simulator data, never on a log being
 estimated (``tools/fit_fused_noise.py``).
@@ -56,23 +56,24 @@ class FusedNoise:
     """Noise settings of the fused filter (standard deviations, SI units; ``q_*`` per sample step or per
     sqrt(s) as named). Defaults fitted on simulator data (``tools/fit_fused_noise.py``)."""
 
-    q_v_mps: float = 0.01  # velocity random walk per step (accelerometer noise, unmodelled roll and pitch)
-    q_bias_a_mps2_rts: float = 0.01  # accelerometer-bias random walk per sqrt(s)
+    q_v_mps: float = 0.003  # velocity random walk per step (accelerometer noise, unmodelled roll and pitch)
+    q_bias_a_mps2_rts: float = 0.003  # accelerometer-bias random walk per sqrt(s)
     q_bias_r_radps_rts: float = 0.0005  # gyro-bias random walk per sqrt(s)
     p0_v_mps: float = 0.5
     p0_bias_a_mps2: float = 0.3
     p0_bias_r_radps: float = 0.01
     wheel_mps: float = 0.05  # a free-rolling wheel's speed noise at the CG
-    wheel_slip_per_mps2: float = 0.01  # + this x |a_x| x vx: slip of a driven or braked wheel
+    wheel_slip_per_mps2: float = 0.02  # + this x |a_x| x vx: slip of a driven or braked wheel
     wheel_accel_margin_mps2: float = 6.0  # |wheel acceleration - a_x| beyond this: the wheel slips
     gate_sigmas: float = 4.0  # innovation gate of the wheel and bicycle corrections
-    bicycle_ay_mps2: float = 0.2  # linear-tire a_y error at small a_y
-    bicycle_ay_growth: float = 1.0  # + this x |a_y| (share of the measured a_y the linear tires get wrong)
+    bicycle_ay_mps2: float = 0.015  # linear-tire a_y error at small a_y
+    bicycle_ay_growth: float = 0.1  # + this x |a_y| (share of the measured a_y the linear tires get wrong)
     u_min_mps: float = 3.0  # below it the bicycle model is replaced by vy = b r
     kinematic_vy_mps: float = 0.1  # error of vy = b r at low speed
-    kernel_floor_mps: float = 0.1
-    kernel_count_mps: float = 0.5  # NW: + this / sqrt(n_ellipsoid)
+    kernel_floor_mps: float = 0.03
+    kernel_count_mps: float = 1.0  # NW: + this / sqrt(n_ellipsoid)
     kernel_extrapolation_factor: float = 2.0
+    interval_scale: float = 6.59  # reported 95 % half-width = this x 1.96 sigma (fitted for coverage; gain unchanged)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -80,7 +81,7 @@ class FusedNoise:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"FusedNoise: {f.name} must be a finite number >= 0, got {v!r}")
         for name in ("q_v_mps", "p0_v_mps", "p0_bias_a_mps2", "p0_bias_r_radps", "wheel_mps", "gate_sigmas",
-                     "bicycle_ay_mps2", "u_min_mps", "kinematic_vy_mps", "kernel_floor_mps"):
+                     "bicycle_ay_mps2", "u_min_mps", "kinematic_vy_mps", "kernel_floor_mps", "interval_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FusedNoise: {name} must be positive")
 
@@ -266,7 +267,9 @@ class FusedFilter:
         return self.update(self._h_vy, value - float(self.x[1]), sigma * sigma)
 
     def interval(self, i: int) -> tuple[float, float]:
-        half = Z95 * math.sqrt(max(float(self.P[i, i]), 0.0))
+        """95 % interval of state ``i``: +-1.96 sigma x ``interval_scale`` (the pseudo-measurements' errors last
+        seconds, not one sample, so the covariance of a filter that takes them as white is too small)."""
+        half = self.noise.interval_scale * Z95 * math.sqrt(max(float(self.P[i, i]), 0.0))
         v = float(self.x[i])
         return v - half, v + half
 

@@ -198,7 +198,12 @@ def report_html(table: pd.DataFrame, figures: list[tuple[str, str]], target: str
     if stores:
         items = []
         for name, inputs in stores.items():
-            what = "; ".join(f"{i.get('path', '?')} ({i.get('rows', '?')} rows)" for i in inputs) or "unknown"
+            groups: dict[str, int] = {}
+            for i in inputs:
+                if i.get("path"):
+                    parent = str(Path(i["path"]).parent) if str(i["path"]).endswith((".parquet", ".csv")) else i["path"]
+                    groups[parent] = groups.get(parent, 0) + 1
+            what = "; ".join(f"{k} ({n} logs)" if n > 1 else k for k, n in groups.items()) or "unknown"
             items.append(f"<li><b>{html.escape(name)}</b>: built from {html.escape(what)}</li>")
         store_list = "<h2>Reference stores</h2><ul>" + "".join(items) + "</ul>"
     figs = "\n".join(f'<figure><img src="{html.escape(src)}" alt="{html.escape(cap)}">'

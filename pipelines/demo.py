@@ -5,8 +5,8 @@
    (default mode, and the thesis's merged reduction for comparison);
 3. sweep the harsh-maneuver manifolds (flick, acceleration in turn) on the Chevrolet Equinox and heal;
 4. regenerate the real Stanford run (evaluation only: it is never put into a store) at mu 0.9, 1.0, 1.1 and heal;
-5. compare base and healed stores with NW, GPR and the Kalman-filter baseline on the shipped noisy logs and the
-   Stanford run's last 90 s; print the tables; write figures and one HTML report.
+5. compare base and healed stores with NW, GPR, the Kalman-filter baseline and the fused filter (NW and GPR inside)
+   on the shipped noisy logs and the Stanford run's last 90 s; print the tables; write figures and one HTML report.
 
 Every step calls the same functions as the command of the same name. ``--quick`` uses a smaller sweep grid
 and fewer logs (about a third of the time).
@@ -108,16 +108,17 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     t0 = _step(5, n, "compare: lateral velocity, NW / GPR / kf, base and healed stores")
     lateral = [logs / f"{name}_noisy.parquet" for name in (LATERAL[2:] if quick else LATERAL)]
     refs = [stores / s for s in ("base", "healed_regen", "healed_regen_thesis", "healed_manifold")]
-    vy = compare(load_inputs(lateral, refs, "vy"), ("nw", "gpr", "kf"), "vy", out / "compare_vy")
+    vy = compare(load_inputs(lateral, refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy", out / "compare_vy",
+                 kernels=("nw", "gpr"))
     print(format_table(vy))
     real = compare(load_inputs([stanford], [stores / "base", stores / "healed_stanford"], "vy"),
-                   ("nw", "gpr", "kf"), "vy", out / "compare_stanford")
+                   ("nw", "gpr", "kf", "fused"), "vy", out / "compare_stanford", kernels=("nw", "gpr"))
     print(format_table(real))
     _done(t0)
 
     t0 = _step(6, n, "compare: longitudinal velocity, NW / GPR / wheel speeds, base store")
     lon = [logs / f"{name}_noisy.parquet" for name in (LONGITUDINAL[:1] if quick else LONGITUDINAL)]
-    vx = compare(load_inputs(lon, [stores / "base"], "vx"), ("nw", "gpr", "kf"), "vx", out / "compare_vx")
+    vx = compare(load_inputs(lon, [stores / "base"], "vx"), ("nw", "gpr", "kf", "fused"), "vx", out / "compare_vx")
     print(format_table(vx))
     _done(t0)
 

@@ -1,10 +1,11 @@
 """Fit the fused estimator's noise settings (``estimator.fused.FusedNoise``) on simulator data only.
 
-Leave-vehicles-out: a reference store is built from the base maneuver library of four Table 6.1 vehicles; the
-fit runs are the other two vehicles' library maneuvers (another seed, so other speeds and levels) and a few of
-their harsh flicks, with automotive-grade sensor noise. No shipped or real log is read. Coordinate descent over a
-few settings on a log grid, objective: mean vy RMSE + mean vx RMSE over the runs, then a common scale of the
-kernel's and the bicycle model's standard deviations chosen for 95 % interval coverage of vy on the runs.
+Leave-vehicles-out: a reference store is built from the base maneuver library of four Table 6.1 vehicles and
+healed with the harsh-maneuver sweep of one of them (as `velheal demo` heals with the Equinox); the fit runs are
+the other two vehicles' library maneuvers (another seed, so other speeds and levels) and a few of their harsh
+flicks, with automotive-grade sensor noise. No shipped or real log is read. Coordinate descent over a
+few settings on a log grid, objective: mean vy RMSE + mean vx RMSE over the runs; then ``interval_scale``, the
+factor on the reported half-widths that puts 95 % of the fit samples' vy inside (estimates unchanged).
 
     .venv/bin/python tools/fit_fused_noise.py --store-dir /work/stores/fused_fit --out benchmarks/results/fused_noise_fit.md
 """
@@ -23,21 +24,24 @@ import numpy as np
 from velheal.estimator import ReferenceStore
 from velheal.estimator.fused import FusedEstimator, FusedNoise
 from velheal.healing.library import LibrarySpec, library_runs
-from velheal.healing.reference import build_reference, noise_seed, vehicle_constants
-from velheal.healing.sweep import SweepSpec, grid
+from velheal.healing.reference import build_reference, heal, noise_seed, vehicle_constants
+from velheal.healing.sweep import SweepSpec, grid, run_sweep
 from velheal.models.logio import load_vehicle
 from velheal.models.sensors import SensorNoise, apply_sensor_noise
 from velheal.sim.simulator import Road, Run, StopConditions, simulate
 
 STORE_VEHICLES = ("d_class", "chevrolet_equinox", "e_class", "c_class_hatchback")
 FIT_VEHICLES = ("c_class", "cadillac_escalade")
+SWEEP_VEHICLE = "chevrolet_equinox"  # a store vehicle: its manifold heals the store as in `velheal demo`
 SEARCH = {
-    "bicycle_ay_mps2": (0.05, 0.1, 0.2, 0.4),
-    "bicycle_ay_growth": (0.1, 0.25, 0.5, 1.0, 2.0),
-    "kernel_floor_mps": (0.03, 0.06, 0.1, 0.2, 0.4),
-    "kernel_count_mps": (0.0, 0.25, 0.5, 1.0),
-    "q_v_mps": (0.003, 0.006, 0.01, 0.02),
+    "bicycle_ay_mps2": (0.015, 0.025, 0.05, 0.1, 0.2, 0.4),
+    "bicycle_ay_growth": (0.05, 0.1, 0.25, 0.5, 1.0, 2.0),
+    "kernel_floor_mps": (0.03, 0.06, 0.1, 0.2, 0.4, 0.8),
+    "kernel_count_mps": (0.0, 0.25, 0.5, 1.0, 2.0),
+    "q_v_mps": (0.001, 0.002, 0.003, 0.006, 0.01, 0.02),
+    "q_bias_a_mps2_rts": (0.003, 0.01, 0.03),
     "wheel_slip_per_mps2": (0.0025, 0.005, 0.01, 0.02),
+    "gate_sigmas": (3.0, 4.0, 6.0),
 }
 
 
@@ -61,6 +65,18 @@ def fit_runs(seed: int = 11, every: int = 4) -> list[tuple]:
     return out
 
 
+def interval_scale(est: FusedEstimator, runs, coverage: float = 0.95) -> float:
+    """The common factor on the 95 % half-widths that makes ``coverage`` of all fit samples' vy inside them."""
+    ratios = []
+    for _name, f, v in runs:
+        r = est.predict(f, vehicle_constants(v), axle_stiffness_n_per_rad=v.axle_cornering_stiffness)
+        ok = r["valid"].to_numpy(bool)
+        half = 0.5 * (r["vy_upper"] - r["vy_lower"]).to_numpy(float)[ok] / est.noise.interval_scale
+        err = np.abs(r["vy_est"].to_numpy(float)[ok] - f["vy"].to_numpy(float)[ok])
+        ratios.append(err / np.maximum(half, 1e-12))
+    return float(np.quantile(np.concatenate(ratios), coverage))
+
+
 def score(est: FusedEstimator, runs) -> dict:
     vy_err, vx_err, cover = [], [], []
     for _name, f, v in runs:
@@ -79,13 +95,17 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--store-dir", required=True, help="where the leave-vehicles-out store is (built if absent)")
     p.add_argument("--out", required=True, help="markdown file with the fitted settings and the search")
-    p.add_argument("--passes", type=int, default=2)
+    p.add_argument("--passes", type=int, default=1)
     args = p.parse_args()
     warnings.simplefilter("ignore")
     store_dir = Path(args.store_dir)
-    if not (store_dir / "_manifest.json").exists():
-        build_reference(store_dir, LibrarySpec(vehicles=STORE_VEHICLES), progress=False)
-    store = ReferenceStore.load(store_dir)
+    base, healed = store_dir / "base", store_dir / "healed_manifold"
+    if not (base / "_manifest.json").exists():
+        build_reference(base, LibrarySpec(vehicles=STORE_VEHICLES), progress=False)
+    if not (healed / "_manifest.json").exists():  # the store-side vehicle's harsh manifold, as `velheal demo` heals
+        run_sweep(SweepSpec(vehicle=SWEEP_VEHICLE), store_dir / "sweep", workers=1, progress=False)
+        heal(base, [store_dir / "sweep"], healed)
+    store = ReferenceStore.load(healed)
     t0 = time.perf_counter()
     runs = fit_runs()
     print(f"{len(runs)} fit runs simulated in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -111,22 +131,18 @@ def main() -> None:
                 if s["objective"] < best["objective"]:
                     noise, best = cand, s
                     print(f"  {name}={value}: {s}", flush=True)
-    scale_log = []
-    for scale in (0.5, 0.7, 1.0, 1.4, 2.0):
-        cand = replace(noise, kernel_floor_mps=noise.kernel_floor_mps * scale,
-                       kernel_count_mps=noise.kernel_count_mps * scale,
-                       bicycle_ay_mps2=noise.bicycle_ay_mps2 * scale, bicycle_ay_growth=noise.bicycle_ay_growth * scale)
-        scale_log.append((scale, evaluate(cand)))
+    est.noise = noise
+    k = round(interval_scale(est, runs), 2)
+    noise = replace(noise, interval_scale=k)
+    best = evaluate(noise)
     print("final", noise.describe(), best, flush=True)
     lines = ["# Fused estimator noise settings, fitted on simulator data (tools/fit_fused_noise.py)", "",
-             f"Store: base library of {', '.join(STORE_VEHICLES)}; fit runs: {len(runs)} noisy simulator runs of "
+             f"Store: base library of {', '.join(STORE_VEHICLES)}, healed with the {SWEEP_VEHICLE} sweep; fit runs: {len(runs)} noisy simulator runs of "
              f"{', '.join(FIT_VEHICLES)} (library maneuvers, seed 11, every 4th; flicks at 50/80 kph, mu 0.6/0.9).",
              "No shipped or real log is read.", "", "Fitted settings:", "", "```",
              *[f"{k} = {v!r}" for k, v in asdict(noise).items()], "```", "",
              f"Fit-set figures: vy RMSE {best['vy']:.4f} m/s, vx RMSE {best['vx']:.4f} m/s, vy 95 % coverage "
-             f"{best['coverage']:.3f}.", "", "Common scale of the vy pseudo-measurement standard deviations:", "",
-             "| scale | vy RMSE | vx RMSE | coverage |", "|---|---|---|---|",
-             *[f"| {sc:g} | {s['vy']:.4f} | {s['vx']:.4f} | {s['coverage']:.3f} |" for sc, s in scale_log], "",
+             f"{best['coverage']:.3f} (with interval_scale).", "",
              "Search (coordinate descent):", "", "| setting | value | vy RMSE | vx RMSE | coverage |",
              "|---|---|---|---|---|",
              *[f"| {n} | {v} | {s['vy']:.4f} | {s['vx']:.4f} | {s['coverage']:.3f} |" for n, v, s in log]]
