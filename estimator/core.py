@@ -364,6 +364,10 @@ class EstimatorStream:
         return StepResult(t, float(value), value - half, value + half, int(n_ell), len(idx), factored,
                           extrapolating, "" if factored else REASON_CHOLESKY)
 
+    def set_previous(self, value: float) -> None:
+        """Replace the previous-target value fed to the next step (the fused filter feeds its own estimate)."""
+        self._fed = float(value)
+
     def _feed(self, value: float) -> None:
         if not self._guard:
             self._fed = value
