@@ -28,6 +28,7 @@ from velheal.models.sensors import SensorNoise, apply_sensor_noise
 from velheal.models.vehicle import Vehicle
 from velheal.sim.simulator import Run, simulate
 
+from .admission import AdmissionSettings, admit
 from .library import LibrarySpec, library_runs
 from .reduction import ReductionSettings, reduce
 
@@ -196,18 +197,62 @@ def cap_additions(added: pd.DataFrame, n_base: int, share: float, seed: int) -> 
     return added.iloc[np.sort(rng.choice(len(added), size=limit, replace=False))].reset_index(drop=True)
 
 
+def _by_source(rows: pd.DataFrame) -> dict[str, int]:
+    return {str(k): int(v) for k, v in rows["source"].value_counts().sort_index().items()} if len(rows) else {}
+
+
+@dataclass(frozen=True)
+class AdmissionReport:
+    """What became of the generated rows, per source (``regen``, ``manifold``): ``rows`` read from the logs,
+    ``removed_by_reduction`` (K-means), ``refused_dense`` (the base store is dense around them),
+    ``refused_by_cap`` (over ``max_added_share`` of the base), ``admitted``; the four last add up to ``rows``.
+    ``threshold_d_k``: the density distance an admitted row had to exceed (NaN when every row is admitted)."""
+
+    rows: dict[str, int]
+    removed_by_reduction: dict[str, int]
+    refused_dense: dict[str, int]
+    refused_by_cap: dict[str, int]
+    admitted: dict[str, int]
+    threshold_d_k: float
+    settings: dict
+
+    def as_dict(self) -> dict:
+        return {"rows": self.rows, "removed_by_reduction": self.removed_by_reduction,
+                "refused_dense": self.refused_dense, "refused_by_cap": self.refused_by_cap,
+                "admitted": self.admitted,
+                "threshold_d_k": None if self.threshold_d_k != self.threshold_d_k else self.threshold_d_k,
+                "settings": self.settings}
+
+    def lines(self) -> list[str]:
+        """One line per source, for the terminal."""
+        out = []
+        for src in sorted(self.rows):
+            out.append(f"{src}: {self.rows[src]} rows read, {self.removed_by_reduction.get(src, 0)} removed by "
+                       f"the K-means reduction, {self.refused_dense.get(src, 0)} refused where the base store is "
+                       f"dense, {self.refused_by_cap.get(src, 0)} refused by the cap, "
+                       f"{self.admitted.get(src, 0)} admitted")
+        return out
+
+
+def _minus(a: dict[str, int], b: dict[str, int]) -> dict[str, int]:
+    return {k: a.get(k, 0) - b.get(k, 0) for k in a}
+
+
 def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate", reduce_again: bool = False,
          reduction: ReductionSettings = ReductionSettings(),
          max_added_share: float = MAX_ADDED_SHARE, sensor_noise: SensorNoise | None = None,
-         seed: int = 0) -> ReferenceStore:
+         seed: int = 0, admission: AdmissionSettings = AdmissionSettings()) -> ReferenceStore:
     """Write a healed store at ``out``: the base rows plus the additions' rows; the inputs are never modified.
 
-    ``separate`` (default): the additions are reduced on their own and capped at ``max_added_share`` of the
-    base rows (``cap_additions``), then appended to the base unchanged. ``thesis``: base and additions are
-    merged and the merged set is reduced. ``reduce_again``: one more reduction of the result (thesis).
-    ``sensor_noise``: the additions' measured channels are corrupted (seeded, :func:`rows_of_frame`).
-    Measured in the demo setting: noise on the base library and the additions changed NW by -0.01..+0.12 m/s
-    and made recursive GPR worse on several tests, so it is off by default.
+    ``separate`` (default): the additions are reduced on their own, admitted only where the base store is
+    sparse for them (``admission``, :mod:`healing.admission`; rule ``all`` admits every row), capped at
+    ``max_added_share`` of the base rows (``cap_additions``), then appended to the base unchanged. ``thesis``:
+    base and additions are merged and the merged set is reduced (no admission rule, as published).
+    ``reduce_again``: one more reduction of the result (thesis). ``sensor_noise``: the additions' measured
+    channels are corrupted (seeded, :func:`rows_of_frame`). Measured in the demo setting: noise on the base
+    library and the additions changed NW by -0.01..+0.12 m/s and made recursive GPR worse on several tests, so
+    it is off by default. The store's manifest records what became of the generated rows
+    (:class:`AdmissionReport`, also ``store.admission``).
     """
     if mode not in HEAL_MODES:
         raise ValueError(f"heal mode must be one of {HEAL_MODES}, got {mode!r}")
@@ -215,11 +260,21 @@ def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate"
     added, inputs = addition_rows(add, sensor_noise, seed)
     base_rows = base.table
     rows_before = int(base.manifest.get("rows_before_reduction", len(base_rows))) + len(added)
+    read = _by_source(added)
     if mode == "thesis":
         merged = reduce_rows(pd.concat([base_rows, added], ignore_index=True), reduction)
+        kept_all = merged[merged["source"] != "original"]
+        report = AdmissionReport(read, _minus(read, _by_source(kept_all)), {}, {}, _by_source(kept_all),
+                                 float("nan"), {"rule": "thesis merge"})
     else:
-        kept = cap_additions(reduce_rows(added, reduction), len(base_rows), max_added_share, reduction.seed)
+        reduced = reduce_rows(added, reduction)
+        verdict = admit(base, reduced, admission)
+        sparse = reduced[verdict.admitted].reset_index(drop=True)
+        kept = cap_additions(sparse, len(base_rows), max_added_share, reduction.seed)
         merged = pd.concat([base_rows, kept], ignore_index=True)
+        report = AdmissionReport(read, _minus(read, _by_source(reduced)), _minus(_by_source(reduced),
+                                 _by_source(sparse)), _minus(_by_source(sparse), _by_source(kept)),
+                                 _by_source(kept), verdict.threshold, admission.as_dict())
     if reduce_again:
         merged = reduce_rows(merged, reduction)
     base_input = {"path": str(reference), "sha256": base.manifest.get("content", {}), "rows": len(base_rows),
@@ -229,13 +284,16 @@ def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate"
                                              {"heal_mode": mode, "reduce_again": bool(reduce_again),
                                               "max_added_share": max_added_share,
                                               "sensor_noise": None if sensor_noise is None else
-                                              {"seed": seed, **sensor_noise.as_dict()}}])
+                                              {"seed": seed, **sensor_noise.as_dict()},
+                                              "admission": report.as_dict()}])
     store.write(out)
+    store.admission = report
     return store
 
 
 __all__ = [
     "HEAL_MODES",
+    "AdmissionReport",
     "BuildReport",
     "addition_rows",
     "build_reference",

@@ -97,9 +97,16 @@ def cmd_heal(args: argparse.Namespace) -> int:
 
     if args.seed < 0:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    from velheal.healing.admission import AdmissionSettings
+
+    if not 0.0 <= args.admit_quantile <= 1.0:
+        raise UsageError(f"--admit-quantile must lie in [0, 1], got {args.admit_quantile}")
     store = heal(Path(args.reference), [Path(d) for d in args.add], out, mode=args.mode,
                  reduce_again=args.reduce_again, max_added_share=args.max_added_share,
-                 sensor_noise=SensorNoise() if args.sensor_noise else None, seed=args.seed)
+                 sensor_noise=SensorNoise() if args.sensor_noise else None, seed=args.seed,
+                 admission=AdmissionSettings(rule=args.admit, quantile=args.admit_quantile))
+    for line in store.admission.lines():
+        print(line)
     by = store.manifest.get("rows_by_source", {})
     print(f"{out}: {len(store)} rows ({', '.join(f'{k} {v}' for k, v in sorted(by.items()))})")
     return 0
@@ -243,6 +250,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "merged set")
     h.add_argument("--max-added-share", type=float, default=0.2,
                    help="separate mode: cap the added rows at this share of the base rows (0 = no cap)")
+    h.add_argument("--admit", choices=("sparse", "all"), default="sparse",
+                   help="separate mode: admit generated rows only where the base store is sparse for them "
+                        "(default), or all of them")
+    h.add_argument("--admit-quantile", type=float, default=0.5,
+                   help="sparse admission: a generated row enters when the base store is sparser around it than "
+                        "around this share of its own rows (default 0.5)")
     h.add_argument("--sensor-noise", action="store_true",
                    help="corrupt the added rows' measured channels with automotive-grade sensor noise, seeded per "
                         "test by --seed; truth kept")
