@@ -148,13 +148,18 @@ def cmd_heal(args: argparse.Namespace) -> int:
     if args.mode == "separate" and share > 0 and int(share * len(base)) == 0:
         raise UsageError(f"--max-added-share {share:g} of the {len(base)} base rows of {args.reference} keeps "
                          "no added row; give a larger share, or 0 for no cap")
+    if not 0.0 <= args.admit_quantile <= 1.0:
+        raise UsageError(f"--admit-quantile must lie in [0, 1], got {args.admit_quantile}")
     addition_rows([Path(d) for d in args.add], trust_log=args.trust_log)  # every added log validated first
+    from velheal.healing.admission import AdmissionSettings
     from velheal.models.sensors import SensorNoise
 
     store = heal(Path(args.reference), [Path(d) for d in args.add], out, mode=args.mode,
                  reduce_again=args.reduce_again, max_added_share=share,
                  sensor_noise=SensorNoise() if args.sensor_noise else None, seed=args.seed,
-                 trust_log=args.trust_log)
+                 trust_log=args.trust_log, admission=AdmissionSettings(rule=args.admit, quantile=args.admit_quantile))
+    for line in store.admission.lines():
+        print(line)
     by = store.manifest.get("rows_by_source", {})
     print(f"{out}: {len(store)} rows ({', '.join(f'{k} {v}' for k, v in sorted(by.items()))})")
     return 0
@@ -340,6 +345,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "merged set")
     h.add_argument("--max-added-share", type=float, default=0.2,
                    help="separate mode: cap the added rows at this share of the base rows (0 = no cap)")
+    h.add_argument("--admit", choices=("sparse", "all"), default="sparse",
+                   help="separate mode: admit generated rows only where the base store is sparse for them "
+                        "(default), or all of them")
+    h.add_argument("--admit-quantile", type=float, default=0.5,
+                   help="sparse admission: a generated row enters when the base store is sparser around it than "
+                        "around this share of its own rows (default 0.5)")
     h.add_argument("--sensor-noise", action="store_true",
                    help="corrupt the added rows' measured channels with automotive-grade sensor noise, seeded per "
                         "test by --seed; truth kept")
