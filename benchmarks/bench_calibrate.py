@@ -8,11 +8,9 @@ reported beside it. The log is the shipped 20 s step steer with sensor noise (BM
 from __future__ import annotations
 
 import os
-import sys
 import time
 
 os.environ.setdefault("MUJOCO_GL", "disable")
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from velheal.models.logio import data_root, read_log
 from velheal.sim.calibrate import CANDIDATES, calibrate

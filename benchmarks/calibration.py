@@ -9,19 +9,17 @@ without it only the shipped logs are used). Writes ``benchmarks/results/calibrat
 * cross-log: per car, calibrate on its step steer and lane change at mu 1 (one shipped, one generated), then
   replay every other log of that car at its own friction and compare with that log's own per-log fit.
 
-The held-out logs are generated here with ``pipelines.commonroad_logs`` (other maneuvers and speeds than the
+The held-out logs are generated here with ``tools.commonroad_logs`` (other maneuvers and speeds than the
 shipped ones) into ``out/calibration_logs`` and were never used to design the calibration.
 """
 
 from __future__ import annotations
 
 import os
-import sys
 import time
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import numpy as np
 import pandas as pd
@@ -37,7 +35,7 @@ TARGETS = {"yaw_rel": 0.08, "ay_rel": 0.10, "vy_corr": 0.97, "vy_std": (0.85, 1.
 
 
 def held_out_maneuvers():
-    from velheal.pipelines import commonroad_logs as cr
+    from tools import commonroad_logs as cr
 
     M = cr.Maneuver
     return [
@@ -59,7 +57,7 @@ def held_out_maneuvers():
 
 def generated_logs() -> list[Path]:
     try:
-        from velheal.pipelines import commonroad_logs as cr
+        from tools import commonroad_logs as cr
         from velheal.models.sensors import SensorNoise
 
         cr._vehiclemodels()

@@ -17,7 +17,8 @@ from typing import Any
 
 import tomli_w
 
-from velheal.models.logio import _atomic_write_bytes, data_root, load_vehicle, read_log
+from velheal.atomic import write_bytes
+from velheal.models.logio import data_root, load_vehicle, read_log
 from velheal.models.vehicle import SIDECAR_FIELDS, Vehicle
 from velheal.sim.calibrate import FRICTION, USED_COLUMNS, Calibration, CalibrationError, calibrate
 
@@ -91,7 +92,7 @@ def run_calibration(logs: Sequence[Path], vehicle: str, out: Path, *, mu: float 
     text = tomli_w.dumps(doc)
     # the file must read back as a car (a value out of its bounds is refused here, before anything is written)
     Vehicle.from_mapping({**{k: doc[k] for k in ("name", *SIDECAR_FIELDS)}, **doc.get("simulator", {})})
-    _atomic_write_bytes(out, text.encode("utf-8"))
+    write_bytes(out, text.encode("utf-8"))
     return cal
 
 

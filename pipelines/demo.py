@@ -4,8 +4,12 @@
 2. regenerate the shipped lateral tests 3 and 4 (noisy logs: what a user has) at mu 0.3, 0.5, 0.7, 0.9 and heal
    (default mode, and the thesis's merged reduction for comparison);
 3. sweep the harsh-maneuver manifolds (flick, acceleration in turn) on the Chevrolet Equinox and heal;
-4. regenerate the real Stanford run (evaluation only: it is never put into a store) at mu 0.9, 1.0, 1.1 and heal;
-5. compare base and healed stores with NW, GPR, the Kalman-filter baseline and the fused filter (NW and GPR inside)
+4. calibrate the BMW 320i (the car of tests 2 and 6) on the first 10 s of its noisy step steer (measured channels
+   only), sweep the flick and acceleration-in-turn manifolds of that calibrated car and heal with sparse
+   admission; compare base, the Equinox manifold and the calibrated car's on held-back logs (the flick, the
+   step steer's last 10 s, the lane change of another car);
+5. regenerate the real Stanford run (evaluation only: it is never put into a store) at mu 0.9, 1.0, 1.1 and heal;
+6. compare base and healed stores with NW, GPR, the Kalman-filter baseline and the fused filter (NW and GPR inside)
    on the shipped noisy logs and the Stanford run's last 90 s; print the tables; write figures and one HTML report.
 
 Every step calls the same functions as the command of the same name. ``--quick`` uses a smaller sweep grid
@@ -36,6 +40,8 @@ REGEN_TESTS = ("lat3_low_speed_step_steer_wet", "lat4_harsh_steer_ice_lt20kph")
 STANFORD = "stanford_20140222_01_01_03_250lm_first_half"
 STANFORD_MUS = (0.9, 1.0, 1.1)
 STANFORD_EVAL_S = 90.0  # the last 90 s of the shipped first half
+CALIBRATION_LOG = "lat2_step_steer_70kph"  # the BMW 320i's step steer: its first CALIBRATION_S calibrate the car
+CALIBRATION_S = 10.0
 MARKER = ".velheal-demo"  # written first into every demo output: what makes a folder the demo's to replace
 
 
@@ -82,6 +88,19 @@ def stanford_eval_log(out: Path) -> Path:
                      test={**test.test, "note": "last 90 s of the shipped first half (evaluation only)"})
 
 
+def split_log(path: Path, out: Path, t_split_s: float) -> tuple[Path, Path]:
+    """The logged test at ``path`` cut at ``t_split_s`` into two logged tests (``<stem>_first``, ``<stem>_rest``)."""
+    test = read_log(path, require=("vx", "vy"))
+    f = test.frame
+    first = f[f["t"] < t_split_s].reset_index(drop=True)
+    rest = f[f["t"] >= t_split_s].reset_index(drop=True)
+    stem = path.name.removesuffix(".parquet")
+    return (write_log(out / f"{stem}_first{t_split_s:g}s.parquet", first, test.vehicle,
+                      test={**test.test, "note": f"the first {t_split_s:g} s (calibration)"}),
+            write_log(out / f"{stem}_after{t_split_s:g}s.parquet", rest, test.vehicle,
+                      test={**test.test, "note": f"after {t_split_s:g} s (held back from calibration)"}))
+
+
 def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     from velheal.healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
 
@@ -89,7 +108,7 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     prepare_out(out)
     logs = data_root() / "logs"
     stores = out / "stores"
-    n = 6
+    n = 8
 
     t0 = _step(1, n, "base reference store from the base maneuver library (six Table 6.1 vehicles)")
     figures = out / "figures"
@@ -121,16 +140,33 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     heal(stores / "base", [out / "sweep"], stores / "healed_manifold")
     _done(t0)
 
-    t0 = _step(4, n, f"regenerate the real Stanford run at mu {' '.join(map(str, STANFORD_MUS))}, heal")
+    t0 = _step(4, n, f"calibrate the BMW 320i on the first {CALIBRATION_S:g} s of its step steer, sweep it, heal")
+    from .calibrate import run_calibration
+
+    eval_dir = out / "eval_logs"
+    calib_log, held_back = split_log(logs / f"{CALIBRATION_LOG}_noisy.parquet", eval_dir, CALIBRATION_S)
+    car = out / "calibrated" / "bmw_320i.vehicle.toml"
+    cal = run_calibration([calib_log], str(calib_log.with_name(calib_log.name.removesuffix(".parquet")
+                                                                + ".vehicle.toml")), car, progress=False)
+    print("      " + cal.table().replace("\n", "\n      "))
+    cspec = (SweepSpec(vehicle=str(car), flick_limit_ratios=(0.8, 1.0, 1.3, 1.6), ait_cross_kph=(40.0, 75.0, 105.0),
+                       ait_slopes_mps2=(1.0, 2.0)) if quick else SweepSpec(vehicle=str(car)))
+    cruns = run_sweep(cspec, out / "sweep_calibrated", workers=workers, progress=True)
+    print(f"      {len(cruns)} runs of the calibrated car; status: {cruns['status'].value_counts().to_dict()}")
+    healed_cal = heal(stores / "base", [out / "sweep_calibrated"], stores / "healed_calibrated")
+    for line in healed_cal.admission.lines():
+        print("      " + line)
+    _done(t0)
+
+    t0 = _step(5, n, f"regenerate the real Stanford run at mu {' '.join(map(str, STANFORD_MUS))}, heal")
     # a race car beyond 150 kph and at 1 g: the thesis's stop conditions would end it early; none apply here
     regenerate(data_root() / "real" / f"{STANFORD}.parquet", STANFORD_MUS, out / "regen_stanford", stops=False,
                progress=True)
     heal(stores / "base", [out / "regen_stanford"], stores / "healed_stanford")
-    eval_dir = out / "eval_logs"
     stanford = stanford_eval_log(eval_dir)
     _done(t0)
 
-    t0 = _step(5, n, "compare: lateral velocity, NW / GPR / kf, base and healed stores")
+    t0 = _step(6, n, "compare: lateral velocity, NW / GPR / kf, base and healed stores")
     lateral = [logs / f"{name}_noisy.parquet" for name in (LATERAL[2:] if quick else LATERAL)]
     refs = [stores / s for s in ("base", "healed_regen", "healed_regen_thesis", "healed_manifold")]
     vy = compare(load_inputs(lateral, refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy", out / "compare_vy",
@@ -141,14 +177,22 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     print(format_table(real))
     _done(t0)
 
-    t0 = _step(6, n, "compare: longitudinal velocity, NW / GPR / wheel speeds, base store")
+    t0 = _step(7, n, "compare: the calibrated car's manifold against the Equinox's, held-back logs")
+    held = [logs / "lat6_flick_80kph_noisy.parquet", held_back, logs / "lat1_dlc_85kph_dry_noisy.parquet"]
+    cal_refs = [stores / s for s in ("base", "healed_manifold", "healed_calibrated")]
+    calibrated = compare(load_inputs(held, cal_refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy",
+                         out / "compare_calibrated", kernels=("nw",))
+    print(format_table(calibrated))
+    _done(t0)
+
+    t0 = _step(8, n, "compare: longitudinal velocity, NW / GPR / wheel speeds, base store")
     lon = [logs / f"{name}_noisy.parquet" for name in (LONGITUDINAL[:1] if quick else LONGITUDINAL)]
     vx = compare(load_inputs(lon, [stores / "base"], "vx"), ("nw", "gpr", "kf", "fused"), "vx", out / "compare_vx")
     print(format_table(vx))
     _done(t0)
 
     write_index(out, {"lateral velocity": vy, "Stanford run (real data), last 90 s": real,
-                      "longitudinal velocity": vx})
+                      "healing with the calibrated test car": calibrated, "longitudinal velocity": vx})
     print(f"\nreport: {out / 'index.html'}  (total {time.perf_counter() - t_all:.0f} s)", flush=True)
 
 
@@ -179,6 +223,7 @@ def write_index(out: Path, tables: dict[str, pd.DataFrame]) -> Path:
     parts = []
     links = {"lateral velocity": "compare_vy/report.html",
              "Stanford run (real data), last 90 s": "compare_stanford/report.html",
+             "healing with the calibrated test car": "compare_calibrated/report.html",
              "longitudinal velocity": "compare_vx/report.html"}
     for title, table in tables.items():
         parts.append(f'<h2>{html.escape(title)} — <a href="{links[title]}">figures</a></h2>')

@@ -9,7 +9,7 @@ import pytest
 
 from velheal.estimator.features import DT_S, G_MPS2, VehicleConstants
 from velheal.estimator.fused import FusedEstimator, FusedFilter, FusedNoise
-from velheal.estimator.synthetic import THESIS_VEHICLES
+from tools.synthetic import THESIS_VEHICLES
 
 VEHICLE = THESIS_VEHICLES["C-class"]
 

@@ -54,8 +54,10 @@ def test_compare_rmse_equals_rmse_of_estimate_output(world, tmp_path):
 
 
 def test_heal_modes_give_their_documented_stores_and_never_modify_the_inputs(world, tmp_path, tree_digest):
-    """``separate``: the base rows unchanged, then the additions reduced on their own; ``thesis``: the merged
-    rows reduced; ``--reduce-again``: one more reduction of that. Each against the library functions."""
+    """``separate``: the base rows unchanged, then the additions reduced on their own and admitted where the base
+    is sparse; ``thesis``: the merged rows reduced; ``--reduce-again``: one more reduction of that. Each against
+    the library functions."""
+    from velheal.healing.admission import AdmissionSettings, admit
     from velheal.healing.reduction import ReductionSettings
     from velheal.healing.reference import addition_rows, reduce_rows
 
@@ -66,7 +68,9 @@ def test_heal_modes_give_their_documented_stores_and_never_modify_the_inputs(wor
     base = ReferenceStore.load(store).table
     added, _ = addition_rows([regen_dir])
     merged = pd.concat([base, added], ignore_index=True)
-    expected = {"separate": pd.concat([base, reduce_rows(added, ReductionSettings())], ignore_index=True),
+    reduced = reduce_rows(added, ReductionSettings())
+    sparse = reduced[admit(ReferenceStore.load(store), reduced, AdmissionSettings()).admitted]
+    expected = {"separate": pd.concat([base, sparse], ignore_index=True),
                 "thesis": reduce_rows(merged, ReductionSettings()),
                 "thesis_again": reduce_rows(reduce_rows(merged, ReductionSettings()), ReductionSettings())}
     n_kept = len(expected["separate"]) - len(base)
