@@ -21,7 +21,9 @@ torque; MuJoCo's own implicit damping (a second factorisation per
 step) is switched off, which halves the cost.
 
 The helpers are inlined into ``run`` (numba ``inline="always"``): split for reading, one loop when compiled
-(calls with the two named tuples below cost a third of the speed otherwise).
+(calls with the two named tuples below cost a third of the speed otherwise). Floating-point errors follow numpy
+(``error_model="numpy"``: a division by zero gives inf or nan, which the non-finite stop records as a failed
+run, instead of an exception that would end the whole batch; it also drops a zero test per division).
 
 Arguments are grouped in two named tuples: ``MjArrays`` (views of MuJoCo's ``mjData``) and ``Batch`` (the
 vehicles' indices, parameters, state, inputs and output), with these layouts (n_veh vehicles, 4 corners FL, FR,
@@ -133,7 +135,7 @@ class Batch(NamedTuple):
     freeze_qpos: np.ndarray  # (nq,) where a stopped vehicle is held
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _interp(inp, v, col, t, dt_in):
     n = inp.shape[1]
     x = t / dt_in
@@ -146,13 +148,13 @@ def _interp(inp, v, col, t, dt_in):
     return inp[v, i, col] * (1.0 - f) + inp[v, i + 1, col] * f
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _load_curve(fz, fz0, pky2):
     """C_alpha(F_z) up to its scale: sin(2 atan(F_z / (PKY2 Fz0))) (Pacejka's MF load curve)."""
     return math.sin(2.0 * math.atan(max(fz, 0.0) / (pky2 * fz0)))
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _tire_mu(mu, fz, fz_static, k):
     """Load-sensitive friction of a tire (models.tire.load_sensitive_mu)."""
     if k == 0.0:
@@ -161,7 +163,7 @@ def _tire_mu(mu, fz, fz_static, k):
     return min(max(m, MU_LOAD_FLOOR * mu), (1.0 + k) * mu)
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
 def _fiala(kappa, tan_alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE):
     """Combined-slip brush forces (models.tire.fiala_combined) and the slope factor (1 - s)^(n - 1).
 
@@ -187,7 +189,7 @@ def _fiala(kappa, tan_alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE):
     return scale * sx, -scale * sy, slope
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _freeze(mj, b, v):
     """Hold a stopped vehicle where it stopped: positions back to ``freeze_qpos``, no motion, no forces."""
     idx = b.idx
@@ -201,7 +203,7 @@ def _freeze(mj, b, v):
             mj.xfrc[body, k] = 0.0
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _chassis_motion(mj, b, v):
     """Heading psi and, in the heading (yaw-only) frame, vx, vy of the reference point and the yaw rate r.
 
@@ -230,7 +232,7 @@ def _chassis_motion(mj, b, v):
     return psi, vx, vy, r, vwx, vwy
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _stop_code(mj, b, v, t, vx, vy, r, full_scan):
     """Which stop condition the current state meets (STOP_NONE if none).
 
@@ -264,7 +266,7 @@ def _stop_code(mj, b, v, t, vx, vy, r, full_scan):
     return STOP_NONE
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _stop(mj, b, v, t, code):
     """End vehicle ``v``'s run at ``t`` with ``code`` and freeze it (where it is, unless it diverged)."""
     b.vs[v, S_STOPPED] = 1.0
@@ -276,7 +278,7 @@ def _stop(mj, b, v, t, code):
     _freeze(mj, b, v)
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _steering(mj, b, v, t, dt, dt_in):
     """Impose the road-wheel angle of time ``t`` on the steer hinges (before ``mj_step1``, kinematically).
 
@@ -308,7 +310,7 @@ def _steering(mj, b, v, t, dt, dt_in):
         mj.qvel[idx[v, I_STEER_DOF + c]] = delta_rate
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _speed_driver(b, v, t, dt, dt_in, first, vx, speed):
     """Feed-forward + PID on the speed error -> total drive and brake torque (N m) within their limits.
 
@@ -349,7 +351,7 @@ def _speed_driver(b, v, t, dt, dt_in, first, vx, speed):
     return t_drive, t_brake, f_drag, vx_t
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _corner(mj, b, v, c, t, dt, dt_in, t_drive, t_brake, record, row):
     """One tire: normal load, slips, brush forces applied at the contact patch, and the wheel's spin torque.
 
@@ -454,7 +456,7 @@ def _corner(mj, b, v, c, t, dt, dt_in, t_drive, t_brake, record, row):
     return fwx_w, fwy_w, fz, td, tb
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _anti_roll_bars(mj, b, v):
     """Bar force -k_bar (q_left - q_right) on each axle's two slides (rates already along the slides)."""
     idx = b.idx
@@ -467,7 +469,7 @@ def _anti_roll_bars(mj, b, v):
         mj.qfrc[idx[v, I_SUSP_DOF + 2 * axle + 1]] = -f_bar
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _drag(mj, b, v, f_drag, vwx, vwy, speed):
     """Aerodynamic drag at the CG (chassis frame origin), moved to the chassis CoM."""
     if speed <= 1e-9:
@@ -486,7 +488,7 @@ def _drag(mj, b, v, f_drag, vwx, vwy, speed):
     xf[cb, 5] = ox * fdy - oy * fdx
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _record_state(mj, b, v, row, t, swa, psi, vx, vy, r, vx_t, t_drive, t_brake, fx_sum, fy_sum):
     """The 40 Hz sample of vehicle ``v`` at ``t`` (the tires' columns are written by ``_corner``).
 
@@ -523,7 +525,7 @@ def _record_state(mj, b, v, row, t, swa, psi, vx, vy, r, vx_t, t_drive, t_brake,
     b.vs[v, S_W2] = mj.qvel[fd + 5]
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _record_accelerometer(mj, b, v, row):
     """ax, ay of an accelerometer fixed at the sprung mass's CoM, after ``mj_step2`` (qacc of the sample).
 
@@ -555,7 +557,7 @@ def _record_accelerometer(mj, b, v, row):
     b.out[v, row, C_AY] = -sps * apx + cps * apy
 
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _vehicle_step(mj, b, v, step, t, dt, dt_in, record, row):
     """Forces, torques and controls of vehicle ``v`` for one step; returns whether it recorded ``row``."""
     vp, vs = b.vp, b.vs
@@ -599,7 +601,7 @@ def _vehicle_step(mj, b, v, step, t, dt, dt_in, record, row):
     return record
 
 
-@numba.njit(cache=True, fastmath=False)
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
 def run(mp, dp, n_steps, k_sample, dt, dt_in, mj, b):
     """Advance every vehicle ``n_steps`` physics steps of ``dt`` s; record every ``k_sample`` steps.
 
