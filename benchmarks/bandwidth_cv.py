@@ -7,7 +7,6 @@ Run after `velheal demo` (reads out/demo/stores/base) or pass the store path. Wr
 import sys
 from pathlib import Path
 
-
 from velheal.estimator import ReferenceStore
 from velheal.estimator.validation import cross_validate
 

@@ -78,21 +78,20 @@ def test_schema_mismatch_names_the_missing_columns(store):
 
 
 def test_store_never_unpickles(store, tmp_path, monkeypatch):
-    """Writing and loading a store (with a pickle planted in its folder) never calls the unpickler."""
+    """Writing and loading a store never calls the unpickler; a pickle planted in its folder is refused as a
+    corrupt store, not opened."""
     import pickle
 
     path = store.write(tmp_path / "ref")
     assert not any(p.suffix in (".pkl", ".pickle") for p in path.iterdir())
-    (path / "planted.pkl").write_bytes(pickle.dumps({"x": 1}))
 
     def refuse(*args, **kwargs):
         raise AssertionError("the store unpickled something")
 
-    for name in ("load", "loads"):
+    for name in ("load", "loads", "Unpickler"):
         monkeypatch.setattr(pickle, name, refuse)
-    monkeypatch.setattr(pickle, "Unpickler", refuse)
     monkeypatch.setattr(pd, "read_pickle", refuse)
-    loaded = ReferenceStore.load(path)
-    pd.testing.assert_frame_equal(loaded.table, store.table)
-
-
+    pd.testing.assert_frame_equal(ReferenceStore.load(path).table, store.table)
+    (path / "planted.pkl").write_bytes(b"\x80\x04K\x01.")  # pickle.dumps(1), written by hand
+    with pytest.raises(StoreError, match="planted.pkl"):
+        ReferenceStore.load(path)
