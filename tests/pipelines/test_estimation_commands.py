@@ -191,3 +191,30 @@ def test_kf_needs_no_store_and_tracks_a_gentle_test(world, tmp_path):
     f = pd.read_parquet(out)
     vx = pd.read_parquet(logs[1])["vx"].to_numpy()
     assert np.sqrt(np.mean((f["estimate"].to_numpy() - vx) ** 2)) < 0.2
+
+
+def test_estimate_and_compare_summarise_invalid_samples(world, tmp_path, monkeypatch, capsys):
+    """A failing estimate is flagged in the file (valid false, its reason) and counted at the end of the run."""
+    import velheal.estimator.core as core
+
+    _, store, logs = world
+    real, calls = core.nw_tree_step, []
+
+    def failing(*args):
+        calls.append(1)
+        if len(calls) % 50 == 0:
+            raise ZeroDivisionError("planted")
+        return real(*args)
+
+    monkeypatch.setattr(core, "nw_tree_step", failing)
+    out = tmp_path / "est.parquet"
+    assert main(["estimate", str(logs[0]), "--reference", str(store), "--target", "vy", "--method", "nw",
+                 "--out", str(out)]) == 0
+    f = pd.read_parquet(out)
+    bad = f[~f["valid"]]
+    assert len(bad) > 0 and (bad["reason"] == "ZeroDivisionError: planted").all() and (f["reason"][f["valid"]] == "").all()
+    assert f"{len(bad)} of {len(f)} samples invalid: ZeroDivisionError: planted ({len(bad)})" in capsys.readouterr().err
+    assert main(["compare", str(logs[0]), "--reference", str(store), "--method", "nw", "--method", "kf",
+                 "--target", "vy", "--out", str(tmp_path / "cmp"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "__nw__" in err and "samples invalid: ZeroDivisionError: planted" in err and "__kf__" not in err
