@@ -88,9 +88,8 @@ def test_store_never_unpickles(store, tmp_path, monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("the store unpickled something")
 
-    for name in ("load", "loads"):
+    for name in ("load", "loads", "Unpickler"):
         monkeypatch.setattr(pickle, name, refuse)
-    monkeypatch.setattr(pickle, "Unpickler", refuse)
     monkeypatch.setattr(pd, "read_pickle", refuse)
     pd.testing.assert_frame_equal(ReferenceStore.load(path).table, store.table)
     (path / "planted.pkl").write_bytes(b"\x80\x04K\x01.")
