@@ -9,12 +9,12 @@ from __future__ import annotations
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 
+from velheal.healing.executor import process_pool
 from velheal.models.logio import load_vehicle, preset_names
 from velheal.models.planar import simulate_planar
 from velheal.sim import maneuvers as M
@@ -64,13 +64,13 @@ def main() -> None:
     ref = 10.0 / (time.perf_counter() - t)
 
     n_jobs = 8
-    with ProcessPoolExecutor(2) as pool:
+    with process_pool(2) as pool:
         list(pool.map(_batch_job, range(2)))  # warm the workers
         t = time.perf_counter()
         veh_s = sum(pool.map(_batch_job, range(n_jobs)))
         wall_agg = time.perf_counter() - t
     aggregate = veh_s / wall_agg
-    with ProcessPoolExecutor(2) as pool:
+    with process_pool(2) as pool:
         list(pool.map(_library_job, range(12)))  # warm: kernels loaded, models compiled per vehicle
         t = time.perf_counter()
         lib_s = sum(pool.map(_library_job, range(24)))

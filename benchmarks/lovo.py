@@ -20,7 +20,6 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -29,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pandas as pd
 
 from velheal.estimator import KernelEstimator, ReferenceStore, evaluate
+from velheal.healing.executor import process_pool
 from velheal.healing.library import LibrarySpec, library_runs
 from velheal.healing.reduction import ReductionSettings
 from velheal.healing.reference import reduce_rows, rows_of_frame, vehicle_constants
@@ -73,7 +73,7 @@ def simulate_library(workers: int, cache: Path | None) -> pd.DataFrame:
     n = len(library_runs(LibrarySpec()))
     batches = [list(range(i, min(i + BATCH, n))) for i in range(0, n, BATCH)]
     if workers > 1:
-        with ProcessPoolExecutor(workers) as pool:
+        with process_pool(workers) as pool:
             chunks = list(pool.map(_simulate_batch, batches))
     else:
         chunks = [_simulate_batch(b) for b in batches]
@@ -215,7 +215,7 @@ def main(argv=None) -> None:
         jobs.append((key, reduced, len(others), _tests_of(lib, runs, key), args.variants))
         print(f"{key}: store {len(others)} -> {len(reduced)} rows, {len(jobs[-1][3])} test logs", flush=True)
     if args.workers > 1:
-        with ProcessPoolExecutor(args.workers) as pool:
+        with process_pool(args.workers) as pool:
             results = list(pool.map(_job, jobs))
     else:
         results = [_job(j) for j in jobs]

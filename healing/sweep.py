@@ -307,22 +307,6 @@ def _sweep_outputs(out: Path) -> list[Path]:
     return files
 
 
-def check_folder(out: Path, settings: Mapping[str, Any], force: bool = False) -> None:
-    """:func:`prepare_folder`'s refusals without its writes (so a refused sweep touches nothing)."""
-    record = out / SETTINGS_FILE
-    if force or not out.is_dir():
-        return
-    if record.exists() or _sweep_outputs(out):
-        try:
-            old = json.loads(record.read_text(encoding="utf-8")) if record.exists() else None
-        except (OSError, UnicodeDecodeError, ValueError):
-            old = None
-        if old is None or not isinstance(old, dict) or \
-                {k: old.get(k) for k in ("settings", "n_runs", "runs_sha256")} != \
-                {k: settings[k] for k in ("settings", "n_runs", "runs_sha256")}:
-            prepare_folder(out, settings, force=False)  # raises the precise refusal
-
-
 def prepare_folder(out: Path, settings: Mapping[str, Any], force: bool = False) -> None:
     """Check (and record) which settings made ``out``: the same settings resume it; other settings, or sweep
     outputs without a record, are refused (:class:`SweepFolderError`) unless ``force``, which deletes the
@@ -433,12 +417,11 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
     from .executor import open_executor, run_all
 
     out = Path(out_dir)
-    runs = list(grid(spec) if runs is None else runs)
-    settings = sweep_settings(spec, runs)
-    check_folder(out, settings, force)
-    vehicle, driver = spec.resolved_vehicle(), spec.driver()
     errors: list[str] = []
-    with open_executor(workers, scheduler) as ex:
+    with open_executor(workers, scheduler) as ex:  # a scheduler is reached (or refused) first
+        runs = list(grid(spec) if runs is None else runs)
+        settings = sweep_settings(spec, runs)
+        vehicle, driver = spec.resolved_vehicle(), spec.driver()
         prepare_folder(out, settings, force)
         payloads = []
         for batch in batches(runs, spec.batch_size):

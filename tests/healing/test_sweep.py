@@ -166,3 +166,74 @@ def test_simulate_batch_writes_only_the_requested_outputs(tmp_path):
                              [runs[1].id])
     assert written == [runs[1].id]
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"{runs[1].id}.parquet", f"{runs[1].id}.vehicle.toml"]
+
+
+# --- the folder's settings record and run verification -------------------------------------------------------
+
+def _copy(src: Path, dst: Path) -> Path:
+    dst.mkdir()
+    for p in src.iterdir():
+        (dst / p.name).write_bytes(p.read_bytes())
+    return dst
+
+
+def test_a_sweep_folder_records_its_settings_and_the_version(small_sweep):
+    import json
+
+    from velheal import __version__
+
+    out, _ = small_sweep
+    record = json.loads((out / "sweep.json").read_text())
+    assert record["velheal_version"] == __version__
+    assert record["settings"]["drivetrain"] == "rwd" and record["settings"]["traction_control"] is False
+    assert record["n_runs"] == len(grid(SMALL)) and len(record["settings"]["vehicle_sidecar_sha256"]) == 64
+
+
+def test_a_rerun_with_other_settings_is_refused_and_touches_nothing(small_sweep, tmp_path, capsys):
+    from velheal.healing.sweep import SweepFolderError
+    from velheal.pipelines.cli import main
+
+    out, _ = small_sweep
+    copy = _copy(out, tmp_path / "s")
+    before = _hashes(copy)
+    with pytest.raises(SweepFolderError, match="traction_control"):
+        run_sweep(dataclasses.replace(SMALL, traction_control=True), copy, workers=1, progress=False)
+    assert main(["sweep", "--out", str(copy), "--drivetrain", "awd", "--traction-control", "--quiet"]) == 2
+    assert "other settings" in capsys.readouterr().err
+    assert _hashes(copy) == before
+
+
+def test_force_starts_a_folder_over_with_the_new_settings(small_sweep, tmp_path):
+    import json
+
+    out, _ = small_sweep
+    copy = _copy(out, tmp_path / "s")
+    (copy / "notes.txt").write_text("mine")
+    other = dataclasses.replace(SMALL, traction_control=True, batch_size=1)
+    one = [r for r in grid(other) if r.maneuver == FLICK][:1]
+    table = run_sweep(other, copy, workers=1, progress=False, runs=one, force=True)
+    assert sorted(p.name for p in copy.iterdir()) == sorted(
+        [f"{one[0].id}.parquet", f"{one[0].id}.vehicle.toml", "runs.csv", "sweep.json", "notes.txt"])
+    assert json.loads((copy / "sweep.json").read_text())["settings"]["traction_control"] is True
+    assert table["traction_control"].tolist() == [True]
+
+
+def test_a_damaged_run_is_redone_and_the_folder_ends_as_an_uninterrupted_sweep(small_sweep, tmp_path):
+    out, _ = small_sweep
+    reference = _hashes(out)
+    copy = _copy(out, tmp_path / "s")
+    truncated = copy / "flick_v080_mu0.4_l0.parquet"
+    truncated.write_bytes(truncated.read_bytes()[: truncated.stat().st_size // 2])
+    (copy / "ait_a3_mu0.8_l0.vehicle.toml").write_text("[test\nstatus = ")  # garbage TOML
+    run_sweep(SMALL, copy, workers=1, progress=False)
+    assert _hashes(copy) == reference
+
+
+def test_sweep_outputs_without_a_settings_record_are_refused(small_sweep, tmp_path):
+    from velheal.healing.sweep import SweepFolderError
+
+    out, _ = small_sweep
+    copy = _copy(out, tmp_path / "s")
+    (copy / "sweep.json").unlink()
+    with pytest.raises(SweepFolderError, match="no sweep.json"):
+        run_sweep(SMALL, copy, workers=1, progress=False)

@@ -1,0 +1,64 @@
+"""Where sweep batches run: the one local process-pool policy, and an unreachable Dask scheduler."""
+
+import os
+import subprocess
+import sys
+import time
+
+from velheal.pipelines.cli import main
+
+POOL_SCRIPT = """
+import os, time
+from velheal.healing.executor import process_pool
+
+
+def slow_pid():
+    time.sleep(0.5)
+    return os.getpid()
+
+
+if __name__ == "__main__":
+    with process_pool(2) as pool:
+        pids = set()
+        while len(pids) < 2:
+            pids |= {f.result() for f in [pool.submit(slow_pid) for _ in range(4)]}
+        print(" ".join(map(str, sorted(pids))), flush=True)
+        time.sleep(600)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            return not any(line.startswith("State:") and "Z" in line.split()[1] for line in fh)
+    except FileNotFoundError:
+        return False
+
+
+def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
+    script = tmp_path / "pool.py"
+    script.write_text(POOL_SCRIPT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        pids = [int(p) for p in parent.stdout.readline().split()]
+        assert len(pids) == 2 and all(_alive(p) for p in pids)
+    finally:
+        parent.kill()  # SIGKILL: no clean-up code of the parent runs
+        parent.wait()
+    deadline = time.monotonic() + 10.0
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [p for p in pids if _alive(p)]
+    for p in left:
+        os.kill(p, 9)
+    assert left == []
+
+
+def test_an_unreachable_scheduler_fails_in_seconds_with_one_line_and_leaves_nothing(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    started = time.monotonic()
+    assert main(["sweep", "--out", str(out), "--scheduler", "tcp://127.0.0.1:9", "--quiet"]) == 1
+    assert time.monotonic() - started < 10.0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "tcp://127.0.0.1:9" in err[0] and "cannot connect" in err[0]
+    assert not out.exists()
