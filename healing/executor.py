@@ -27,7 +27,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
-CONNECT_TIMEOUT_S = 4.0
+CONNECT_TIMEOUT_S = 3.0  # a reachable scheduler answers in well under a second; the whole command stays < 10 s
 
 
 class SchedulerError(RuntimeError):
