@@ -19,7 +19,6 @@ import argparse
 import math
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -27,6 +26,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 import pandas as pd
 
 from velheal.estimator import KernelEstimator, ReferenceStore, evaluate
+from velheal.healing.executor import process_pool
 from velheal.healing.library import LibrarySpec, library_runs
 from velheal.healing.reduction import ReductionSettings
 from velheal.healing.constants import vehicle_constants
@@ -72,7 +72,7 @@ def simulate_library(workers: int, cache: Path | None) -> pd.DataFrame:
     n = len(library_runs(LibrarySpec()))
     batches = [list(range(i, min(i + BATCH, n))) for i in range(0, n, BATCH)]
     if workers > 1:
-        with ProcessPoolExecutor(workers) as pool:
+        with process_pool(workers) as pool:
             chunks = list(pool.map(_simulate_batch, batches))
     else:
         chunks = [_simulate_batch(b) for b in batches]
@@ -214,7 +214,7 @@ def main(argv=None) -> None:
         jobs.append((key, reduced, len(others), _tests_of(lib, runs, key), args.variants))
         print(f"{key}: store {len(others)} -> {len(reduced)} rows, {len(jobs[-1][3])} test logs", flush=True)
     if args.workers > 1:
-        with ProcessPoolExecutor(args.workers) as pool:
+        with process_pool(args.workers) as pool:
             results = list(pool.map(_job, jobs))
     else:
         results = [_job(j) for j in jobs]
