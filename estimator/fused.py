@@ -17,7 +17,9 @@ Scalar corrections, each a pseudo-measurement with its own variance (extended Ka
 * bicycle (u >= ``u_min_mps``): the lateral acceleration the linear tires give,
   a_y = [C_f (delta - (vy + a r)/vx) + C_r (b r - vy)/vx] / m (eq. 4.3-4.4), against the measured a_y, with a
   standard deviation that grows with |a_y| (the tires leave their linear range), gated like the wheels; below
-  ``u_min_mps`` vy = b r (zero rear slip).
+  ``u_min_mps`` vy = b r (zero rear slip). A gate that has refused ``gate_reset_steps`` corrections in a row lets
+  the next one through with the velocities' variance raised (for the bicycle only below
+  ``gate_reset_ay_mps2``, where the linear tires hold on any road): a wrong state cannot lock out its own cure.
 * kernel: the NW or GPR vy on the reference store, fed the filter's own vx (as its speed u) and previous vy. Its
   standard deviation: ``kernel_floor_mps`` (the simulator-to-car mismatch the neighbours cannot see) plus, for NW,
   ``kernel_count_mps / sqrt(n_ellipsoid)`` (a thin neighbourhood), for GPR its own predictive one, times
@@ -66,16 +68,20 @@ class FusedNoise:
     wheel_slip_per_mps2: float = 0.02  # + this x |a_x| x vx: slip of a driven or braked wheel
     wheel_accel_margin_mps2: float = 6.0  # |wheel acceleration - a_x| beyond this: the wheel slips
     gate_sigmas: float = 4.0  # innovation gate of the wheel and bicycle corrections
+    gate_reset_steps: int = 20  # after this many refusals in a row the next correction is taken ungated
+    gate_reset_ay_mps2: float = 1.0  # the bicycle's reset only below this |a_y| (where the linear tires hold)
     bicycle_ay_mps2: float = 0.015  # linear-tire a_y error at small a_y
     bicycle_ay_growth: float = 0.1  # + this x |a_y| (share of the measured a_y the linear tires get wrong)
     u_min_mps: float = 3.0  # below it the bicycle model is replaced by vy = b r
     kinematic_vy_mps: float = 0.1  # error of vy = b r at low speed
-    kernel_floor_mps: float = 0.03
-    kernel_count_mps: float = 1.0  # NW: + this / sqrt(n_ellipsoid)
+    kernel_floor_mps: float = 0.015
+    kernel_count_mps: float = 0.25  # NW: + this / sqrt(n_ellipsoid)
     kernel_extrapolation_factor: float = 2.0
-    interval_scale: float = 6.59  # reported 95 % half-width = this x 1.96 sigma (fitted for coverage; gain unchanged)
+    interval_scale: float = 7.54  # reported 95 % half-width = this x 1.96 sigma (fitted for coverage; gain unchanged)
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.gate_reset_steps, int) and self.gate_reset_steps >= 1):
+            raise ValueError(f"FusedNoise: gate_reset_steps must be an integer >= 1, got {self.gate_reset_steps!r}")
         for f in fields(self):
             v = getattr(self, f.name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -186,6 +192,7 @@ class FusedFilter:
         self._imu = (0.0, 0.0, 0.0)
         self._wheels: list[float] | None = None
         self.rejected = 0  # wheel and bicycle corrections refused by the gates (counted, shown by the caller)
+        self._refused = {"wheels": 0, "bicycle": 0}  # refusals in a row
 
     # --- prediction ---------------------------------------------------------------------------------------
 
@@ -206,9 +213,20 @@ class FusedFilter:
 
     # --- corrections --------------------------------------------------------------------------------------
 
-    def update(self, h: np.ndarray, innovation: float, variance: float, gate: float | None = None) -> bool:
-        """Scalar EKF update with row ``h`` (shape (5,)); refused (False) when |innovation| exceeds ``gate`` sigmas."""
+    def update(self, h: np.ndarray, innovation: float, variance: float, gate: float | None = None,
+               channel: str | None = None, may_reset: bool = True) -> bool:
+        """Scalar EKF update with row ``h`` (shape (5,)); refused (False) when |innovation| exceeds ``gate`` sigmas.
+
+        A gated ``channel`` refused ``gate_reset_steps`` times in a row is taken ungated once, the velocities'
+        variance first raised by ``p0_v_mps**2`` (the state is suspect): a wrong state must not lock out the very
+        correction that would bring it back."""
+        if channel is not None and may_reset and self._refused[channel] >= self.noise.gate_reset_steps:
+            gate = None
+            self.P[0, 0] += self.noise.p0_v_mps ** 2
+            self.P[1, 1] += self.noise.p0_v_mps ** 2
         ok = _update(self.x, self.P, h, float(innovation), float(variance), -1.0 if gate is None else float(gate))
+        if channel is not None:
+            self._refused[channel] = 0 if ok else self._refused[channel] + 1
         if not ok:
             self.rejected += 1
         return ok
@@ -241,7 +259,7 @@ class FusedFilter:
         else:
             z = sum(ok) / len(ok)
         sigma = n.wheel_mps + n.wheel_slip_per_mps2 * abs(ax_m) * abs(vx)
-        return self.update(self._h_vx, z - vx, sigma * sigma, n.gate_sigmas)
+        return self.update(self._h_vx, z - vx, sigma * sigma, n.gate_sigmas, "wheels")
 
     def update_bicycle(self, delta: float, ay_m: float, r_m: float) -> bool:
         """The linear tires' lateral acceleration against the measured one (u >= u_min), else vy = b r."""
@@ -260,7 +278,8 @@ class FusedFilter:
         h[1] = -(c_f + c_r) / (m * vx)
         h[4] = (c_f * a - c_r * b) / (m * vx)
         sigma = n.bicycle_ay_mps2 + n.bicycle_ay_growth * abs(ay_m)
-        return self.update(h, ay_m - pred, sigma * sigma, n.gate_sigmas)
+        return self.update(h, ay_m - pred, sigma * sigma, n.gate_sigmas, "bicycle",
+                           may_reset=abs(ay_m) < n.gate_reset_ay_mps2)
 
     def update_vy(self, value: float, sigma: float) -> bool:
         """A direct pseudo-measurement of vy (the kernel estimate) with standard deviation ``sigma``."""

@@ -3,7 +3,8 @@
 Leave-vehicles-out: a reference store is built from the base maneuver library of four Table 6.1 vehicles and
 healed with the harsh-maneuver sweep of one of them (as `velheal demo` heals with the Equinox); the fit runs are
 the other two vehicles' library maneuvers (another seed, so other speeds and levels) and a few of their harsh
-flicks, with automotive-grade sensor noise. No shipped or real log is read. Coordinate descent over a
+flicks, with automotive-grade sensor noise, each simulated with its axles' cornering stiffness off the nominal
+value the filter's bicycle model uses by a random factor in 0.7-1.3 (the parameter error of a real car). No shipped or real log is read. Coordinate descent over a
 few settings on a log grid, objective: mean vy RMSE + mean vx RMSE over the runs; then ``interval_scale``, the
 factor on the reported half-widths that puts 95 % of the fit samples' vy inside (estimates unchanged).
 
@@ -32,16 +33,13 @@ from velheal.sim.simulator import Road, Run, StopConditions, simulate
 
 STORE_VEHICLES = ("d_class", "chevrolet_equinox", "e_class", "c_class_hatchback")
 FIT_VEHICLES = ("c_class", "cadillac_escalade")
+STIFFNESS_ERROR = 0.3  # each simulated axle's cornering stiffness is the nominal one x U(0.7, 1.3)
 SWEEP_VEHICLE = "chevrolet_equinox"  # a store vehicle: its manifold heals the store as in `velheal demo`
 SEARCH = {
-    "bicycle_ay_mps2": (0.015, 0.025, 0.05, 0.1, 0.2, 0.4),
-    "bicycle_ay_growth": (0.05, 0.1, 0.25, 0.5, 1.0, 2.0),
-    "kernel_floor_mps": (0.03, 0.06, 0.1, 0.2, 0.4, 0.8),
-    "kernel_count_mps": (0.0, 0.25, 0.5, 1.0, 2.0),
-    "q_v_mps": (0.001, 0.002, 0.003, 0.006, 0.01, 0.02),
-    "q_bias_a_mps2_rts": (0.003, 0.01, 0.03),
-    "wheel_slip_per_mps2": (0.0025, 0.005, 0.01, 0.02),
-    "gate_sigmas": (3.0, 4.0, 6.0),
+    "bicycle_ay_mps2": (0.015, 0.05, 0.15, 0.5),
+    "bicycle_ay_growth": (0.1, 0.2, 0.4, 0.8, 1.6),
+    "kernel_floor_mps": (0.015, 0.03, 0.06, 0.12, 0.25),
+    "kernel_count_mps": (0.0, 0.25, 0.5, 1.0),
 }
 
 
@@ -54,14 +52,24 @@ def fit_runs(seed: int = 11, every: int = 4) -> list[tuple]:
         v = load_vehicle(key)
         runs += [Run(v, r.build(), Road.uniform(r.mu), StopConditions(), name=f"{key}_{r.id}") for r in grid(spec)
                  if r.maneuver == "flick"]
+    rng = np.random.default_rng(seed)
+    nominal = {}
+    perturbed = []
+    for run in runs:  # the simulated car's tires differ from the filter's model, as a real car's do
+        kf, kr = rng.uniform(1.0 - STIFFNESS_ERROR, 1.0 + STIFFNESS_ERROR, size=2)
+        v = run.vehicle
+        car = replace(v, c_alpha_front_n_per_rad=v.c_alpha_front_n_per_rad * kf,
+                      c_alpha_rear_n_per_rad=v.c_alpha_rear_n_per_rad * kr)
+        nominal[run.name] = v
+        perturbed.append(replace(run, vehicle=car))
     noise = SensorNoise()
     out = []
-    for res in simulate(runs):
+    for res in simulate(perturbed):
         if res.failed or len(res.frame) < 40:
             continue
         f = apply_sensor_noise(res.frame, noise, noise_seed(res.run.name, seed),
                                wheel_radius_m=res.run.vehicle.wheel_radius_m)
-        out.append((res.run.name, f, res.run.vehicle))
+        out.append((res.run.name, f, nominal[res.run.name]))
     return out
 
 
@@ -138,7 +146,8 @@ def main() -> None:
     print("final", noise.describe(), best, flush=True)
     lines = ["# Fused estimator noise settings, fitted on simulator data (tools/fit_fused_noise.py)", "",
              f"Store: base library of {', '.join(STORE_VEHICLES)}, healed with the {SWEEP_VEHICLE} sweep; fit runs: {len(runs)} noisy simulator runs of "
-             f"{', '.join(FIT_VEHICLES)} (library maneuvers, seed 11, every 4th; flicks at 50/80 kph, mu 0.6/0.9).",
+             f"{', '.join(FIT_VEHICLES)} (library maneuvers, seed 11, every 4th; flicks at 50/80 kph, mu 0.6/0.9), "
+             f"axle stiffness x U({1 - STIFFNESS_ERROR:g}, {1 + STIFFNESS_ERROR:g}) against the filter's model.",
              "No shipped or real log is read.", "", "Fitted settings:", "", "```",
              *[f"{k} = {v!r}" for k, v in asdict(noise).items()], "```", "",
              f"Fit-set figures: vy RMSE {best['vy']:.4f} m/s, vx RMSE {best['vx']:.4f} m/s, vy 95 % coverage "

@@ -185,3 +185,19 @@ def test_fused_vy_beats_kernel_alone_on_held_out_vehicle(fused, held_out_logs, s
         assert e_f <= e_k * 1.05
         covered = ((f["lower"] <= df["vy"]) & (df["vy"] <= f["upper"])).mean()
         assert covered > 0.8
+
+
+def test_a_wrong_state_does_not_lock_out_the_bicycle_correction():
+    """Straight running with vy wrong by 1 m/s and a confident covariance: the gate refuses the bicycle correction
+    at first, but a run of refusals lets it through and vy comes back (it stayed wrong before the gate reset)."""
+    filt = FusedFilter(VEHICLE, FusedNoise(), axle_stiffness_n_per_rad=(9e4, 1e5))
+    R = VEHICLE.wheel_radius_m
+    filt.start([20.0 / R] * 4, 0.0, 0.0)
+    filt.x[1] = 1.0
+    filt.P[1, 1] = 1e-6
+    for _ in range(80):  # 2 s
+        filt.predict(0.0, 0.0, 0.0)
+        filt.update_wheels([20.0 / R] * 4, 0.0, 0.0, 0.0)
+        filt.update_bicycle(0.0, 0.0, 0.0)
+    assert filt.rejected >= FusedNoise().gate_reset_steps
+    assert abs(filt.x[1]) < 0.05
