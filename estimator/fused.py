@@ -315,6 +315,8 @@ class FusedEstimator:
     def fit(self, store: ReferenceStore) -> FusedEstimator:
         """Fit the kernel vy estimator; its speed feature u is the filter's vx (``speed='log'`` fed by us)."""
         self.kernel_ = KernelEstimator("vy", self.kernel, self.config, speed="log", **self.kernel_overrides).fit(store)
+        _predict(np.zeros(5), np.eye(5), np.zeros(5), 0.0, 0.0, 0.0, DT_S)  # compile here, not in the timed loop
+        _update(np.zeros(5), np.eye(5), np.ones(5), 0.0, 1.0, -1.0)
         self._fitted = True
         return self
 
