@@ -5,6 +5,7 @@ Stands alone: depends on no other velheal package. See :class:`KernelEstimator` 
 
 from .core import EstimatorSettings, EstimatorStream, KernelEstimator, StepResult, preset
 from .features import FEATURE_SETS, FeatureSet, VehicleConstants, compute_features, get_feature_set
+from .fused import FusedEstimator, FusedNoise
 from .gpr import GPRSettings
 from .metrics import evaluate
 from .nw import NWSettings
@@ -16,6 +17,8 @@ __all__ = [
     "EstimatorSettings",
     "EstimatorStream",
     "FeatureSet",
+    "FusedEstimator",
+    "FusedNoise",
     "GPRSettings",
     "KernelEstimator",
     "NWSettings",

@@ -25,9 +25,9 @@ Scalar corrections, each a pseudo-measurement with its own variance (extended Ka
   ``kernel_count_mps / sqrt(n_ellipsoid)`` (a thin neighbourhood), for GPR its own predictive one, times
   ``kernel_extrapolation_factor`` outside the store's bounds.
 
-The 95 % interval of each target is +-1.96 sigma of the state covariance times ``interval_scale``. A sample with a missing or non-finite
-channel is flagged ``valid=False``: the filter predicts through it with the last good IMU sample and recovers.
-The noise settings (:class:`FusedNoise` defaults) were fitted once on simulator data, never on a log being
+The 95 % interval of each target is +-1.96 sigma of the state covariance times ``interval_scale``. A sample with
+a missing or non-finite channel is flagged ``valid=False``: the filter predicts through it with the last good IMU
+sample and recovers. The noise settings (:class:`FusedNoise` defaults) were fitted once on simulator data, never on a log being
 estimated (``tools/fit_fused_noise.py``).
 """
 

@@ -61,7 +61,8 @@ def methods_overlay(test, curves: list[tuple[str, pd.DataFrame]], target: str, p
         ax.plot(t, truth, "k", lw=1.6, label="ground truth")
     for label, frame in curves:
         ax.plot(frame["t"], frame["estimate"], lw=1.3 if label.startswith("fused") else 0.8, label=label)
-    values = np.concatenate([fr["estimate"].to_numpy(float) for _, fr in curves] + ([truth] if truth is not None else []))
+    values = np.concatenate([fr["estimate"].to_numpy(float) for _, fr in curves]
+                            + ([truth] if truth is not None else []))
     values = values[np.isfinite(values)]
     if values.size:
         a, b = np.percentile(values, [0.5, 99.5])

@@ -4,11 +4,12 @@ Leave-vehicles-out: a reference store is built from the base maneuver library of
 healed with the harsh-maneuver sweep of one of them (as `velheal demo` heals with the Equinox); the fit runs are
 the other two vehicles' library maneuvers (another seed, so other speeds and levels) and a few of their harsh
 flicks, with automotive-grade sensor noise, each simulated with its axles' cornering stiffness off the nominal
-value the filter's bicycle model uses by a random factor in 0.7-1.3 (the parameter error of a real car). No shipped or real log is read. Coordinate descent over a
-few settings on a log grid, objective: mean vy RMSE + mean vx RMSE over the runs; then ``interval_scale``, the
+value the filter's bicycle model uses by a random factor in 0.7-1.3 (the parameter error of a real car). No
+shipped or real log is read. Coordinate descent over a few settings on a log grid, objective: mean vy RMSE + mean vx RMSE over the runs; then ``interval_scale``, the
 factor on the reported half-widths that puts 95 % of the fit samples' vy inside (estimates unchanged).
 
-    .venv/bin/python tools/fit_fused_noise.py --store-dir /work/stores/fused_fit --out benchmarks/results/fused_noise_fit.md
+    .venv/bin/python tools/fit_fused_noise.py --store-dir /work/stores/fused_fit \
+        --out benchmarks/results/fused_noise_fit.md
 """
 
 from __future__ import annotations
@@ -145,7 +146,8 @@ def main() -> None:
     best = evaluate(noise)
     print("final", noise.describe(), best, flush=True)
     lines = ["# Fused estimator noise settings, fitted on simulator data (tools/fit_fused_noise.py)", "",
-             f"Store: base library of {', '.join(STORE_VEHICLES)}, healed with the {SWEEP_VEHICLE} sweep; fit runs: {len(runs)} noisy simulator runs of "
+             f"Store: base library of {', '.join(STORE_VEHICLES)}, healed with the {SWEEP_VEHICLE} sweep; fit runs: "
+             f"{len(runs)} noisy simulator runs of "
              f"{', '.join(FIT_VEHICLES)} (library maneuvers, seed 11, every 4th; flicks at 50/80 kph, mu 0.6/0.9), "
              f"axle stiffness x U({1 - STIFFNESS_ERROR:g}, {1 + STIFFNESS_ERROR:g}) against the filter's model.",
              "No shipped or real log is read.", "", "Fitted settings:", "", "```",
