@@ -13,6 +13,7 @@ from .core import (
     write_settings,
 )
 from .features import FEATURE_SETS, FeatureSet, VehicleConstants, compute_features, get_feature_set
+from .fused import FusedEstimator, FusedNoise
 from .gpr import GPRSettings
 from .metrics import evaluate
 from .nw import NWSettings
@@ -24,6 +25,8 @@ __all__ = [
     "EstimatorSettings",
     "EstimatorStream",
     "FeatureSet",
+    "FusedEstimator",
+    "FusedNoise",
     "GPRSettings",
     "KernelEstimator",
     "NWSettings",
