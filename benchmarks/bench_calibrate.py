@@ -34,7 +34,8 @@ wall = time.perf_counter() - t0
 lines = [
     "# Calibration speed (`benchmarks/bench_calibrate.py`)",
     "",
-    f"log: {test.name} ({duration:.1f} s at 40 Hz, {test.vehicle.name}), {len(CANDIDATES)} candidates, "
+    f"log: {test.name} ({duration:.1f} s at 40 Hz, {test.vehicle.name}), {len(cal.parameters)} candidates "
+    f"(of {len(CANDIDATES)} in the registry; the others are keys this Vehicle does not have yet), "
     f"fitted: {', '.join(cal.fitted) or 'nothing'}",
     f"one replay of the log: {replay_s:.3f} s",
     f"calibration: {wall:.1f} s wall, {cal.n_replays} replays ({wall / replay_s:.0f} replay-times; "
