@@ -10,14 +10,15 @@ Steps (``calibrate``):
 1. coarse start: a small grid of common cornering-stiffness scales (and frictions between the friction the
    log proves and the prior) replayed as one batch; the best point is kept only if it clearly beats the prior;
 2. identifiability: the finite-difference Jacobian of the scaled residuals (the perturbed parameter sets are
-   parallel vehicles of one batched model) gives the Fisher information; candidates are dropped one by one,
-   worst first, until every kept parameter's standard deviation is below its ``resolution``. Friction also has
-   to be near the limit: the log must use at least ``NEAR_LIMIT`` of the fitted friction;
+   parallel vehicles of one batched model) gives the Fisher information; candidates are taken in the
+   registry's order of priority and kept while every kept parameter's standard deviation stays below its
+   ``resolution`` (forward selection), the reason recorded for each one left out;
 3. ``scipy.optimize.least_squares`` (bounded, trust region) on the kept parameters, with the batched Jacobian;
 4. at the fit the Fisher information is evaluated again with each channel's variance set from its residual
    and its correlation time (model error counts as noise), which gives the reported sigmas; a parameter whose
-   sigma then exceeds ``AT_FIT_FACTOR`` times its resolution (or friction the log does not near) is returned to
-   its prior and the rest refitted once.
+   sigma then exceeds ``AT_FIT_FACTOR`` times its resolution, and friction where the log's peak use of the
+   friction circle is below ``NEAR_LIMIT`` of the fitted value, return to their priors and the rest is
+   refitted (at most ``MAX_FITS`` fits). Friction never goes below what the logs prove (its lower bound).
 
 A replay that diverges or ends early is a penalty (``PENALTY`` per missing sample and channel), never a crash.
 Candidates live in ``CANDIDATES``: one line per parameter (a ``[simulator]`` key or sidecar field, its bounds,
@@ -54,7 +55,7 @@ NOISE_FLOOR = {"yaw_rate": 0.006, "ay": 0.12, "ax": 0.12, "omega_fl": 0.15, "ome
 CHANNEL_WEIGHT = {"yaw_rate": 1.0, "ay": 1.0, "ax": 1.0, "omega_fl": 0.5, "omega_fr": 0.5, "omega_rl": 0.5,
                   "omega_rr": 0.5}
 PENALTY = 30.0  # scaled residual of a sample the replay did not reach (diverged or stopped early)
-NEAR_LIMIT = 0.85  # friction counts as identified only where the log uses this share of it
+NEAR_LIMIT = 0.85  # friction counts as identified only where the log uses this share of it (friction_peak_use)
 FRICTION_SMOOTH_S = 0.25  # moving average of the acceleration vector before its peak is taken
 DEFAULT_MU = 1.0  # road friction assumed when neither the log nor the car states one (dry asphalt)
 FRICTION = "mu"
@@ -111,6 +112,7 @@ CANDIDATES: tuple[Candidate, ...] = (
 # At the fit, where model error counts as noise, a parameter must still be known to within this many times its
 # resolution to stay fitted (the sensor-noise test at the start uses the resolution itself).
 AT_FIT_FACTOR = 3.0
+MAX_FITS = 3
 COARSE_STIFFNESS_SCALES = (0.7, 0.85, 1.0, 1.2, 1.45)
 COARSE_GAIN = 0.98  # the coarse start replaces the prior only if it lowers the cost by more than 2 %
 
@@ -190,6 +192,21 @@ def _white_noise(x: np.ndarray) -> float:
     return 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6.0) if len(d2) else 0.0
 
 
+def _smoothed_accel_peak(frame: pd.DataFrame) -> tuple[float, float]:
+    """Peak of the 0.25 s moving average of |(ax, ay)| (m/s^2), and what white noise can add to it."""
+    ax, ay = frame["ax"].to_numpy(float), frame["ay"].to_numpy(float)
+    a = np.hypot(ax, ay)
+    w = max(1, int(round(FRICTION_SMOOTH_S / float(np.median(np.diff(frame["t"].to_numpy(float)))))))
+    smooth = np.convolve(a, np.ones(w) / w, mode="valid") if len(a) >= w else a
+    return float(np.max(smooth)), 3.0 * max(_white_noise(ax), _white_noise(ay)) / math.sqrt(w)
+
+
+def friction_peak_use(frame: pd.DataFrame) -> float:
+    """Peak use of the friction circle, |(ax, ay)| / g smoothed over 0.25 s: how near the log came to the limit
+    (the best estimate, not a bound: it decides whether friction can be identified)."""
+    return _smoothed_accel_peak(frame)[0] / G
+
+
 def friction_lower_bound(frame: pd.DataFrame) -> float:
     """Friction the log proves the road has: the peak of the smoothed |(ax, ay)| / g, less what noise can add.
 
@@ -197,12 +214,8 @@ def friction_lower_bound(frame: pd.DataFrame) -> float:
     of the white noise out; from its peak are subtracted three standard deviations of the noise left after
     averaging and the accelerometer's bias floor, so that noise alone never proves grip.
     """
-    ax, ay = frame["ax"].to_numpy(float), frame["ay"].to_numpy(float)
-    a = np.hypot(ax, ay)
-    w = max(1, int(round(FRICTION_SMOOTH_S / float(np.median(np.diff(frame["t"].to_numpy(float)))))))
-    smooth = np.convolve(a, np.ones(w) / w, mode="valid") if len(a) >= w else a
-    allowance = NOISE_FLOOR["ay"] + 3.0 * max(_white_noise(ax), _white_noise(ay)) / math.sqrt(w)
-    return max(0.0, (float(np.max(smooth)) - allowance) / G)
+    peak, noise = _smoothed_accel_peak(frame)
+    return max(0.0, (peak - NOISE_FLOOR["ay"] - noise) / G)
 
 
 @dataclass
@@ -417,6 +430,7 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
                     driver or DriverSettings(), progress)
     n = len(cands)
     lower_bound = max(friction_lower_bound(f) for f in frames)
+    peak_use = max(friction_peak_use(f) for f in frames)
     i_mu = next((j for j, c in enumerate(cands) if c.key == FRICTION), None)
     res_tol = np.array([c.resolution for c in cands])
     lo = np.array([c.theta_bounds(p)[0] for c, p in zip(cands, priors)])
@@ -498,34 +512,35 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
     prob.say(f"  identifiable at the start: {[keys[k] for k in kept] or 'nothing'}")
     sigmas: dict[int, float] = {}
     theta = np.where(np.isin(np.arange(n), kept), theta0, theta_base)  # what is not fitted keeps its prior
-    if kept:
+    w = None
+    for _ in range(MAX_FITS):
+        if not kept:
+            break
         # 3. least squares on them
         theta = fit(theta, kept)
-        # 4. at that best fit, each channel's variance from its residual (model error counts as noise): the
-        # weights of the Fisher information that decides what stays identified and gives the sigmas
+        # 4. at the fit, each channel's variance from its residual (model error counts as noise); the weights
+        # are those of the first (widest) fit, so that a narrower refit cannot talk itself out of everything
         r1, jac1 = prob.jacobian(theta, kept)
-        w = residual_weights(r1, prob.channel_blocks())
+        if w is None:
+            w = residual_weights(r1, prob.channel_blocks())
         kept2, sigmas, why = _selection(jac1, kept, AT_FIT_FACTOR * res_tol, w, keys)
         if i_mu is not None and i_mu in kept2:
             mu_fit = cands[i_mu].value(priors[i_mu], theta[i_mu])
-            if lower_bound < NEAR_LIMIT * mu_fit:
+            if peak_use < NEAR_LIMIT * mu_fit:
                 kept2.remove(i_mu)
-                why[i_mu] = f"the logs use {lower_bound / mu_fit:.0%} of the friction (< {NEAR_LIMIT:.0%})"
+                why[i_mu] = f"the logs use {peak_use / mu_fit:.0%} of the friction (< {NEAR_LIMIT:.0%})"
+                _, sigmas, _ = _selection(jac1, kept2, np.full(n, np.inf), w, keys)
         reasons.update(why)
-        if kept2 != kept:
-            prob.say(f"  not identifiable at the fit: {[keys[k] for k in kept if k not in kept2]}; "
-                     "those return to their priors, the rest is refitted")
-            theta = np.where(np.isin(np.arange(n), kept2), theta, theta_base)
-            kept = kept2
-            if kept:
-                theta = fit(theta, kept)
-                _, jac2 = prob.jacobian(theta, kept)
-                _, sigmas, _ = _selection(jac2, kept, np.full(n, np.inf), w, keys)
+        if kept2 == kept:
+            break
+        prob.say(f"  not identifiable at the fit: {[keys[k] for k in kept if k not in kept2]}; "
+                 "those return to their priors, the rest is refitted")
+        theta = np.where(np.isin(np.arange(n), kept2), theta, theta_base)
+        kept = kept2
+    else:
+        if kept:
+            notes.append(f"the identifiable set still changed after {MAX_FITS} fits; the last fit is kept")
 
-    if kept and cost(theta) > cost_prior:
-        notes.append("the fit did not beat the prior; the prior is kept")
-        theta = theta_base.copy()
-        kept = []
     for k in kept:
         if theta[k] <= lo[k] + 1e-6 or theta[k] >= hi[k] - 1e-6:
             side = "lower" if theta[k] <= lo[k] + 1e-6 else "upper"
@@ -549,4 +564,4 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
 
 
 __all__ = ["CANDIDATES", "Calibration", "CalibrationError", "Candidate", "ParameterResult", "RESIDUAL_CHANNELS",
-           "USED_COLUMNS", "calibrate", "channel_noise", "friction_lower_bound", "used_frame"]
+           "USED_COLUMNS", "calibrate", "channel_noise", "friction_lower_bound", "friction_peak_use", "used_frame"]
