@@ -34,9 +34,11 @@ def test_friction_lower_bound_is_the_peak_use_of_the_friction_circle_and_never_a
     rng = np.random.default_rng(0)
     ay = 0.5 * G * np.clip(np.sin(2 * np.pi * 0.2 * t) * 1.5, -1, 1) + rng.normal(0, 0.3, t.size)
     ax = 0.1 * G * np.ones_like(t)
-    lb = C.friction_lower_bound(pd.DataFrame({"t": t, "ax": ax, "ay": ay}))
+    frame = pd.DataFrame({"t": t, "ax": ax, "ay": ay})
+    lb = C.friction_lower_bound(frame)
     true_peak = math.hypot(0.5, 0.1)
     assert true_peak - 0.04 < lb <= true_peak
+    assert lb < C.friction_peak_use(frame) < true_peak + 0.04  # the estimate (noise lifts it a little)
     # noise alone does not prove grip: a car standing still with a noisy accelerometer proves almost nothing
     still = pd.DataFrame({"t": t, "ax": rng.normal(0, 0.3, t.size), "ay": rng.normal(0, 0.3, t.size)})
     assert C.friction_lower_bound(still) < 0.02
