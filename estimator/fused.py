@@ -356,6 +356,8 @@ def results_frame(rows: list[FusedResult], target: str) -> pd.DataFrame:
         "t": r["t"], "estimate": r[key], "lower": r[f"{key}_lower"], "upper": r[f"{key}_upper"],
         "n_ellipsoid": r["n_ellipsoid"].astype(np.int64), "n_used": r["n_used"].astype(np.int64),
         "valid": r["valid"].astype(bool), "extrapolating": r["extrapolating"].astype(bool),
+        "reason": np.where(r["valid"].astype(bool), "", "fused: no estimate (filter not started or a non-finite "
+                                                       "sample)"),
         "vx_est": r["vx"], "vx_lower": r["vx_lower"], "vx_upper": r["vx_upper"],
         "vy_est": r["vy"], "vy_lower": r["vy_lower"], "vy_upper": r["vy_upper"], "kernel_vy": r["kernel_vy"],
     })

@@ -26,17 +26,13 @@ class UsageError(ValueError):
 def _bad_input_types() -> tuple[type[BaseException], ...]:
     from velheal.atomic import OutputConflict
     from velheal.models.logio import LogError
+    from velheal.estimator.store import StoreError
     from velheal.models.vehicle import VehicleError
 
-    from velheal.sim.calibrate import CalibrationError
-
-    types: list[type[BaseException]] = [UsageError, LogError, VehicleError, OutputConflict, CalibrationError]
-    try:
-        from velheal.estimator.store import StoreError
-
-        types.append(StoreError)
-    except ImportError:
-        pass
+    types: list[type[BaseException]] = [UsageError, LogError, VehicleError, OutputConflict, StoreError]
+    calibration = sys.modules.get("velheal.sim.calibrate")  # only a command that calibrated can raise its error;
+    if calibration is not None:  # importing it here would load MuJoCo into estimate and compare
+        types.append(calibration.CalibrationError)
     return tuple(types)
 
 
@@ -415,12 +411,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     warnings.simplefilter("default")
-    bad = _bad_input_types()
     out = getattr(args, "out", None)
     try:
         with _exclusive(out):
             return COMMANDS[args.command](args)
-    except bad as exc:
+    except _bad_input_types() as exc:  # evaluated when an exception arrives: after the command's own imports
         print(f"velheal {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except RuntimeError as exc:

@@ -252,5 +252,5 @@ def test_text_in_a_csv_column_names_its_row(tmp_path):
 
 def test_a_string_in_the_simulator_table_names_the_field(tmp_path):
     sidecar = SIDECAR.replace("[test]", '[simulator]\nc_alpha_rear_n_per_rad = "fast"\n\n[test]')
-    with pytest.raises(LogError, match=r"column 'simulator.c_alpha_rear_n_per_rad'.*must be a number, got 'fast'"):
+    with pytest.raises(LogError, match=r"\[simulator\] key 'c_alpha_rear_n_per_rad' must be a number.*got 'fast'"):
         read_log(_write(tmp_path, _frame(), sidecar=sidecar))
