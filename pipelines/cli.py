@@ -89,16 +89,19 @@ def _not_an_input(outputs: Iterable[Path], inputs: Iterable[Path], flag: str = "
 # --- commands ------------------------------------------------------------------------------
 
 def cmd_regen(args: argparse.Namespace) -> int:
-    from velheal.pipelines.regen import regenerate
-
-    from velheal.models.logio import load_vehicle
-    from velheal.pipelines.regen import regen_name
+    from velheal.models.logio import load_vehicle, read_sidecar, sidecar_path
+    from velheal.pipelines.regen import regen_frictions, regen_name, regenerate
 
     out = Path(args.out)
     _ensure_output_dir(out)
     log = Path(args.log)
     vehicle = load_vehicle(args.vehicle) if args.vehicle else None
-    mus = args.mu or [0.3, 0.5, 0.7, 0.9]
+    mus = args.mu
+    if not mus:
+        car = Path(args.vehicle) if args.vehicle and Path(args.vehicle).suffix == ".toml" else sidecar_path(log)
+        meta = read_sidecar(car)[2] if car.is_file() else {}
+        mus, why = regen_frictions(meta.get("calibration"))
+        print(f"regen: mu {', '.join(f'{m:g}' for m in mus)}: {why}", file=sys.stderr)
     stem = log.name.removesuffix(".parquet").removesuffix(".csv")
     _not_an_input([out / regen_name(stem, float(m)) for m in mus], [log])
     paths = regenerate(log, mus=mus, out_dir=out, stops=not args.no_stop, progress=not args.quiet,
@@ -300,7 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("regen", help="regenerate a logged test in the simulator at several road frictions")
     r.add_argument("log", help="logged test (.parquet or .csv with its .vehicle.toml sidecar)")
     r.add_argument("--mu", type=_positive_mu, action="append",
-                   help="road friction (repeat; default 0.3 0.5 0.7 0.9)")
+                   help="road friction (repeat; default: around the calibrated friction of a calibrated car, "
+                        "else 0.3 0.5 0.7 0.9)")
     r.add_argument("--out", required=True, help="output directory (one logged test per mu)")
     r.add_argument("--vehicle", help="car to simulate instead of the log's sidecar: preset name or (calibrated) "
                                      "sidecar path")

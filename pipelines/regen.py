@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import Any
 
 from velheal.estimator.store import file_sha256
 from velheal.models.logio import REGEN_COLUMNS, LogError, LoggedTest, read_log, write_log
@@ -17,6 +18,24 @@ def regen_name(stem: str, mu: float) -> str:
 
 
 MIN_REGEN_SAMPLES = 2  # a regeneration that stops before its second sample is no logged test
+
+
+DEFAULT_MUS = (0.3, 0.5, 0.7, 0.9)  # the thesis's regeneration frictions (6.3)
+
+
+def regen_frictions(calibration: Mapping[str, Any] | None) -> tuple[list[float], str]:
+    """The frictions to regenerate at when none are given, and why: around a calibrated friction mu
+    (0.8, 0.9, 1.0, 1.1 times it), from the lower bound a calibration proved upward (+0, 0.1, 0.2, 0.3), else the
+    thesis's 0.3, 0.5, 0.7, 0.9. ``calibration``: the ``[calibration]`` table of a calibrated sidecar."""
+    entry = ((calibration or {}).get("parameters") or {}).get("mu") or {}
+    value, bound = entry.get("value"), entry.get("lower_bound")
+    if entry.get("identifiable") and isinstance(value, (int, float)) and value > 0:
+        mus = [round(min(max(k * float(value), 0.05), 2.0), 3) for k in (0.8, 0.9, 1.0, 1.1)]
+        return list(dict.fromkeys(mus)), f"around the calibrated friction {float(value):.3g}"
+    if isinstance(bound, (int, float)) and bound > 0:
+        mus = [round(min(float(bound) + d, 2.0), 3) for d in (0.0, 0.1, 0.2, 0.3)]
+        return list(dict.fromkeys(mus)), f"from the friction the calibration proved, {float(bound):.3g}, upward"
+    return list(DEFAULT_MUS), "the thesis's frictions (no calibrated friction)"
 
 
 def regenerate(log: Path, mus: Iterable[float], out_dir: Path, stops: bool = True,

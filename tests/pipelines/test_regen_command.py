@@ -104,3 +104,14 @@ def test_every_command_has_help(capsys):
             main([cmd, "--help"])
         assert exc.value.code == 0
         assert "usage: velheal" in capsys.readouterr().out
+
+
+def test_regen_frictions_follow_the_calibration():
+    from velheal.pipelines.regen import DEFAULT_MUS, regen_frictions
+
+    mus, _ = regen_frictions({"parameters": {"mu": {"value": 0.5, "identifiable": True}}})
+    assert mus == [0.4, 0.45, 0.5, 0.55]
+    mus, why = regen_frictions({"parameters": {"mu": {"value": 1.0, "identifiable": False, "lower_bound": 0.62}}})
+    assert mus == [0.62, 0.72, 0.82, 0.92] and "proved" in why
+    assert regen_frictions(None)[0] == list(DEFAULT_MUS)
+    assert regen_frictions({"parameters": {"mu": {"value": 1.0, "identifiable": False}}})[0] == list(DEFAULT_MUS)
