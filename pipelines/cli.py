@@ -261,6 +261,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.max_evaluations < 1:
         raise UsageError(f"--max-evaluations must be >= 1, got {args.max_evaluations}")
     out = Path(args.out)
+    vehicle_file = [Path(args.vehicle)] if Path(args.vehicle).suffix == ".toml" else []
+    _not_an_input([out], [Path(p) for p in args.logs] + vehicle_file)
+    _outside_stores(out)
     cal = run_calibration([Path(p) for p in args.logs], args.vehicle, out, mu=args.mu,
                           max_nfev=args.max_evaluations, progress=not args.quiet)
     print(cal.table())

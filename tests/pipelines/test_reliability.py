@@ -40,6 +40,12 @@ OVERLAPS = [
     ("heal into a store's subfolder", lambda s, l, d: ["heal", "--reference", str(s), "--add", str(l.parent),
                                                        "--out", str(s / "healed")], "inside the reference store"),
     ("demo into a store", lambda s, l, d: ["demo", "--out", str(s)], "is the reference store"),
+    ("calibrate onto the log's sidecar", lambda s, l, d: ["calibrate", str(l), "--vehicle", str(sidecar_path(l)),
+                                                          "--out", str(sidecar_path(l)), "--quiet"],
+     "would write onto the input"),
+    ("calibrate into a store", lambda s, l, d: ["calibrate", str(l), "--vehicle", "d_class",
+                                                "--out", str(s / "car.vehicle.toml"), "--quiet"],
+     "inside the reference store"),
 ]
 
 
