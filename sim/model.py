@@ -134,13 +134,12 @@ def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 0.0):
     are then the same to the last bit whatever its slot in a batch (``spacing_m`` > 0 lines them up for viewing).
 
     The model is composed with ``mjcf`` (one part per vehicle, attached under a free joint) and compiled once
-    per set of vehicles and step (cached per process); the simulator steps it with the raw ``mujoco`` API.
-    Fields the step loop changes (``dof_damping``) are restored on every call.
+    per set of vehicles and step (cached per process); the simulator steps it with the raw ``mujoco`` API,
+    which never changes the model's fields, so the cached model is shared as it is.
     """
     import mujoco
 
-    model, layout, damping0 = _compiled(tuple(vehicles), float(timestep_s), float(spacing_m))
-    model.dof_damping[:] = damping0
+    model, layout = _compiled(tuple(vehicles), float(timestep_s), float(spacing_m))
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     return model, data, layout
@@ -196,7 +195,7 @@ def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float
         d1 = layout.free_dof[i + 1] if i + 1 < n else model.nv
         layout.qpos_range[i] = (q0, q1)
         layout.dof_range[i] = (d0, d1)
-    return model, layout, model.dof_damping.copy()
+    return model, layout
 
 
 __all__ = ["CORNERS", "VehicleLayout", "build", "unloaded_radius_m", "vehicle_part"]
