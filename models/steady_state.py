@@ -194,6 +194,19 @@ def steady_state(vehicle: Vehicle, vx: float, mu: float, delta, load_transfer: b
     return SteadyState(beta=np.arctan(v / vx), r=r, ay=vx * r)
 
 
+def _bisect_limit(fns, x: np.ndarray, lo: float, hi: float, iterations: int = 50) -> tuple[float, np.ndarray]:
+    """The largest angle in [lo, hi] whose branch state (continued from x at lo) is solved with no axle saturated
+    (|s| < 1) or folded, to ~(hi - lo) / 2^50: the fallback where the exact limit equations do not converge."""
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        xm = _newton(fns["solve"], x, mid)
+        if xm is None or np.max(np.abs(np.asarray(fns["f"](xm[0], xm[1], mid)[2:]).ravel())) >= 1.0:
+            hi = mid
+        else:
+            lo, x = mid, xm
+    return float(lo), x
+
+
 def limit_state(vehicle: Vehicle, vx: float, mu: float, load_transfer: bool = False) -> Limit:
     """The steady state at the steering limit (positive delta; the model is odd in delta)."""
     fns = _functions(vehicle, float(vx), float(mu), bool(load_transfer))
@@ -212,8 +225,10 @@ def limit_state(vehicle: Vehicle, vx: float, mu: float, load_transfer: bool = Fa
                 on_branch = _newton(fns["solve"], x, y[2])  # the candidate must lie on the branch from x
                 if np.all(s_fr <= 1.0 + 1e-9) and on_branch is not None and np.allclose(on_branch, y[:2], atol=1e-6):
                     found.append((y[2], kind, y))
-            if not found:
-                raise RuntimeError(f"steering limit of {vehicle.name} at vx={vx}, mu={mu}: Newton failed")
+            if not found:  # the exact limit's Newton did not converge: bisect the step for the first saturation
+                d_lim, (v, r) = _bisect_limit(fns, x, d, d + h)
+                return Limit(delta=d_lim, beta=float(np.arctan(v / vx)), r=float(r), ay=float(vx * r),
+                             kind="bisected")
             d_lim, kind, (v, r, _) = min(found, key=lambda c: c[0])
             return Limit(delta=float(d_lim), beta=float(np.arctan(v / vx)), r=float(r), ay=float(vx * r), kind=kind)
         x, d = x_new, d + h

@@ -109,3 +109,18 @@ def test_past_the_fold_there_is_no_steady_state():
     ay = ss.steady_state(v, 8.0, 1.0, np.array([0.5, 0.99999, 1.01, 1.5]) * lim.delta, load_transfer=True).ay
     assert np.all(np.isfinite(ay[:2])) and np.all(np.isnan(ay[2:]))
     assert ay[1] == pytest.approx(lim.ay, rel=1e-2)
+
+
+@pytest.mark.parametrize("vx_kph,mu", [(60, 0.6), (80, 0.9)])
+def test_bisected_limit_agrees_with_the_exact_limit(vx_kph, mu):
+    """The fallback bisection (used where the exact limit equations do not converge) finds the same angle as the
+    exact solve, where that converges: two independent paths to one answer."""
+    v = load_vehicle("chevrolet_equinox")
+    vx = vx_kph / 3.6
+    exact = ss.limit_state(v, vx, mu)
+    start = 0.9 * exact.delta
+    x0 = ss.steady_state(v, vx, mu, start)
+    x = np.array([vx * np.tan(float(x0.beta)), float(x0.r)])
+    fns = ss._functions(v, vx, mu, False)
+    d_bisect, _ = ss._bisect_limit(fns, x, start, 1.1 * exact.delta)
+    assert d_bisect == pytest.approx(exact.delta, rel=1e-6)
