@@ -75,10 +75,12 @@ def generated_logs() -> list[Path]:
     return out
 
 
-def replay_metrics(test: LoggedTest, vehicle) -> dict:
-    """Replay ``test`` on ``vehicle`` at the log's own friction; relative RMS of r and ay, vy agreement."""
+def replay_metrics(test: LoggedTest, vehicle, mu: float | None = None) -> dict:
+    """Replay ``test`` on ``vehicle`` at ``mu`` (default: the log's own friction); relative RMS of r and ay, vy
+    agreement."""
     t = LoggedTest(test.frame, vehicle, test.test, test.metadata, test.path)
-    res = regenerate(t, [test.mu if test.mu is not None else 1.0], StopConditions.none())[0]
+    mu = mu if mu is not None else (test.mu if test.mu is not None else 1.0)
+    res = regenerate(t, [mu], StopConditions.none())[0]
     n = min(len(res.frame), len(test.frame))
     sim, log = res.frame.iloc[:n], test.frame.iloc[:n]
     rel = lambda c: float(np.sqrt(np.mean((sim[c].to_numpy() - log[c].to_numpy()) ** 2))
@@ -100,8 +102,8 @@ def main() -> None:
         cal = calibrate([test], prior)
         wall = time.perf_counter() - t0
         per_log_car[name] = cal.vehicle
-        before, after = replay_metrics(test, prior), replay_metrics(test, cal.vehicle)
-        rows.append({"log": name, "car": prior.name.removeprefix("CommonRoad "), "mu": test.mu,
+        before, after = replay_metrics(test, prior), replay_metrics(test, cal.vehicle, cal.mu)
+        rows.append({"log": name, "car": prior.name.removeprefix("CommonRoad "), "mu": test.mu, "mu_after": cal.mu,
                      "held_out": name.startswith("ho_"),
                      **{f"{k}_before": before[k] for k in ("yaw_rel", "ay_rel", "vy_corr", "vy_std")},
                      **{f"{k}_after": after[k] for k in ("yaw_rel", "ay_rel", "vy_corr", "vy_std")},
@@ -188,7 +190,9 @@ def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame,
         "",
         "Made by `benchmarks/calibration.py`. Each log's noisy variant is calibrated on itself from its measured "
         "channels (yaw rate, ay, ax, four wheel speeds; swa and vx as the replay's inputs; never vy), then "
-        "replayed at its own friction on the sidecar's car (before) and on the calibrated car (after). "
+        "replayed on the sidecar's car at the log's friction `mu` (before) and on the calibrated car at the "
+        "calibrated friction `mu_after` (after: the sidecar's `mu` unless the calibration identified friction, "
+        "or raised it to what the log proves). "
         "vy columns compare the replay's lateral velocity with the log's ground truth, which the fit never saw. "
         "Logs `ho_*` are held out: generated with the CommonRoad multi-body model for this check only. "
         "Today's simulator form (no roll centres, 25 Hz steering servo, Fiala tires) is calibrated; the form "
