@@ -10,8 +10,9 @@ import html
 import json
 import math
 import sys
+import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,8 @@ from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
 from .estimate import failure_summary, fitted_estimator, metrics_of, run_estimation, write_estimate
 
 METRIC_COLUMNS = ("log", "method", "reference", "target", "n_points", "total_s", "per_point_ms", "rmse", "r2",
-                  "max_abs_err", "coverage", "beta_rmse_deg", "kernel")
+                  "max_abs_err", "coverage", "beta_rmse_deg", "kernel", "setup_s")
+WARM_UP_SAMPLES = 8  # estimated once, untimed, before a job's first log: compilation and first-call costs
 
 
 @dataclass
@@ -83,7 +85,13 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
     curves: dict[str, list[tuple[str, pd.DataFrame]]] = {t.name: [] for t in inputs.tests}
     bar = tqdm(total=len(jobs) * len(inputs.tests), desc="compare", unit="estimate", disable=not progress)
     for method, kernel, ref_name, store in jobs:
+        started = time.perf_counter()
         est = fitted_estimator(store, target, method, config, kernel=kernel or "nw") if store is not None else None
+        if inputs.tests:  # what a user pays once per (method, store): fit, tree build, compilation, first calls
+            first = inputs.tests[0]
+            run_estimation(replace(first, frame=first.frame.iloc[:WARM_UP_SAMPLES].reset_index(drop=True)),
+                           target, method, est)
+        setup_s = time.perf_counter() - started
         label = f"{method}-{kernel}" if kernel else method
         for test in inputs.tests:
             res = run_estimation(test, target, method, est)
@@ -99,7 +107,8 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
             rows.append({"log": test.name, "method": method, "reference": ref_name, "target": target,
                          "n_points": m["n_points"], "total_s": res.total_s, "per_point_ms": res.per_point_ms,
                          "rmse": m["rmse"], "r2": m["r2"], "max_abs_err": m["max_abs_err"],
-                         "coverage": m["coverage"], "beta_rmse_deg": beta, "kernel": kernel})
+                         "coverage": m["coverage"], "beta_rmse_deg": beta, "kernel": kernel,
+                         "setup_s": setup_s})
             curves[test.name].append((f"{label} / {ref_name}", res.frame))
             fig = estimation_panels(test, res, out / "figures" / f"{tag}.png",
                                     title=f"{test.name}: {label.upper()} on {ref_name}, {target}")

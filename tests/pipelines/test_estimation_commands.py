@@ -40,6 +40,9 @@ def test_compare_rmse_equals_rmse_of_estimate_output(world, tmp_path):
     assert len(table) == 6  # 2 logs x (nw and fused-nw on one store + kf)
     assert (table[table["method"] == "fused"]["kernel"] == "nw").all()
     assert json.loads((out / "metrics.json").read_text())[0]["log"] == table["log"][0]
+    # what a user pays once per (method, store) is apart from the cost per estimate, the same on every log
+    assert (table["setup_s"] > 0).all() and np.isfinite(table["setup_s"]).all()
+    assert (table.groupby(["method", "reference"])["setup_s"].nunique() == 1).all()
     html = (out / "report.html").read_text()
     for img in [p.name for p in (out / "figures").glob("*.png")]:
         assert img in html
