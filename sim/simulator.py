@@ -20,6 +20,29 @@ from velheal.models.sensors import SensorNoise, apply_sensor_noise
 from velheal.models.vehicle import Vehicle
 
 from . import kernel as K
+
+_NOTICE = {"given": False}
+
+
+def compile_notice(stream=None) -> bool:
+    """Say once, on stderr, that the step loop is being compiled: true when numba has no cached build of it on
+    disk (the first run after install, or after a change of the code); the build is then cached for every later
+    process. Returns whether the notice was given now."""
+    import os
+    import sys
+
+    if _NOTICE["given"] or K.run.signatures:
+        return False
+    try:
+        cached = os.path.exists(K.run._cache._cache_file._index_path)
+    except AttributeError:  # another numba's cache layout: say nothing rather than guess
+        return False
+    if cached:
+        return False
+    _NOTICE["given"] = True
+    print("velheal: compiling the simulator's step loop (once after install; about a minute on 2 cores) ...",
+          file=stream or sys.stderr, flush=True)
+    return True
 from .maneuvers import KPH, Maneuver
 from .model import build, unloaded_radius_m
 
@@ -220,6 +243,7 @@ def _run_batch(runs: Sequence[Run], dt: float) -> tuple[list[SimResult], bool]:
     freeze_qpos = data.qpos.copy()
     mj = K.MjArrays(data.xpos, data.xmat, data.xipos, data.cvel, data.subtree_com, data.qpos, data.qvel,
                     data.qacc, data.xfrc_applied, data.qfrc_applied)
+    compile_notice()
     K.run(model._address, data._address, n_steps, k_sample, dt, INPUT_DT_S, mj,
           K.Batch(body_range, idx, vp, vs, inp, out, freeze_qpos))
     reset = any(int(data.warning[w].number) > 0 for w in (mujoco.mjtWarning.mjWARN_BADQACC,

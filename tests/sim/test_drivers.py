@@ -71,3 +71,20 @@ def test_double_lane_change_is_two_opposite_sine_periods():
     swa = m.swa(t)
     assert abs(np.trapezoid(swa, t)) < 1e-3  # returns to the original lane heading
     assert np.degrees(swa.max()) == pytest.approx(60, rel=1e-3)
+
+
+def test_the_compile_notice_is_given_only_when_no_build_is_cached(monkeypatch, tmp_path, capsys):
+    import io
+
+    from velheal.sim import simulator as S
+
+    monkeypatch.setitem(S._NOTICE, "given", False)
+    monkeypatch.setattr(S.K.run._cache._cache_file, "_index_path", str(tmp_path / "none.nbi"))
+    monkeypatch.setattr(type(S.K.run), "signatures", property(lambda self: []))
+    out = io.StringIO()
+    assert S.compile_notice(out) is True and "compiling" in out.getvalue()
+    assert S.compile_notice(out) is False  # once per process
+    monkeypatch.setitem(S._NOTICE, "given", False)
+    (tmp_path / "cached.nbi").write_bytes(b"")
+    monkeypatch.setattr(S.K.run._cache._cache_file, "_index_path", str(tmp_path / "cached.nbi"))
+    assert S.compile_notice(io.StringIO()) is False
