@@ -165,3 +165,24 @@ def test_a_parameter_set_the_vehicle_refuses_is_a_penalty_not_a_crash(prior):
     cal = C.calibrate([log], prior, candidates=(wide,), max_nfev=3)
     assert cal.failed_replays > 0
     assert 0.0 <= cal.vehicle.roll_stiffness_front_share <= 1.0
+
+
+def test_a_fit_that_ends_worse_than_the_prior_keeps_the_prior(prior, monkeypatch):
+    """If the least squares ends off its basin (seen on a 200 s race-car log: residuals up by half), the car is
+    not changed: every parameter keeps its prior and a note says why."""
+    import scipy.optimize
+
+    true = prior.replace(c_alpha_front_n_per_rad=1.15 * prior.c_alpha_front_n_per_rad)
+    log = _logged(true, M.sine_steer(80, 60.0, 0.8, cycles=2), 0.9, 0.9)
+
+    class Far:
+        def __init__(self, x0, lo, hi):
+            self.x, self.cost, self.nfev = np.asarray(hi, dtype=float) - 1e-6, 0.0, 1
+
+    monkeypatch.setattr(scipy.optimize, "least_squares",
+                        lambda fun, x0, jac=None, bounds=None, **kw: Far(x0, *bounds))
+    cal = C.calibrate([log], prior, candidates=_subset("c_alpha_front_n_per_rad"))
+    assert not any(p.identifiable for p in cal.parameters)
+    assert cal.vehicle.c_alpha_front_n_per_rad == pytest.approx(prior.c_alpha_front_n_per_rad)
+    assert any("the prior is kept" in n for n in cal.notes)
+    assert cal.residuals_after == pytest.approx(cal.residuals_before)
