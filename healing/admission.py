@@ -79,11 +79,6 @@ class Admission:
         return int(len(self.admitted) - self.admitted.sum())
 
 
-def density_space(base: ReferenceStore, target: str) -> KernelEstimator:
-    """The default NW estimator fitted on ``base``: its selector's scaled space is where density is measured."""
-    return KernelEstimator(target, "nw", "default").fit(base)
-
-
 def measured_axes(estimator: KernelEstimator) -> np.ndarray:
     """Indices of the feature set's columns that are measurements (every feature but the previous target)."""
     return np.array([i for i, f in enumerate(estimator.feature_set.features) if split_lag(f)[0] != "prev"],
@@ -112,7 +107,8 @@ class DensitySpace:
 
     @classmethod
     def of(cls, base: ReferenceStore, target: str) -> DensitySpace:
-        est = density_space(base, target)
+        # the default NW estimator's scaled space; its speed from the log, so that no vx estimator is fitted too
+        est = KernelEstimator(target, "nw", "default", speed="log").fit(base)
         axes = measured_axes(est)
         Z = np.ascontiguousarray(est.selector_.Z[:, axes])
         return cls(est, axes, Z, cKDTree(Z, leafsize=32))
@@ -138,5 +134,5 @@ def admit(base: ReferenceStore, added: pd.DataFrame, settings: AdmissionSettings
     return Admission(d_k > threshold, d_k, threshold)
 
 
-__all__ = ["ADMISSION_RULES", "Admission", "AdmissionSettings", "DensitySpace", "admit", "density_space",
-           "kth_distance", "measured_axes"]
+__all__ = ["ADMISSION_RULES", "Admission", "AdmissionSettings", "DensitySpace", "admit", "kth_distance",
+           "measured_axes"]
