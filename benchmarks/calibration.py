@@ -193,8 +193,9 @@ def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame,
         "or raised it to what the log proves). "
         "vy columns compare the replay's lateral velocity with the log's ground truth, which the fit never saw. "
         "Logs `ho_*` are held out: generated with the CommonRoad multi-body model for this check only. "
-        "Today's simulator form (no roll centres, 25 Hz steering servo, Fiala tires) is calibrated; the form "
-        "changes of issue 10 item 1 are not in it.",
+        "The simulator has issue 10's form (roll centres, reference point, a 2 ms steering lag, Fiala shape and "
+        "load sensitivity); the CommonRoad sidecars state their reference point (the sprung-mass CG), and the "
+        "yaw inertia is held at the sidecar's value (`calibrate`'s default, `--free yaw_inertia_kgm2` fits it).",
         "",
         f"Targets (issue 10 item 4): yaw-rate relative RMS <= {TARGETS['yaw_rel']}, ay <= {TARGETS['ay_rel']}, "
         f"vy correlation >= {TARGETS['vy_corr']}, vy std ratio {TARGETS['vy_std'][0]}-{TARGETS['vy_std'][1]}.",

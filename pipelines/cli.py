@@ -264,7 +264,17 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     vehicle_file = [Path(args.vehicle)] if Path(args.vehicle).suffix == ".toml" else []
     _not_an_input([out], [Path(p) for p in args.logs] + vehicle_file)
     _outside_stores(out)
-    cal = run_calibration([Path(p) for p in args.logs], args.vehicle, out, mu=args.mu,
+    from velheal.sim.calibrate import CANDIDATES, HELD_BY_DEFAULT
+
+    known = [c.key for c in CANDIDATES]
+    for key in [*args.hold, *args.free]:
+        if key not in known:
+            raise UsageError(f"--hold/--free {key}: not a calibration candidate (one of {', '.join(known)})")
+    both = sorted(set(args.hold) & set(args.free))
+    if both:
+        raise UsageError(f"--hold and --free both name {', '.join(both)}")
+    hold = tuple(k for k in known if (k in HELD_BY_DEFAULT or k in args.hold) and k not in args.free)
+    cal = run_calibration([Path(p) for p in args.logs], args.vehicle, out, mu=args.mu, hold=hold,
                           max_nfev=args.max_evaluations, progress=not args.quiet)
     print(cal.table())
     if cal.failed_replays:
@@ -396,6 +406,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "(default: the car's [simulator] mu, else 1.0)")
     k.add_argument("--max-evaluations", type=int, default=20,
                    help="least-squares evaluations per round (default 20)")
+    k.add_argument("--hold", action="append", default=[], metavar="KEY",
+                   help="keep this candidate at the prior car's value (repeat)")
+    k.add_argument("--free", action="append", default=[], metavar="KEY",
+                   help="fit a candidate held by default: yaw_inertia_kgm2, a sidecar's measured value (repeat)")
     k.add_argument("--quiet", action="store_true", help="no progress output")
 
     v = sub.add_parser("vehicles", help="list the vehicle presets")

@@ -115,6 +115,11 @@ AT_FIT_FACTOR = 3.0
 MAX_FITS = 3
 COARSE_STIFFNESS_SCALES = (0.7, 0.85, 1.0, 1.2, 1.45)
 COARSE_GAIN = 0.98  # the coarse start replaces the prior only if it lowers the cost by more than 2 %
+# Held at the prior car's value unless the caller frees them: the yaw inertia of a sidecar is a measured number
+# (CONTRACT.md 1), and r and ay alone trade it against the cornering stiffnesses along a valley whose floor does
+# not fix the front/rear balance that sets vy (measured on a BMW step steer: inertia free 1.6 x its value, vy
+# correlation -0.35; held, 0.97).
+HELD_BY_DEFAULT = ("yaw_inertia_kgm2",)
 
 
 class CalibrationError(ValueError):
@@ -399,12 +404,14 @@ def _selection(jac: np.ndarray, which: list[int], resolution: np.ndarray, weight
 
 
 def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None = None,
-              candidates: Sequence[Candidate] = CANDIDATES, driver: DriverSettings | None = None,
-              max_nfev: int = 20, progress: Callable[[str], None] | None = None) -> Calibration:
+              candidates: Sequence[Candidate] = CANDIDATES, hold: Sequence[str] = HELD_BY_DEFAULT,
+              driver: DriverSettings | None = None, max_nfev: int = 20,
+              progress: Callable[[str], None] | None = None) -> Calibration:
     """Identify ``vehicle``'s simulator parameters from ``tests`` (logged tests of that car).
 
     ``mu``: the road friction prior when the logs do not state one (``[test] mu``); all logs must share one
-    friction prior, since one road friction is fitted. Returns a ``Calibration``; never raises on a diverging
+    friction prior, since one road friction is fitted. ``hold``: candidate keys kept at the prior car's value
+    (reported as held, not fitted). Returns a ``Calibration``; never raises on a diverging
     replay (it is a penalty).
     """
     t_start = time.perf_counter()
@@ -420,7 +427,12 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
                                "of one road together", "mu")
     mu_prior = float(priors_mu[0])
     known = {f.name for f in dataclasses.fields(Vehicle)} | {FRICTION}
-    cands = [c for c in candidates if c.key in known]
+    unknown = sorted(set(hold) - {c.key for c in CANDIDATES})
+    if unknown:
+        raise CalibrationError(f"cannot hold {', '.join(unknown)}: not a calibration candidate "
+                               f"({', '.join(c.key for c in CANDIDATES)})", "hold")
+    held = [c for c in candidates if c.key in known and c.key in hold]
+    cands = [c for c in candidates if c.key in known and c.key not in hold]
     priors = np.array([mu_prior if c.key == FRICTION else float(getattr(vehicle, c.key)) for c in cands])
     for c, p in zip(cands, priors):
         if c.scale == "linear" and not c.lower <= p <= c.upper:
@@ -565,6 +577,13 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
         results.append(ParameterResult(c.key, float(priors[j]), float(value), ident, sigma,
                                        lower_bound if c.key == FRICTION else None,
                                        "" if ident else reasons.get(j, "the logs do not excite it")))
+    for c in held:
+        value = mu_prior if c.key == FRICTION else float(getattr(vehicle, c.key))
+        results.append(ParameterResult(c.key, value, value, False, None,
+                                       lower_bound if c.key == FRICTION else None,
+                                       "held at the prior car's value (measured); free it to fit it"))
+    order = [c.key for c in candidates]
+    results.sort(key=lambda r: order.index(r.key))
     if not kept:
         vehicle_out, mu_out = vehicle, prob.params(theta_base)[1]
     return Calibration(vehicle_out, float(mu_out), results, rms_before, rms_after, names, RESIDUAL_CHANNELS,

@@ -142,9 +142,11 @@ def sidecar_vehicle(vehicle_id: int, p) -> Vehicle:
         "cg_to_rear_m": round(float(p.b), 5),
         "track_m": round(0.5 * (float(p.T_f) + float(p.T_r)), 5),
         "steering_ratio": STEERING_RATIO,
-        # [simulator]: the one fact beyond the eight numbers that a user of the real car knows; CG height,
-        # unsprung masses and brake split are left for our simulator to derive (it must cope with 8 numbers)
+        # [simulator]: the facts beyond the eight numbers that a user of the real car knows (its drivetrain, and
+        # where the log's vx, vy, ax, ay, yaw rate are measured: the model's sprung-mass CG); CG height, unsprung
+        # masses and brake split are left for our simulator to derive (it must cope with 8 numbers)
         "drivetrain": drivetrain(p),
+        "reference_point": "sprung_cg",
     })
 
 

@@ -137,3 +137,13 @@ def test_bad_input_is_refused_with_exit_2_and_nothing_written(planted, tmp_path,
     assert main(["calibrate", str(broken), "--vehicle", "d_class", "--out", str(out)]) == 2
     assert "omega_fl" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("option_args, named", [(["--free", "yaw_inertia"], "yaw_inertia"),
+                                                 (["--hold", "mu", "--free", "mu"], "mu")])
+def test_hold_and_free_name_known_candidates_only(planted, tmp_path, capsys, option_args, named):
+    log, _ = planted
+    out = tmp_path / "car.vehicle.toml"
+    assert _calibrate(log, out, *option_args) == 2
+    assert named in capsys.readouterr().err
+    assert not out.exists()

@@ -60,7 +60,7 @@ def test_planted_stiffness_and_inertia_are_recovered_from_a_noisy_sine_steer(pri
                          yaw_inertia_kgm2=1.12 * prior.yaw_inertia_kgm2)
     log = _logged(true, M.sine_steer(80, 60.0, 0.8, cycles=4), 0.9, 0.9)
     cal = C.calibrate([log], prior, candidates=_subset("c_alpha_front_n_per_rad", "c_alpha_rear_n_per_rad",
-                                                       "yaw_inertia_kgm2"))
+                                                       "yaw_inertia_kgm2"), hold=())
     got = {p.key: p for p in cal.parameters}
     assert all(p.identifiable for p in got.values())
     for key, tol in (("c_alpha_front_n_per_rad", 0.05), ("c_alpha_rear_n_per_rad", 0.05),
@@ -69,6 +69,25 @@ def test_planted_stiffness_and_inertia_are_recovered_from_a_noisy_sine_steer(pri
         assert got[key].sigma is not None and got[key].sigma > 0
     assert cal.vehicle.c_alpha_front_n_per_rad == pytest.approx(got["c_alpha_front_n_per_rad"].value)
     assert cal.residuals_after["yaw_rate"] < 0.5 * cal.residuals_before["yaw_rate"]
+
+
+def test_the_yaw_inertia_is_held_at_the_sidecar_value_unless_freed(prior):
+    """Held by default (a measured number): even where the log says otherwise it keeps its prior, is reported
+    held, and the stiffnesses are fitted around it."""
+    true = prior.replace(c_alpha_front_n_per_rad=1.15 * prior.c_alpha_front_n_per_rad,
+                         yaw_inertia_kgm2=1.12 * prior.yaw_inertia_kgm2)
+    log = _logged(true, M.sine_steer(80, 60.0, 0.8, cycles=2), 0.9, 0.9)
+    cal = C.calibrate([log], prior, candidates=_subset("c_alpha_front_n_per_rad", "yaw_inertia_kgm2"),
+                      max_nfev=6)
+    got = {p.key: p for p in cal.parameters}
+    assert list(got) == ["c_alpha_front_n_per_rad", "yaw_inertia_kgm2"]  # the registry's order
+    iz = got["yaw_inertia_kgm2"]
+    assert not iz.identifiable and iz.value == iz.prior == prior.yaw_inertia_kgm2 and "held" in iz.reason
+    assert cal.vehicle.yaw_inertia_kgm2 == prior.yaw_inertia_kgm2
+    assert got["c_alpha_front_n_per_rad"].identifiable
+    with pytest.raises(C.CalibrationError) as err:
+        C.calibrate([log], prior, hold=("yaw_inertia",))
+    assert err.value.field == "hold" and "yaw_inertia" in str(err.value)
 
 
 def test_planted_friction_is_recovered_on_a_limit_maneuver(prior):
