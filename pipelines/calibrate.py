@@ -60,8 +60,8 @@ def calibrated_sidecar(cal: Calibration, prior: Vehicle, source_doc: dict[str, A
         params[p.key] = entry
         if p.identifiable and p.key in SIDECAR_FIELDS:  # one of the eight numbers: fitted in place
             doc[p.key] = _round(p.value)
-        elif p.identifiable:
-            sim[p.key] = _round(p.value)
+        elif p.identifiable or (p.key != FRICTION and p.value != p.prior):
+            sim[p.key] = _round(p.value)  # fitted, or raised to what the logs prove (drive and brake limits)
     if sim:
         doc["simulator"] = sim
     doc["calibration"] = {

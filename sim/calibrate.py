@@ -20,7 +20,10 @@ Steps (``calibrate``):
    friction circle is below ``NEAR_LIMIT`` of the fitted value, return to their priors and the rest is
    refitted (at most ``MAX_FITS`` fits). Friction never goes below what the logs prove (its lower bound).
 
-A replay that diverges or ends early is a penalty (``PENALTY`` per missing sample and channel), never a crash.
+A replay that diverges or ends early is a penalty, never a crash: each sample it did not reach costs ``PENALTY``
+per channel, or twice the RMS scaled residual of the prior car's replay where that is larger (so that on a log
+the prior follows badly, failing is never the cheaper answer); a parameter set whose replay failed is never
+taken as the coarse start.
 Candidates live in ``CANDIDATES``: one line per parameter (a ``[simulator]`` key or sidecar field, its bounds,
 scale, finite-difference step and the channels it acts on), in the order of priority; a key the ``Vehicle``
 does not know (yet) is skipped, and a parameter set the ``Vehicle`` refuses counts as a failed replay.
@@ -38,7 +41,7 @@ import numpy as np
 import pandas as pd
 
 from velheal.models.logio import LoggedTest
-from velheal.models.vehicle import G, Vehicle, VehicleError
+from velheal.models.vehicle import G, SIMULATOR_KEYS, Vehicle, VehicleError
 
 from .maneuvers import replay
 from .simulator import DriverSettings, Road, Run, StopConditions, simulate
@@ -115,6 +118,11 @@ AT_FIT_FACTOR = 3.0
 MAX_FITS = 3
 COARSE_STIFFNESS_SCALES = (0.7, 0.85, 1.0, 1.2, 1.45)
 COARSE_GAIN = 0.98  # the coarse start replaces the prior only if it lowers the cost by more than 2 %
+# A log at its limit proves less friction than the road has (its smoothed peak is reached by a few samples):
+# the coarse start also tries frictions up to this multiple of the proven bound, and a lower CG (a car that
+# holds more grip than its prior's CG height allows tips up in the replay).
+COARSE_FRICTION_OVER_PROOF = 1.3
+COARSE_CG_SCALES = (1.0, 0.8)
 # Held at the prior car's value unless the caller frees them: the yaw inertia of a sidecar is a measured number
 # (CONTRACT.md 1), and r and ay alone trade it against the cornering stiffnesses along a valley whose floor does
 # not fix the front/rear balance that sets vy (measured on a BMW step steer: inertia free 1.6 x its value, vy
@@ -137,7 +145,7 @@ class ParameterResult:
     value: float
     identifiable: bool
     sigma: float | None = None
-    lower_bound: float | None = None  # friction only: what the logs prove the road has
+    lower_bound: float | None = None  # what the logs prove: friction of the road, the car's drive and brake limits
     reason: str = ""  # why not identifiable
 
 
@@ -212,6 +220,33 @@ def friction_peak_use(frame: pd.DataFrame) -> float:
     return _smoothed_accel_peak(frame)[0] / G
 
 
+LONGITUDINAL_HEADROOM = 1.1  # a speed controller tracks a log only with some force in reserve
+AIR_DENSITY_KG_PER_M3 = 1.2
+
+
+def longitudinal_lower_bounds(frame: pd.DataFrame, vehicle: Vehicle) -> dict[str, float]:
+    """Drive and brake limits the log proves the car has, with ``LONGITUDINAL_HEADROOM`` for the controller.
+
+    The longitudinal force the replay must produce is m (a_x + g f_rr + rho C_d A v_x^2 / (2 m)), with a_x
+    smoothed like the friction bound: its peak over m g is the drive limit (``max_drive_accel_g``), its peak
+    times v_x over m the power (``power_to_mass_w_per_kg``), the peak of the braking force less the
+    resistances over m g the brake limit (``max_brake_decel_g``). A car whose limits lie below these cannot
+    follow the log's speed, and every residual of its replay would speak of that, not of its tires.
+    """
+    t = frame["t"].to_numpy(float)
+    w = max(1, int(round(FRICTION_SMOOTH_S / float(np.median(np.diff(t)))))) if len(t) > 1 else 1
+    ax = frame["ax"].to_numpy(float)
+    ax = np.convolve(ax, np.ones(w) / w, mode="same") if len(ax) >= w else ax
+    vx = np.abs(frame["vx"].to_numpy(float))
+    resist = G * vehicle.rolling_resistance + 0.5 * AIR_DENSITY_KG_PER_M3 * vehicle.drag_area_m2 * vx ** 2 \
+        / vehicle.mass_kg
+    need = ax + resist  # specific force the tires must give forward (negative: braking beyond resistance)
+    h = LONGITUDINAL_HEADROOM
+    return {"max_drive_accel_g": h * max(0.0, float(np.max(need))) / G,
+            "power_to_mass_w_per_kg": h * max(0.0, float(np.max(need * vx))),
+            "max_brake_decel_g": h * max(0.0, float(np.max(-need))) / G}
+
+
 def friction_lower_bound(frame: pd.DataFrame) -> float:
     """Friction the log proves the road has: the peak of the smoothed |(ax, ay)| / g, less what noise can add.
 
@@ -238,6 +273,8 @@ class _Problem:
     progress: Callable[[str], None] | None
     n_replays: int = 0
     failed: int = 0
+    penalty: float = PENALTY
+    failed_keys: set = field(default_factory=set)
     cache: dict = field(default_factory=dict)
 
     def params(self, theta: np.ndarray) -> tuple[Vehicle, float]:
@@ -246,9 +283,17 @@ class _Problem:
         changes = {k: v for k, v in values.items() if v != getattr(self.base, k)}
         return (self.base.replace(**changes) if changes else self.base), mu
 
+    @staticmethod
+    def _key(theta: np.ndarray) -> tuple:
+        return tuple(np.round(np.asarray(theta, float), 12))
+
+    def failed_at(self, theta: np.ndarray) -> bool:
+        """Whether a replay of this (already replayed) parameter set failed or the car was refused."""
+        return self._key(theta) in self.failed_keys
+
     def replays(self, thetas: Sequence[np.ndarray]) -> list[np.ndarray]:
         """Scaled residual vectors, one per parameter set; all sets and logs run as one batch."""
-        keys = [tuple(np.round(np.asarray(t, float), 12)) for t in thetas]
+        keys = [self._key(t) for t in thetas]
         todo = [k for k in dict.fromkeys(keys) if k not in self.cache]
         if todo:
             runs, refused = [], set()
@@ -269,6 +314,7 @@ class _Problem:
             for k in todo:
                 if k in refused:
                     self.failed += len(self.logs)
+                    self.failed_keys.add(k)
                     self.cache[k] = np.concatenate([self._residual(i, pd.DataFrame(), True)
                                                     for i in range(len(self.logs))])
                     continue
@@ -277,6 +323,7 @@ class _Problem:
                     res = next(it)
                     if res.failed:
                         self.failed += 1
+                        self.failed_keys.add(k)
                     parts.append(self._residual(i, res.frame, res.failed))
                 self.cache[k] = np.concatenate(parts)
         return [self.cache[k] for k in keys]
@@ -284,13 +331,13 @@ class _Problem:
     def _residual(self, i: int, sim: pd.DataFrame, failed: bool) -> np.ndarray:
         log = self.logs[i]
         n_log = len(log)
-        n = 0 if failed else min(len(sim), n_log)
-        out = np.full((len(RESIDUAL_CHANNELS), n_log), PENALTY)
+        n = min(len(sim), n_log)  # a failed replay's frame holds the samples it reached
+        out = np.full((len(RESIDUAL_CHANNELS), n_log), self.penalty)
         for j, c in enumerate(RESIDUAL_CHANNELS):
             if n:
                 d = (sim[c].to_numpy(float)[:n] - log[c].to_numpy(float)[:n]) * (CHANNEL_WEIGHT[c]
                                                                                    / self.sigma[i][c])
-                out[j, :n] = np.where(np.isfinite(d), d, PENALTY)
+                out[j, :n] = np.where(np.isfinite(d), d, self.penalty)
         return out.ravel()
 
     def channel_rms(self, theta: np.ndarray) -> dict[str, float]:
@@ -451,6 +498,17 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
     if i_mu is not None:  # the road has at least the friction the logs used
         lo[i_mu] = max(lo[i_mu], min(lower_bound - mu_prior, hi[i_mu] - 1e-6))
     keys = [c.key for c in cands]
+    # the car has at least the drive and brake limits the logs used (its replay must follow their speed)
+    proven = {k: max(b[k] for b in (longitudinal_lower_bounds(f, vehicle) for f in frames))
+              for k in ("max_drive_accel_g", "power_to_mass_w_per_kg", "max_brake_decel_g")}
+    raised: dict[int, float] = {}
+    for j, c in enumerate(cands):
+        if c.key in proven and proven[c.key] > priors[j]:
+            limit = SIMULATOR_KEYS[c.key].hi
+            raised[j] = min(proven[c.key], limit)
+            lo[j] = c.theta(priors[j], raised[j])
+            hi[j] = max(hi[j], lo[j] + c.resolution)
+            hi[j] = min(hi[j], c.theta(priors[j], limit))
 
     theta_prior = np.zeros(n)
     cost = lambda th: float(np.sum(prob.replays([th])[0] ** 2))
@@ -462,28 +520,46 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
     if i_mu is not None and lower_bound > mu_prior:
         theta_base[i_mu] = lo[i_mu]
         notes.append(f"the friction prior {mu_prior:g} is below what the logs prove ({lower_bound:.3f}): raised to it")
+    for j, value in raised.items():
+        theta_base[j] = lo[j]
+        notes.append(f"{keys[j]}: the prior {priors[j]:.4g} is below what the logs' speed needs ({value:.4g}, with "
+                     f"{LONGITUDINAL_HEADROOM - 1:.0%} headroom): raised to it")
+    rms_base = float(np.sqrt(np.mean(prob.replays([theta_base])[0] ** 2)))
+    if 2.0 * rms_base > prob.penalty:  # the prior follows the logs badly: failing must still cost more
+        prob.penalty = 2.0 * rms_base
+        prob.cache.clear()
+        notes.append(f"the prior's replay is far from the logs (RMS scaled residual {rms_base:.3g}): a sample a "
+                     f"replay does not reach costs {prob.penalty:.3g}")
     cost_prior = cost(theta_base)
 
-    # 1. coarse start: common stiffness scale (x friction between the proven lower bound and the prior)
+    # 1. coarse start: common stiffness scale x friction (from the proven lower bound to above the prior) x CG
     theta0 = theta_base
-    i_cf = next((j for j, c in enumerate(cands) if c.key == "c_alpha_front_n_per_rad"), None)
-    i_cr = next((j for j, c in enumerate(cands) if c.key == "c_alpha_rear_n_per_rad"), None)
+    index = {c.key: j for j, c in enumerate(cands)}
+    i_cf, i_cr, i_h = (index.get(k) for k in ("c_alpha_front_n_per_rad", "c_alpha_rear_n_per_rad", "cg_height_m"))
     grid = []
     mus = [0.0]
     if i_mu is not None and lower_bound >= 0.1:  # the logs used some friction: try frictions down to it
-        mus = sorted({0.0, *(m - mu_prior for m in np.linspace(max(lower_bound, lo[i_mu] + mu_prior),
-                                                                1.1 * max(mu_prior, lower_bound), 4)[:3])})
+        low = max(lower_bound, lo[i_mu] + mu_prior)
+        mus = sorted({0.0, *(m - mu_prior for m in np.linspace(low, 1.1 * max(mu_prior, lower_bound), 4)[:3])})
+        top = min(COARSE_FRICTION_OVER_PROOF * lower_bound, hi[i_mu] + mu_prior)
+        if top > 1.1 * max(mu_prior, lower_bound):
+            mus = sorted({*mus, *(m - mu_prior for m in np.linspace(1.1 * max(mu_prior, lower_bound), top, 2))})
+    cg_scales = COARSE_CG_SCALES if i_h is not None else (1.0,)
     for s in COARSE_STIFFNESS_SCALES:
         for dm in mus:
-            th = theta_base.copy()
-            for j in (i_cf, i_cr):
-                if j is not None:
-                    th[j] = math.log(s)
-            if i_mu is not None:
-                th[i_mu] = float(np.clip(dm, lo[i_mu], hi[i_mu]))
-            grid.append(th)
+            for h in cg_scales:
+                th = theta_base.copy()
+                for j in (i_cf, i_cr):
+                    if j is not None:
+                        th[j] = math.log(s)
+                if i_mu is not None:
+                    th[i_mu] = float(np.clip(dm, lo[i_mu], hi[i_mu]))
+                if i_h is not None:
+                    th[i_h] = float(np.clip(math.log(h), lo[i_h], hi[i_h]))
+                grid.append(th)
     if len(grid) > 1:
-        costs = [float(np.sum(r ** 2)) for r in prob.replays(grid)]
+        costs = [math.inf if prob.failed_at(th) else float(np.sum(r ** 2))
+                 for th, r in zip(grid, prob.replays(grid))]
         best = int(np.argmin(costs))
         if costs[best] < COARSE_GAIN * cost_prior:
             theta0 = grid[best]
@@ -574,8 +650,8 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
         sigma = None
         if ident and j in sigmas:
             sigma = sigmas[j] * (value if c.scale == "log" else 1.0)
-        results.append(ParameterResult(c.key, float(priors[j]), float(value), ident, sigma,
-                                       lower_bound if c.key == FRICTION else None,
+        bound = lower_bound if c.key == FRICTION else proven.get(c.key)
+        results.append(ParameterResult(c.key, float(priors[j]), float(value), ident, sigma, bound,
                                        "" if ident else reasons.get(j, "the logs do not excite it")))
     for c in held:
         value = mu_prior if c.key == FRICTION else float(getattr(vehicle, c.key))
@@ -584,11 +660,12 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
                                        "held at the prior car's value (measured); free it to fit it"))
     order = [c.key for c in candidates]
     results.sort(key=lambda r: order.index(r.key))
-    if not kept:
-        vehicle_out, mu_out = vehicle, prob.params(theta_base)[1]
+    if not kept:  # nothing fitted: the prior car, with what the logs prove (friction, drive and brake limits)
+        vehicle_out, mu_out = prob.params(theta_base)
     return Calibration(vehicle_out, float(mu_out), results, rms_before, rms_after, names, RESIDUAL_CHANNELS,
                        prob.n_replays, prob.failed, time.perf_counter() - t_start, notes)
 
 
 __all__ = ["CANDIDATES", "Calibration", "CalibrationError", "Candidate", "ParameterResult", "RESIDUAL_CHANNELS",
-           "USED_COLUMNS", "calibrate", "channel_noise", "friction_lower_bound", "friction_peak_use", "used_frame"]
+           "USED_COLUMNS", "calibrate", "channel_noise", "friction_lower_bound", "friction_peak_use",
+           "longitudinal_lower_bounds", "used_frame"]

@@ -44,6 +44,41 @@ def test_friction_lower_bound_is_the_peak_use_of_the_friction_circle_and_never_a
     assert C.friction_lower_bound(still) < 0.02
 
 
+@pytest.fixture(scope="module")
+def powerful_log(prior):
+    """A noisy hard acceleration to 120 kph and braking of a d_class with 2.5x the preset's power: the preset
+    cannot follow its speed."""
+    true = prior.replace(power_to_mass_w_per_kg=2.5 * prior.power_to_mass_w_per_kg, max_drive_accel_g=0.9)
+    return _logged(true, M.accel_brake(30, 120, 5.0, 7.0), 0.9, 0.9), true
+
+
+def test_longitudinal_bounds_never_claim_more_than_the_car_has_and_exceed_a_weak_prior(prior, powerful_log):
+    log, true = powerful_log
+    frame = C.used_frame(log)
+    bounds = C.longitudinal_lower_bounds(frame, true)
+    h = C.LONGITUDINAL_HEADROOM
+    assert bounds["power_to_mass_w_per_kg"] / h <= true.power_to_mass_w_per_kg
+    assert bounds["max_drive_accel_g"] / h <= true.max_drive_accel_g
+    assert bounds["max_brake_decel_g"] / h <= true.max_brake_decel_g
+    assert bounds["power_to_mass_w_per_kg"] > 1.3 * prior.power_to_mass_w_per_kg  # the preset cannot follow
+    # the braking the log asked for (7 m/s^2) is what it proves, within the accelerometer's noise
+    assert 0.9 * 7.0 / G < bounds["max_brake_decel_g"] / h < 1.15 * 7.0 / G
+    # a log that only cruises proves little
+    cruise = C.longitudinal_lower_bounds(C.used_frame(_logged(prior, M.straight(60, 4.0), 0.9, 0.9)), prior)
+    assert cruise["power_to_mass_w_per_kg"] < 0.5 * prior.power_to_mass_w_per_kg
+
+
+def test_a_prior_too_weak_for_the_log_is_raised_to_what_it_needs_and_then_follows_it(prior, powerful_log):
+    log, true = powerful_log
+    cal = C.calibrate([log], prior, candidates=_subset("c_alpha_front_n_per_rad", "power_to_mass_w_per_kg"),
+                      max_nfev=3)
+    power = next(p for p in cal.parameters if p.key == "power_to_mass_w_per_kg")
+    assert power.lower_bound > 1.3 * prior.power_to_mass_w_per_kg
+    assert cal.vehicle.power_to_mass_w_per_kg >= power.lower_bound - 1e-6
+    assert any("power_to_mass_w_per_kg" in n and "raised" in n for n in cal.notes)
+    assert cal.residuals_after["omega_rl"] < 0.5 * cal.residuals_before["omega_rl"]  # it now keeps up
+
+
 def test_channel_noise_finds_white_noise_on_a_smooth_signal():
     t = np.arange(800) * 0.025
     rng = np.random.default_rng(1)
