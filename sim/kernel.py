@@ -13,6 +13,7 @@ lag a step). Per vehicle and step, in this order:
   ``_corner``           one tire: normal load, slips, brush forces, drive / brake / TC / ABS, implicit spin
   ``_anti_roll_bars``   bar forces on the suspension travel difference
   ``_drag``             aerodynamic drag at the CG
+  ``_gravity_tilt``     road bank and grade: gravity tilted in the heading frame (tilted roads only)
   ``_record_state`` / ``_record_accelerometer``   the 40 Hz samples
 
 The stiff wheel-spin mode is integrated implicitly here (backward Euler linearised with the tire's
@@ -31,7 +32,8 @@ RL, RR):
   idx  (n_veh, NI) int64   body/dof indices, see I_* below
   vp   (n_veh, NP) float64 vehicle and driver parameters, see P_*
   vs   (n_veh, NS) float64 controller and run state, see S_*
-  inp  (n_veh, n_in, NIN)  inputs at the input rate: swa, vx target, its derivative, mu per corner
+  inp  (n_veh, n_in, NIN)  inputs at the input rate: swa, vx target, its derivative, mu per corner, road bank
+                           and grade (rad)
   out  (n_veh, n_out, NCH) 40 Hz samples, see C_* (and ``CHANNELS``)
 """
 
@@ -66,8 +68,8 @@ NI = 36
 (P_MASS, P_RE, P_SR, P_KT, P_CT, P_R0F, P_R0R, P_CAF, P_CAR, P_FZF, P_FZR, P_FZ0, P_CK, P_ARBF, P_ARBR,
  P_TDRIVE, P_POWER, P_TBRAKE, P_DSPLIT, P_BSPLIT, P_FRR, P_CDA, P_STEER_RATE, P_KP, P_KI, P_KD, P_TC, P_ABS,
  P_STOP_VX, P_STOP_VY, P_STOP_R, P_STOP_FZ, P_END_T, P_IW, P_SLIP_ON, P_SLIP_BAND, P_PKY2, P_MU_LOAD,
- P_SHAPE, P_REF, P_STEER_LAG) = range(41)
-NP = 41
+ P_SHAPE, P_REF, P_STEER_LAG, P_TILT, P_M_CHASSIS, P_M_CARRIER, P_M_WHEEL) = range(45)
+NP = 45  # P_TILT: 1.0 when the road has a bank or grade; P_M_*: body masses (the tilt's force per body)
 REF_CG, REF_SPRUNG_CG = 0.0, 1.0  # values of P_REF
 
 # --- state columns -------------------------------------------------------------------------
@@ -77,8 +79,8 @@ NS = 13  # S_W*: the chassis's local angular velocity at a sample, kept across m
 D_FILTER_S = 0.05  # time constant of the PID's derivative filter
 
 # --- input columns -------------------------------------------------------------------------
-IN_SWA, IN_VX, IN_DVX, IN_MU = 0, 1, 2, 3
-NIN = 7
+IN_SWA, IN_VX, IN_DVX, IN_MU, IN_BANK, IN_GRADE = 0, 1, 2, 3, 7, 8
+NIN = 9
 
 STOP_NONE, STOP_VX, STOP_VY, STOP_R, STOP_FZ, STOP_DIVERGED, STOP_END, STOP_SPIN = 0, 1, 2, 3, 4, 5, 6, 7
 STOP_REASONS = {STOP_NONE: "", STOP_VX: "vx_max", STOP_VY: "vy_max", STOP_R: "yaw_rate_max",
@@ -490,6 +492,47 @@ def _drag(mj, b, v, f_drag, vwx, vwy, speed):
 
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
+def _gravity_tilt(mj, b, v, t, dt_in, psi, speed):
+    """Road bank phi and grade theta as gravity tilted in the heading frame; returns the vehicle's in-plane tilt
+    force (world x, y; N).
+
+    The road is MuJoCo's plane z = 0 and keeps its bank and grade relative to the car's heading (the car follows
+    the road). Gravity in the heading frame (x forward along the road, y left, z the road's normal; Euler angles:
+    grade about y, nose up > 0, then bank about x, left side up > 0):
+    g_h = -g (sin theta, sin phi cos theta, cos phi cos theta). MuJoCo applies (0, 0, -g), so every body gets
+    m_i (g_h - (0, 0, -g)) at its CoM: a uniform field, exact like gravity itself (no moment about any CoM).
+    Wheels and chassis already got this step's tire and drag forces, the carriers nothing else.
+    """
+    idx, vp = b.idx, b.vp
+    phi = _interp(b.inp, v, IN_BANK, t, dt_in)
+    theta = _interp(b.inp, v, IN_GRADE, t, dt_in)
+    gxh = -G * math.sin(theta)
+    gyh = -G * math.sin(phi) * math.cos(theta)
+    dgz = G * (1.0 - math.cos(phi) * math.cos(theta))
+    cps, sps = math.cos(psi), math.sin(psi)
+    dgx = cps * gxh - sps * gyh
+    dgy = sps * gxh + cps * gyh
+    xf = mj.xfrc
+    cb = idx[v, I_CHASSIS]
+    m = vp[v, P_M_CHASSIS]
+    if speed <= 1e-9:  # _drag wrote nothing
+        xf[cb, 0], xf[cb, 1], xf[cb, 2] = 0.0, 0.0, 0.0
+        xf[cb, 3], xf[cb, 4], xf[cb, 5] = 0.0, 0.0, 0.0
+    xf[cb, 0] += m * dgx
+    xf[cb, 1] += m * dgy
+    xf[cb, 2] += m * dgz
+    for c in range(4):
+        crb, wb = idx[v, I_CARRIER + c], idx[v, I_WHEEL + c]
+        mc, mw = vp[v, P_M_CARRIER], vp[v, P_M_WHEEL]
+        xf[crb, 0], xf[crb, 1], xf[crb, 2] = mc * dgx, mc * dgy, mc * dgz
+        xf[wb, 0] += mw * dgx
+        xf[wb, 1] += mw * dgy
+        xf[wb, 2] += mw * dgz
+    m_total = m + 4.0 * (vp[v, P_M_CARRIER] + vp[v, P_M_WHEEL])
+    return m_total * dgx, m_total * dgy
+
+
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _record_state(mj, b, v, row, t, swa, psi, vx, vy, r, vx_t, t_drive, t_brake, fx_sum, fy_sum):
     """The 40 Hz sample of vehicle ``v`` at ``t`` (the tires' columns are written by ``_corner``).
 
@@ -593,6 +636,10 @@ def _vehicle_step(mj, b, v, step, t, dt, dt_in, record, row):
         vs[v, S_SAT] = -1.0
     _anti_roll_bars(mj, b, v)
     _drag(mj, b, v, f_drag, vwx, vwy, speed)
+    if vp[v, P_TILT] > 0.0:
+        gx, gy = _gravity_tilt(mj, b, v, t, dt_in, psi, speed)
+        fx_sum += gx
+        fy_sum += gy
     if vp[v, P_STOP_FZ] > 0.0 and min_fz <= 0.0 and t > 0.0:
         vs[v, S_STOPPED] = 1.0
         vs[v, S_STOP_T] = t

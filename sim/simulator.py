@@ -51,11 +51,21 @@ INPUT_DT_S = 0.005  # inputs are tabulated at 200 Hz and interpolated linearly i
 SAMPLE_DT_S = 0.025  # 40 Hz output, as the logged-test format
 
 
+MAX_TILT_RAD = 0.6  # |bank|, |grade| (34 deg): steeper than any road (3 for 3 deg is degrees for radians)
+
+
 @dataclass(frozen=True)
 class Road:
-    """Road friction per corner as a piecewise-constant schedule: rows (t_start_s, mu_fl, mu_fr, mu_rl, mu_rr)."""
+    """Road friction per corner as a piecewise-constant schedule: rows (t_start_s, mu_fl, mu_fr, mu_rl, mu_rr);
+    and the road's bank and grade relative to the car's heading: rows (t_s, bank_rad, grade_rad), linear between
+    rows and held beyond them, empty for a level road.
+
+    Bank phi > 0: the car's left side is up (an accelerometer at rest reads ay = g sin phi cos theta); grade
+    theta > 0: uphill (ax = g sin theta at rest). ``sim.kernel._gravity_tilt`` applies them.
+    """
 
     schedule: tuple[tuple[float, float, float, float, float], ...]
+    tilt: tuple[tuple[float, float, float], ...] = ()
 
     def __post_init__(self) -> None:
         if not self.schedule:
@@ -63,6 +73,29 @@ class Road:
         for row in self.schedule:
             if len(row) != 5 or not all(0.0 < m <= 2.0 for m in row[1:]):
                 raise ValueError(f"road schedule row {row}: needs (t, 4 friction values in (0, 2])")
+        times = [row[0] for row in self.tilt if len(row) == 3]
+        for row in self.tilt:
+            if len(row) != 3 or not all(math.isfinite(x) for x in row) or max(map(abs, row[1:])) > MAX_TILT_RAD:
+                raise ValueError(f"road tilt row {row}: needs (t, bank_rad, grade_rad), finite, |angles| <= "
+                                 f"{MAX_TILT_RAD} rad")
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError("road tilt rows: times must be strictly increasing")
+
+    def tilted(self, bank_rad: float = 0.0, grade_rad: float = 0.0) -> Road:
+        """This road with a constant bank and grade."""
+        return Road(self.schedule, ((0.0, float(bank_rad), float(grade_rad)),))
+
+    @property
+    def is_level(self) -> bool:
+        return all(row[1] == 0.0 and row[2] == 0.0 for row in self.tilt)
+
+    def bank_grade(self, t) -> tuple[np.ndarray, np.ndarray]:
+        """Bank and grade (rad) at times ``t``: two arrays of shape (n,)."""
+        t = np.asarray(t, dtype=float)
+        if not self.tilt:
+            return np.zeros(t.shape), np.zeros(t.shape)
+        rows = np.array(self.tilt, dtype=float)
+        return np.interp(t, rows[:, 0], rows[:, 1]), np.interp(t, rows[:, 0], rows[:, 2])
 
     @classmethod
     def uniform(cls, mu: float) -> Road:
@@ -175,6 +208,7 @@ def _vehicle_params(run: Run) -> np.ndarray:
     p[K.P_PKY2], p[K.P_MU_LOAD], p[K.P_SHAPE] = v.c_alpha_peak_load_ratio, v.friction_load_sensitivity, v.fiala_shape
     p[K.P_REF] = K.REF_SPRUNG_CG if v.reference_point == "sprung_cg" else K.REF_CG
     p[K.P_STEER_LAG] = v.steer_lag_s
+    p[K.P_TILT] = 0.0 if run.road.is_level else 1.0
     return p
 
 
@@ -190,7 +224,18 @@ def _inputs(run: Run, n_in: int) -> np.ndarray:
     kernel = np.ones(w) / w
     inp[:, K.IN_DVX] = np.convolve(np.pad(dv, (w // 2, w - 1 - w // 2), mode="edge"), kernel, mode="valid")
     inp[:, K.IN_MU:K.IN_MU + 4] = run.road.mu(t)
+    if not run.road.is_level:
+        bank, grade = run.road.bank_grade(t)
+        inp[:, K.IN_BANK], inp[:, K.IN_GRADE] = bank, grade
+        inp[:, K.IN_DVX] += K.G * np.sin(grade)  # the driver sees the hill: g sin(theta) in the feed-forward
     return inp
+
+
+def road_specific_force(road: Road, t) -> tuple[np.ndarray, np.ndarray]:
+    """What an accelerometer reads of gravity on the road's bank and grade, in the heading frame (m/s^2):
+    (g sin theta, g sin phi cos theta), added to the kinematic ax = u' - v r, ay = v' + u r. Shapes (n,)."""
+    bank, grade = road.bank_grade(t)
+    return K.G * np.sin(grade), K.G * np.sin(bank) * np.cos(grade)
 
 
 def _run_batch(runs: Sequence[Run], dt: float) -> tuple[list[SimResult], bool]:
@@ -226,6 +271,9 @@ def _run_batch(runs: Sequence[Run], dt: float) -> tuple[list[SimResult], bool]:
     body_range = np.array([[roots[i], roots[i + 1] if i + 1 < n else model.nbody] for i in range(n)],
                           dtype=np.int64)
     vp = np.stack([_vehicle_params(r) for r in runs])
+    vp[:, K.P_M_CHASSIS] = model.body_mass[lay.chassis_body]
+    vp[:, K.P_M_CARRIER] = model.body_mass[lay.carrier_body[:, 0]]
+    vp[:, K.P_M_WHEEL] = model.body_mass[lay.wheel_body[:, 0]]
     vs = np.zeros((n, K.NS))
     inp = np.stack([_inputs(r, n_in) for r in runs])
     out = np.full((n, n_out, K.NCH), np.nan)
@@ -254,6 +302,11 @@ def _run_batch(runs: Sequence[Run], dt: float) -> tuple[list[SimResult], bool]:
     for i, r in enumerate(runs):
         n_rows = int(vs[i, K.S_NOUT])
         frame = pd.DataFrame(out[i, :n_rows], columns=list(K.CHANNELS))
+        if not r.road.is_level:  # the accelerometer reads specific force; the log carries the road's tilt
+            gx, gy = road_specific_force(r.road, frame["t"])
+            frame["ax"] += gx
+            frame["ay"] += gy
+            frame["bank_rad"], frame["grade_rad"] = r.road.bank_grade(frame["t"])
         code = int(vs[i, K.S_STOP_CODE])
         reason = K.STOP_REASONS[code] if code != K.STOP_END else ""
         status = "failed" if code == K.STOP_DIVERGED else ("stopped" if reason else "ok")
@@ -306,4 +359,5 @@ def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S) -> list[SimRes
     return results[0] if single else results
 
 
-__all__ = ["PHYSICS_DT_S", "DriverSettings", "Road", "Run", "SimResult", "StopConditions", "simulate"]
+__all__ = ["PHYSICS_DT_S", "DriverSettings", "Road", "Run", "SimResult", "StopConditions", "road_specific_force",
+           "simulate"]
