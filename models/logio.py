@@ -32,6 +32,10 @@ ESTIMATION_COLUMNS = ("t", "swa", *OMEGA_COLUMNS, "ax", "ay", "yaw_rate")
 REGEN_COLUMNS = ("t", "swa", "vx")
 EVALUATION_COLUMNS = ("vx", "vy")
 LOG_COLUMNS = ("t", "swa", *OMEGA_COLUMNS, "ax", "ay", "yaw_rate", "vx", "vy")
+# Optional road tilt (rad; absent = 0): bank > 0 left side up, grade > 0 uphill, relative to the car's heading. On
+# a tilted road ax, ay are what the accelerometer reads: u' - v r + g sin(grade), v' + u r + g sin(bank) cos(grade).
+TILT_COLUMNS = ("bank_rad", "grade_rad")
+TILT_LIMIT_RAD = 0.6  # 34 deg: steeper than any road; 3 for a 3 deg bank is degrees for radians
 
 # Plausibility limits: values beyond these are how unit mistakes (degrees for radians, kph for m/s) show.
 LIMITS = {
@@ -41,6 +45,8 @@ LIMITS = {
     "ax": 50.0,  # m/s^2
     "ay": 50.0,
     "yaw_rate": 10.0,  # rad/s (573 deg/s)
+    "bank_rad": TILT_LIMIT_RAD,
+    "grade_rad": TILT_LIMIT_RAD,
 }
 WHEEL_SPEED_LIMIT_MPS = 100.0  # R_e * omega
 
@@ -146,7 +152,7 @@ def validate_frame(frame: pd.DataFrame, path: str | os.PathLike, vehicle: Vehicl
             raise LogError(path, "required column is missing", column=c)
     if len(frame) < 2:
         raise LogError(path, f"needs at least 2 rows, has {len(frame)}")
-    check = [c for c in LOG_COLUMNS if c in frame.columns]
+    check = [c for c in (*LOG_COLUMNS, *TILT_COLUMNS) if c in frame.columns]
     for c in check:
         try:
             x = frame[c].to_numpy(dtype=float)
@@ -192,8 +198,9 @@ def plausibility_problems(frame: pd.DataFrame, vehicle: Vehicle | None) -> list[
 
     * vx against the wheel speeds R_e omega (median of the four) where the wheels roll (|R_e omega| > 3 m/s,
       |ax| < 2 m/s^2, the four within 10 % + 0.5 m/s): the median ratio must lie in ``WHEEL_RATIO_BAND``;
-    * ay against u r (+ dvy/dt where vy is logged; u is vx, else the wheel speed) over the samples where
-      |u r| > 0.5 m/s^2: the least-squares slope must lie in ``LATERAL_SLOPE_BAND`` (ay = vy-dot + u r).
+    * ay against u r (+ dvy/dt where vy is logged; u is vx, else the wheel speed; + g sin(bank) cos(grade) where
+      the road's tilt is logged) over the samples where |u r| > 0.5 m/s^2: the least-squares slope must lie in
+      ``LATERAL_SLOPE_BAND`` (ay = vy-dot + u r).
 
     A check without its channels, or with fewer than ``MIN_EVIDENCE_SAMPLES`` samples to go on, is skipped.
     """
@@ -224,6 +231,9 @@ def plausibility_problems(frame: pd.DataFrame, vehicle: Vehicle | None) -> list[
         if "vy" in cols and len(frame) >= 3:
             x = x + np.gradient(frame["vy"].to_numpy(dtype=float), frame["t"].to_numpy(dtype=float))
         ay = frame["ay"].to_numpy(dtype=float)
+        if "bank_rad" in cols:
+            grade = frame["grade_rad"].to_numpy(dtype=float) if "grade_rad" in cols else 0.0
+            ay = ay - 9.81 * np.sin(frame["bank_rad"].to_numpy(dtype=float)) * np.cos(grade)
         if cornering.sum() >= MIN_EVIDENCE_SAMPLES:
             xs, ys = x[cornering], ay[cornering]
             slope = float(xs @ ys / (xs @ xs))

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from velheal.models.logio import LoggedTest
+import numpy as np
+
+from velheal.models.logio import TILT_COLUMNS, LoggedTest
 
 from .maneuvers import replay
 from .simulator import DriverSettings, Road, Run, SimResult, StopConditions, simulate
@@ -12,10 +14,15 @@ from .simulator import DriverSettings, Road, Run, SimResult, StopConditions, sim
 
 def regen_runs(test: LoggedTest, mus: Iterable[float], stops: StopConditions | None = None,
                driver: DriverSettings | None = None) -> list[Run]:
-    """One run per road friction, replaying ``test`` on its own vehicle."""
+    """One run per road friction, replaying ``test`` on its own vehicle and on its road's bank and grade (the
+    optional ``bank_rad``, ``grade_rad`` columns, sample by sample; absent: level)."""
     f = test.frame
-    man = replay(f["t"].to_numpy(), f["swa"].to_numpy(), f["vx"].to_numpy(), name=f"replay of {test.name}")
-    return [Run(test.vehicle, man, Road.uniform(float(mu)), stops or StopConditions(),
+    t = f["t"].to_numpy(dtype=float)
+    man = replay(t, f["swa"].to_numpy(), f["vx"].to_numpy(), name=f"replay of {test.name}")
+    zeros = np.zeros(len(f))
+    bank, grade = (f[c].to_numpy(dtype=float) if c in f.columns else zeros for c in TILT_COLUMNS)
+    tilt = () if not (bank.any() or grade.any()) else tuple(zip((t - t[0]).tolist(), bank.tolist(), grade.tolist()))
+    return [Run(test.vehicle, man, Road(Road.uniform(float(mu)).schedule, tilt), stops or StopConditions(),
                 driver or DriverSettings(), name=f"{test.name}_mu{mu:g}") for mu in mus]
 
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from velheal.models.logio import TILT_LIMIT_RAD
 from velheal.models.sensors import SensorNoise, apply_sensor_noise
 from velheal.models.vehicle import Vehicle
 
@@ -51,7 +52,7 @@ INPUT_DT_S = 0.005  # inputs are tabulated at 200 Hz and interpolated linearly i
 SAMPLE_DT_S = 0.025  # 40 Hz output, as the logged-test format
 
 
-MAX_TILT_RAD = 0.6  # |bank|, |grade| (34 deg): steeper than any road (3 for 3 deg is degrees for radians)
+MAX_TILT_RAD = TILT_LIMIT_RAD  # |bank|, |grade|: the logged-test format's limit
 
 
 @dataclass(frozen=True)

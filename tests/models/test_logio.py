@@ -63,6 +63,9 @@ BAD_FRAMES = [
     (lambda f: f.assign(ax=f.ax.where(f.index != 30, 80.0)), "ax", 31),
     (lambda f: f.assign(t=f.t.where(f.index != 40, f.t[38])), "t", 41),
     (lambda f: f.assign(omega_rr=f.omega_rr * 60 / (2 * math.pi) * 10), "omega_rr", 1),  # rpm-like
+    (lambda f: f.assign(bank_rad=np.where(f.index == 9, 3.0, 0.05)), "bank_rad", 10),  # a 3 deg bank in degrees
+    (lambda f: f.assign(grade_rad=np.where(f.index == 4, np.nan, 0.0)), "grade_rad", 5),
+    (lambda f: f.assign(bank_rad="x"), "bank_rad", 1),
 ]
 
 
@@ -73,6 +76,20 @@ def test_bad_frames_are_refused_naming_file_column_and_row(tmp_path, breaker, co
         read_log(p)
     assert err.value.column == column and err.value.row == row
     assert str(p) in str(err.value) and f"'{column}'" in str(err.value)
+
+
+def test_a_logged_bank_and_grade_are_read_and_the_lateral_check_expects_their_gravity(tmp_path):
+    """ay = u r + g sin(bank) cos(grade): a steady turn on an 8 deg bank passes; the same channels claiming a
+    level road do not (ay 2.4 times u r)."""
+    f = _frame()
+    bank, grade = math.radians(8.0), math.radians(2.0)
+    r = 0.05 + 0.005 * np.sin(f.t)
+    f = f.assign(yaw_rate=r, ay=f.vx * r + 9.81 * math.sin(bank) * math.cos(grade), vy=0.0 * r,
+                 bank_rad=bank, grade_rad=grade)
+    test = read_log(_write(tmp_path, f))
+    assert test.frame["bank_rad"].iloc[0] == bank
+    with pytest.raises(LogError, match="'ay'"):
+        read_log(_write(tmp_path, f.drop(columns=["bank_rad", "grade_rad"]), name="level"))
 
 
 def test_irregular_time_steps_are_refused(tmp_path):

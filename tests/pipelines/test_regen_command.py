@@ -115,3 +115,30 @@ def test_regen_frictions_follow_the_calibration():
     assert mus == [0.62, 0.72, 0.82, 0.92] and "proved" in why
     assert regen_frictions(None)[0] == list(DEFAULT_MUS)
     assert regen_frictions({"parameters": {"mu": {"value": 1.0, "identifiable": False}}})[0] == list(DEFAULT_MUS)
+
+
+def test_regen_carries_the_logs_bank_and_grade_into_its_runs(tmp_path):
+    """A lane change simulated on a 3 deg bank and 2 deg grade, regenerated at its own friction: the runs are on
+    the log's road (columns carried, the accelerometer's gravity offset reproduced), not on a level one."""
+    from velheal.models.logio import load_vehicle
+
+    v = load_vehicle("d_class")
+    bank, grade = np.radians(3.0), np.radians(2.0)
+    res = simulate(Run(v, M.lane_change(60, 60.0, double=False), Road.uniform(0.8).tilted(bank, grade)))
+    log = write_log(tmp_path / "banked.parquet", res.frame, v, test={"mu": 0.8})
+    out = tmp_path / "regen"
+    assert main(["regen", str(log), "--mu", "0.8", "--out", str(out), "--quiet"]) == 0
+    regen = read_log(out / "banked_mu0.8.parquet").frame
+    assert np.allclose(regen["bank_rad"], bank) and np.allclose(regen["grade_rad"], grade)
+    assert np.sqrt(np.mean((regen["ay"] - res.frame["ay"]) ** 2)) < 0.05
+    assert np.sqrt(np.mean((regen["vy"] - res.frame["vy"]) ** 2)) < 0.02
+    assert abs(regen["ax"].mean() - 9.81 * np.sin(grade)) < 0.05
+
+
+def test_regen_refuses_a_bank_in_degrees_naming_the_column_and_row(logged, tmp_path, capsys):
+    bad = _broken(tmp_path, logged, lambda f: f.assign(bank_rad=np.where(f.index >= 3, 3.0, 0.0)))
+    out = tmp_path / "out"
+    assert main(["regen", str(bad), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "column 'bank_rad', row 4" in err and "bad.parquet" in err
+    assert not out.exists()
