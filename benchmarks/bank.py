@@ -34,7 +34,7 @@ from velheal.sim.simulator import Road, Run, simulate
 
 BANK_RAD = math.radians(3.0)
 VEHICLE = "d_class"
-SEED = 12
+NOISE_SEEDS = (12, 112)  # two noisy logs per case: seed + the maneuver's index
 TARGET_MPS = 0.1  # issue 12 item 5: fused vy RMSE at most this on the bank
 DEFAULT_STORES = ("out/demo/stores/base", "/work/stores/base")
 METHODS = ("kf", "nw", "gpr", "fused-nw", "fused-gpr")
@@ -57,13 +57,15 @@ def cases() -> list[tuple[str, M.Maneuver, float]]:
 
 
 def logs() -> list[tuple[str, str, LoggedTest]]:
-    """(case, 'clean' | 'noisy', log) for every case, simulated in one batch."""
+    """(case, 'clean' | 'noisy, seed N', log) for every case, simulated in one batch."""
     vehicle = load_vehicle(VEHICLE)
     runs = []
     for i, (name, man, bank) in enumerate(cases()):
         road = Road.uniform(0.9).tilted(bank_rad=bank) if bank else Road.uniform(0.9)
         runs.append(Run(vehicle, man, road, name=f"{name}|clean"))
-        runs.append(Run(vehicle, man, road, name=f"{name}|noisy", sensor_noise=SensorNoise(), seed=SEED + i))
+        for seed in NOISE_SEEDS:  # the same noise (and sensor offsets) on the banked and the level road
+            runs.append(Run(vehicle, man, road, name=f"{name}|noisy, seed {seed + i // 2}",
+                            sensor_noise=SensorNoise(), seed=seed + i // 2))
     out = []
     for res in simulate(runs):
         if res.status != "ok":
@@ -100,7 +102,9 @@ def main() -> None:
     lines = ["# vy on a 3 deg road bank (issue 12 item 5)", "",
              f"`python -m benchmarks.bank`: {VEHICLE} (a Table 6.1 vehicle, in the base store), simulated with the "
              "project's simulator (gravity tilted in the heading frame), mu 0.9; noisy = `SensorNoise()` defaults, "
-             f"seed {SEED} + case. Store: `{args.store}` (never saw a tilted road). Fused noise settings: the "
+             f"seeds {NOISE_SEEDS} + the maneuver's index (banked and level logs of one maneuver share their noise and "
+             f"sensor offsets, so that a pair differs by the bank alone). Store: `{args.store}` (never saw a tilted "
+             "road). Fused noise settings: the "
              f"shipped ones, `{FusedNoise().describe()}` (fitted on level simulator data; not tuned here).", "",
              "vy RMSE (m/s) over the whole log (the fused filter starts on the bank: its bias states learn it "
              f"within the log); target: fused <= {TARGET_MPS} m/s on the bank.", "",
@@ -109,13 +113,19 @@ def main() -> None:
     for name, variant, vy_rms, beta, r in rows:
         cells = " | ".join(f"{r[m]:.4f}" for m in METHODS)
         lines.append(f"| {name} | {variant} | {vy_rms:.3f} | {beta:.2f} | {cells} | {r['kernel-in-fused']:.4f} |")
+    lines += ["", "Mean vy RMSE (m/s) over the clean and noisy logs of a group, and the fused filter's worst:", "",
+              "| group | road | logs | kf | nw | gpr | fused-nw | fused-gpr | worst fused |", "|---|---|---|---|---|---|---|---|---|"]
+    for level in ("moderate", "harsh"):
+        for road in ("bank", "level"):
+            group = [r for name, _v, _a, _b, r in rows if name.startswith(level) and (road in name)]
+            means = " | ".join(f"{np.mean([r[m] for r in group]):.4f}" for m in METHODS)
+            worst = max(max(r["fused-nw"], r["fused-gpr"]) for r in group)
+            lines.append(f"| {level} | {road} | {len(group)} | {means} | {worst:.4f} |")
     for level in ("moderate", "harsh"):
         banked = [r for name, _v, _a, _b, r in rows if "bank" in name and name.startswith(level)]
         worst = max(max(r["fused-nw"], r["fused-gpr"]) for r in banked)
-        kernel = min(min(r["nw"], r["gpr"]) for r in banked)
         lines += ["", f"{level}: worst fused vy RMSE on the bank {worst:.4f} m/s "
-                  f"({'meets' if worst <= TARGET_MPS else 'misses'} the {TARGET_MPS} m/s target); best kernel alone "
-                  f"on the bank {kernel:.4f} m/s."]
+                  f"({'meets' if worst <= TARGET_MPS else 'misses'} the {TARGET_MPS} m/s target)."]
     write_text(Path(args.out), "\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -575,7 +575,8 @@ def _record_accelerometer(mj, b, v, row):
 
     a_P = a_O + alpha x d + omega x (omega x d), d = x_P - x_O, in the heading frame: ax = u' - v psi',
     ay = v' + u psi' of the point's heading-frame velocity (u, v), as the contract defines them (gravity
-    compensated, not tilted with the body). Positions and orientations are still those of the sample: MuJoCo's
+    compensated, not tilted with the body; on a tilted road the simulator adds the gravity an accelerometer reads,
+    ``simulator.road_specific_force``). Positions and orientations are still those of the sample: MuJoCo's
     Euler step changes qpos and qvel only; the angular velocity of the sample was kept in S_W*.
     """
     idx = b.idx
