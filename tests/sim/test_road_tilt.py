@@ -137,3 +137,14 @@ def test_straight_on_a_bank_without_steering_the_car_drifts_downhill(runs, equin
 def test_road_refuses_a_tilt_in_degrees():
     with pytest.raises(ValueError, match="bank_rad"):
         Road.uniform(0.9).tilted(bank_rad=3.0)
+
+
+def test_a_banked_vehicle_does_not_tilt_its_batch_neighbours(runs, equinox):
+    """One model holds the batch: the tilt is applied per vehicle, so a level run beside banked ones equals the
+    same run alone, and a banked run equals itself alone."""
+    alone_level = simulate(Run(equinox, M.straight(SPEED_KPH, 10.0), Road.uniform(0.9))).frame
+    alone_bank = simulate(Run(equinox, M.step_steer(SPEED_KPH, SWA_DEG, 10.0),
+                              Road.uniform(0.9).tilted(bank_rad=-PHI))).frame
+    for batched, alone in ((runs["cruise_level"], alone_level), (runs["turn_bank"], alone_bank)):
+        num = [c for c in alone.columns if c != "stop_reason"]
+        assert np.allclose(batched[num].to_numpy(float), alone[num].to_numpy(float), rtol=0, atol=1e-9)
