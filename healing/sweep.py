@@ -46,7 +46,7 @@ from velheal.models.envelope import envelope, exceedance
 from velheal.models.logio import LOG_COLUMNS, load_vehicle, sidecar_path, sidecar_text, write_log
 from velheal.models.vehicle import Vehicle
 from velheal.sim.maneuvers import Maneuver, acceleration_in_turn, flick
-from velheal.sim.simulator import DriverSettings, Road, Run, StopConditions
+from velheal.sim.simulator import MAX_TILT_RAD, DriverSettings, Road, Run, StopConditions
 
 FLICK = "flick"
 AIT = "acceleration in turn"
@@ -81,6 +81,18 @@ class SweepSpec:
     max_swa_deg: float = 700.0  # largest |swa| of any run, counter-steer included (the contract allows 4 pi)
     batch_size: int = 8  # runs per simulate() call; part of the result's identity (see run_sweep)
     stops: StopConditions = field(default_factory=StopConditions)
+    bank_rad: float = 0.0  # road bank (> 0: left side up) and grade (> 0: uphill) of every run (sim.simulator.Road)
+    grade_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("bank_rad", "grade_rad"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and abs(value) <= MAX_TILT_RAD):
+                raise ValueError(f"SweepSpec: {name} must be finite with |{name}| <= {MAX_TILT_RAD} rad, got {value}")
+
+    def road(self, mu: float) -> Road:
+        road = Road.uniform(mu)
+        return road.tilted(self.bank_rad, self.grade_rad) if (self.bank_rad or self.grade_rad) else road
 
     def resolved_vehicle(self) -> Vehicle:
         v = load_vehicle(self.vehicle)
@@ -218,10 +230,11 @@ def _finite_inputs(maneuver: Maneuver, dt_s: float = 0.005) -> bool:
 
 
 def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditions, runs: Sequence[RunSpec],
-                   out_dir: str, write_ids: Sequence[str]) -> list[str]:
+                   out_dir: str, write_ids: Sequence[str], tilt_rad: tuple[float, float] = (0.0, 0.0)) -> list[str]:
     """Simulate one batch in one MuJoCo model, label it, and write (atomically) the outputs named in
     ``write_ids``: ``<id>.parquet`` + ``<id>.vehicle.toml`` whose ``[test]`` table holds the run's parameters,
-    envelope figures, status and stop reason. A run that cannot be built or raises is written as failed."""
+    envelope figures, status and stop reason. A run that cannot be built or raises is written as failed.
+    ``tilt_rad``: the road's (bank, grade) of every run."""
     from velheal.sim.simulator import simulate
 
     out = Path(out_dir)
@@ -236,7 +249,8 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
         if not _finite_inputs(maneuver):
             errors[r.id] = "invalid: non-finite steering or speed input"
             continue
-        built.append(Run(vehicle, maneuver, Road.uniform(r.mu), stops, driver, r.id))
+        built.append(Run(vehicle, maneuver, SweepSpec(bank_rad=tilt_rad[0], grade_rad=tilt_rad[1]).road(r.mu), stops,
+                         driver, r.id))
     try:
         results = {res.run.name: res for res in simulate(built)} if built else {}
     except Exception:  # one run broke the batch: each run alone, so the others still count
@@ -253,6 +267,8 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
         test = {"maneuver": r.maneuver, "mu": r.mu, "source": SOURCE, **r.params(),
                 "vehicle": vehicle.name, "drivetrain": vehicle.drivetrain,
                 "traction_control": driver.traction_control}
+        if any(tilt_rad):
+            test.update(bank_rad=float(tilt_rad[0]), grade_rad=float(tilt_rad[1]))
         res = results.get(r.id)
         if res is None:
             frame = pd.DataFrame({c: pd.Series(dtype=float) for c in LOG_COLUMNS})
@@ -286,6 +302,8 @@ def sweep_settings(spec: SweepSpec, runs: Sequence[RunSpec]) -> dict[str, Any]:
     from velheal import __version__
 
     spec_d = json.loads(json.dumps(dataclasses.asdict(spec), default=str))
+    if not (spec.bank_rad or spec.grade_rad):  # a level sweep's record is what it was before roads could tilt
+        del spec_d["bank_rad"], spec_d["grade_rad"]
     vehicle = spec.resolved_vehicle()
     spec_d["vehicle_sidecar_sha256"] = hashlib.sha256(sidecar_text(vehicle).encode()).hexdigest()
     grid_text = json.dumps([r.params() for r in runs], sort_keys=True, default=str)
@@ -427,13 +445,14 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
         for batch in batches(runs, spec.batch_size):
             missing = [r.id for r in batch if _finished(out, r.id) is None]
             if missing:
-                payloads.append((vehicle, driver, spec.stops, batch, str(out), missing))
-        n_todo = sum(len(p[-1]) for p in payloads)
+                payloads.append((vehicle, driver, spec.stops, batch, str(out), missing,
+                                 (spec.bank_rad, spec.grade_rad)))
+        n_todo = sum(len(p[5]) for p in payloads)
         with tqdm(total=n_todo, unit="run", desc="sweep", disable=not progress) as bar:
             def done(i, result, error):
                 if error is not None:
                     errors.append(f"batch {i}: {type(error).__name__}: {error}")
-                bar.update(len(payloads[i][-1]))
+                bar.update(len(payloads[i][5]))
 
             if payloads:
                 run_all(ex, simulate_batch, payloads, done)

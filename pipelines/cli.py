@@ -225,15 +225,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from velheal.healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
-    from velheal.models.logio import load_vehicle
+    from velheal.models.logio import TILT_LIMIT_RAD, load_vehicle
 
+    for flag, value in (("--bank-rad", args.bank_rad), ("--grade-rad", args.grade_rad)):
+        if not (math.isfinite(value) and abs(value) <= TILT_LIMIT_RAD):
+            raise UsageError(f"{flag} must be finite with |value| <= {TILT_LIMIT_RAD} rad (radians, not degrees), "
+                             f"got {value}")
     out = Path(args.out)
     _ensure_output_dir(out)
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
     load_vehicle(args.vehicle)  # an unknown vehicle is bad input
     spec = SweepSpec(vehicle=args.vehicle, drivetrain=None if args.drivetrain == "preset" else args.drivetrain,
-                     traction_control=args.traction_control)
+                     traction_control=args.traction_control, bank_rad=args.bank_rad, grade_rad=args.grade_rad)
     runs = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet,
                      force=args.force)
     print(f"{out}: {len(runs)} runs; status {runs['status'].value_counts().to_dict()}")
@@ -322,6 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--drivetrain", choices=("rwd", "fwd", "awd", "preset"), default="rwd",
                    help="drivetrain of the swept car (default rwd: acceleration in turn then loses control)")
     w.add_argument("--traction-control", action="store_true", help="traction control on (default off)")
+    w.add_argument("--bank-rad", type=float, default=0.0,
+                   help="road bank of every run, rad (> 0: the car's left side up; default 0, level)")
+    w.add_argument("--grade-rad", type=float, default=0.0, help="road grade of every run, rad (> 0: uphill)")
     w.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
     w.add_argument("--scheduler", help="address of a Dask distributed scheduler (instead of local processes); "
                                        "trusted code execution: see the README")

@@ -22,6 +22,7 @@ from velheal.healing.sweep import (
     lost_control_table,
     run_sweep,
     simulate_batch,
+    sweep_settings,
 )
 from velheal.models.envelope import envelope, exceedance
 
@@ -166,6 +167,27 @@ def test_simulate_batch_writes_only_the_requested_outputs(tmp_path):
                              [runs[1].id])
     assert written == [runs[1].id]
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"{runs[1].id}.parquet", f"{runs[1].id}.vehicle.toml"]
+
+
+def test_a_banked_sweep_runs_on_its_road_and_records_it(tmp_path):
+    """--bank-rad/--grade-rad: every run on that road (columns, sidecar, the accelerometer's gravity); the folder
+    record of a level sweep is unchanged, a tilted one's differs (no resume across roads)."""
+    bank, grade = math.radians(3.0), math.radians(1.0)
+    spec = dataclasses.replace(SMALL, bank_rad=bank, grade_rad=grade)
+    run = [r for r in grid(spec) if r.maneuver == FLICK][:1]
+    simulate_batch(spec.resolved_vehicle(), spec.driver(), spec.stops, run, str(tmp_path), [run[0].id],
+                   (spec.bank_rad, spec.grade_rad))
+    frame = pd.read_parquet(tmp_path / f"{run[0].id}.parquet")
+    assert np.allclose(frame["bank_rad"], bank) and np.allclose(frame["grade_rad"], grade)
+    straight = frame[(frame["t"] > 0.6) & (frame["t"] < 0.9)]  # before the flick, tires settled on the bank
+    assert straight["ay"].mean() == pytest.approx(9.81 * math.sin(bank) * math.cos(grade), abs=0.03)
+    test = tomllib.loads((tmp_path / f"{run[0].id}.vehicle.toml").read_text())["test"]
+    assert test["bank_rad"] == bank and test["grade_rad"] == grade
+    level = sweep_settings(SMALL, grid(SMALL))["settings"]
+    assert "bank_rad" not in level
+    assert sweep_settings(spec, grid(spec))["settings"]["bank_rad"] == bank
+    with pytest.raises(ValueError, match="bank_rad"):
+        SweepSpec(bank_rad=3.0)  # degrees for radians
 
 
 # --- the folder's settings record and run verification -------------------------------------------------------

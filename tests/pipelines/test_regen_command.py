@@ -98,6 +98,13 @@ def test_sweep_with_an_unknown_vehicle_exits_2_and_writes_nothing(tmp_path, caps
     assert not out.exists()
 
 
+def test_sweep_with_a_bank_in_degrees_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--out", str(out), "--bank-rad", "3", "--quiet"]) == 2
+    assert "--bank-rad" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_every_command_has_help(capsys):
     for cmd in ("regen", "sweep", "build-reference", "heal", "estimate", "compare", "demo", "vehicles"):
         with pytest.raises(SystemExit) as exc:
