@@ -4,7 +4,8 @@
 together in the compiled loop of ``sim.kernel``; a run that hits a stop condition is frozen while the others
 go on, and a batch that MuJoCo itself had to reset is re-run one vehicle at a time, so one diverging vehicle
 never spoils the others. Results are DataFrames with the contract's logged-test columns plus sideslip, slip
-angles and ratios, per-wheel F_z, F_x, F_y, mu, and the stop reason.
+angles and ratios, per-wheel F_z, F_x, F_y, mu, and the stop reason; on a tilted road (``Road.tilt``) also
+``bank_rad`` and ``grade_rad``, and ``ax``, ``ay`` are then the accelerometer's specific force.
 """
 
 from __future__ import annotations
