@@ -240,3 +240,18 @@ def test_a_fit_that_ends_worse_than_the_prior_keeps_the_prior(prior, monkeypatch
     assert cal.vehicle.c_alpha_front_n_per_rad == pytest.approx(prior.c_alpha_front_n_per_rad)
     assert any("the prior is kept" in n for n in cal.notes)
     assert cal.residuals_after == pytest.approx(cal.residuals_before)
+
+
+def test_a_failed_replay_keeps_the_samples_it_reached_and_pays_the_penalty_for_the_rest(prior):
+    t = np.arange(8) * 0.025
+    log = pd.DataFrame({"t": t, **{c: np.zeros_like(t) for c in C.RESIDUAL_CHANNELS}})
+    sigma = {c: 1.0 for c in C.RESIDUAL_CHANNELS}
+    prob = C._Problem(prior, [log], ["log"], 0.9, [], np.array([]), [sigma], C.DriverSettings(), None)
+    prob.penalty = 77.0
+    sim = log.iloc[:5].copy()
+    sim["yaw_rate"] = 0.5
+    r = prob._residual(0, sim, True).reshape(len(C.RESIDUAL_CHANNELS), len(t))
+    j = C.RESIDUAL_CHANNELS.index("yaw_rate")
+    assert np.all(r[j, :5] == 0.5 * C.CHANNEL_WEIGHT["yaw_rate"])
+    assert np.all(r[:, 5:] == 77.0)
+    assert np.all(r[[k for k in range(len(C.RESIDUAL_CHANNELS)) if k != j], :5] == 0.0)
