@@ -1,11 +1,15 @@
 """The fused estimator (``--method fused``): vx and vy from the IMU's kinematics, corrected by the wheel speeds, the
 linear bicycle model where it holds and a kernel estimate of vy weighted by its confidence.
 
-State x = [vx, vy, b_ax, b_ay, b_r] (m/s, m/s, m/s^2, m/s^2, rad/s). Prediction, the kinematics at the CG driven by
-the measured accelerometer and gyro (exact for a rigid body on a level road; a constant bank or grade and the
-sensors' constant offsets are taken up by the bias states):
+State x = [vx, vy, b_ax, b_ay, b_r, k_c] (m/s, m/s, m/s^2, m/s^2, rad/s, 1). Prediction, the kinematics at the CG
+driven by the measured accelerometer and gyro (exact for a rigid body on a level road; a constant bank or grade
+and the sensors' constant offsets are taken up by the bias states):
 
     r = r_m - b_r,   vx' = (a_x,m - b_ax) + r vy,   vy' = (a_y,m - b_ay) - r vx        (explicit Euler per step)
+
+and k_c, the common factor on both axles' cornering stiffness (a random walk, ``q_stiffness_rts``, from 1 with
+``p0_stiffness``): a real car's tires are not the sidecar's, and a filter that takes the model's stiffness as
+exact pulls vy to the model's steady state (on a step steer by 2x the error of the kernel it is given).
 
 Scalar corrections, each a pseudo-measurement with its own variance (extended Kalman filter, sequential updates):
 
@@ -15,20 +19,26 @@ Scalar corrections, each a pseudo-measurement with its own variance (extended Ka
   more than ``wheel_accel_margin_mps2`` or its innovation leaves the ``gate_sigmas`` gate. Its variance grows with
   the longitudinal slip a driven or braked wheel needs, proportional to |a_x| vx.
 * bicycle (u >= ``u_min_mps``): the lateral acceleration the linear tires give,
-  a_y = [C_f (delta - (vy + a r)/vx) + C_r (b r - vy)/vx] / m (eq. 4.3-4.4), against the measured a_y, with a
+  a_y = k_c [C_f (delta - (vy + a r)/vx) + C_r (b r - vy)/vx] / m (eq. 4.3-4.4), against the measured a_y, with a
   standard deviation that grows with |a_y| (the tires leave their linear range), gated like the wheels; below
   ``u_min_mps`` vy = b r (zero rear slip). A gate that has refused ``gate_reset_steps`` corrections in a row lets
   the next one through with the velocities' variance raised (for the bicycle only below
   ``gate_reset_ay_mps2``, where the linear tires hold on any road): a wrong state cannot lock out its own cure.
-* kernel: the NW or GPR vy on the reference store, fed the filter's own vx (as its speed u) and previous vy. Its
-  standard deviation: ``kernel_floor_mps`` (the simulator-to-car mismatch the neighbours cannot see) plus, for NW,
-  ``kernel_count_mps / sqrt(n_ellipsoid)`` (a thin neighbourhood), for GPR its own predictive one, times
-  ``kernel_extrapolation_factor`` outside the store's bounds.
+* kernel: the NW or GPR vy on the reference store, fed the filter's own vx (as its speed u) and previous vy
+  (``kernel_feed_filter``; else its own recursion). Its standard deviation (:meth:`FusedStream.kernel_sigma`):
+  ``kernel_floor_mps`` (the simulator-to-car mismatch the neighbours cannot see) plus, for GPR, its own
+  predictive one x ``kernel_gpr_gain``; for NW ``kernel_count_mps / sqrt(n_ellipsoid)``, the vy spread of its
+  nearest store rows and a power of their mean distance (a confidence model fitted on the kernel's errors on
+  simulator logs: off the store it is wrong by metres per second); times ``kernel_extrapolation_factor`` outside
+  the store's bounds.
 
-The 95 % interval of each target is +-1.96 sigma of the state covariance times ``interval_scale``. A sample with
-a missing or non-finite channel is flagged ``valid=False``: the filter predicts through it with the last good IMU
-sample and recovers. The noise settings (:class:`FusedNoise` defaults) were fitted once on simulator data, never on a log being
-estimated (``tools/fit_fused_noise.py``).
+The 95 % interval of each target is +-1.96 sqrt((``interval_scale`` sigma)^2 + extra) from the state covariance;
+for vy the extra is (``interval_disagreement`` x the RMS of kernel vy - filter vy over ``interval_tau_s``)^2: the
+covariance of a filter that takes time-correlated pseudo-measurement errors as white is too small where they
+disagree and too wide where they agree. A sample with a missing or non-finite channel is flagged
+``valid=False``: the filter predicts through it with the last good IMU sample and recovers. The noise settings
+(:class:`FusedNoise` defaults) were fitted once on simulator data, never on a log being estimated
+(``tools/fit_fused_noise.py``, ``benchmarks/results/fused_noise_fit.md``).
 """
 
 from __future__ import annotations
@@ -46,11 +56,13 @@ import pandas as pd
 from .core import SAMPLE_COLUMNS, KernelEstimator
 from .features import DT_S, VehicleConstants
 from .gpr import Z95
+from .selection import MODE_NEIGHBOURS, _tree_query
 from .store import ReferenceStore
 
 KERNELS = ("nw", "gpr")
 FUSED_COLUMNS = ("vx_est", "vx_lower", "vx_upper", "vy_est", "vy_lower", "vy_upper", "kernel_vy")
 AX_BAND_MPS2 = 0.5  # |a_x| below this counts as free rolling
+STIFFNESS_RANGE = (0.3, 3.0)  # the cornering-stiffness factor k_c is kept inside this
 
 
 @dataclass(frozen=True)
@@ -64,6 +76,11 @@ class FusedNoise:
     p0_v_mps: float = 0.5
     p0_bias_a_mps2: float = 0.3
     p0_bias_r_radps: float = 0.01
+    p0_stiffness: float = 0.0  # prior sd of the common cornering-stiffness factor k_c (0: the model's C fixed)
+    q_stiffness_rts: float = 0.0  # its random walk per sqrt(s)
+    stiffness_ay_min_mps2: float = 1.0  # k_c learned only for |a_y| in this band: below it the linear model's a_y
+    stiffness_ay_max_mps2: float = 4.0  # is sensor noise (a regression on it pulls k_c to 0), above it the tires
+    # leave their linear range (k_c would take up the saturation)
     wheel_mps: float = 0.05  # a free-rolling wheel's speed noise at the CG
     wheel_slip_per_mps2: float = 0.02  # + this x |a_x| x vx: slip of a driven or braked wheel
     wheel_accel_margin_mps2: float = 6.0  # |wheel acceleration - a_x| beyond this: the wheel slips
@@ -76,23 +93,38 @@ class FusedNoise:
     kinematic_vy_mps: float = 0.1  # error of vy = b r at low speed
     kernel_floor_mps: float = 0.015
     kernel_count_mps: float = 0.25  # NW: + this / sqrt(n_ellipsoid)
+    kernel_spread_gain: float = 0.0  # NW: + this x the vy spread (std) of its kernel_neighbours nearest store rows
+    kernel_distance_mps: float = 0.0  # NW: + this x (their mean distance in ellipsoid radii) ** kernel_distance_power
+    kernel_distance_power: float = 2.0
+    kernel_neighbours: int = 20
+    kernel_confidence_every: int = 4  # NW: the neighbours' spread and distance found every this many steps (cost)
+    kernel_gpr_gain: float = 1.0  # GPR: + this x its own predictive standard deviation
     kernel_extrapolation_factor: float = 2.0
-    interval_scale: float = 7.54  # reported 95 % half-width = this x 1.96 sigma (fitted for coverage; gain unchanged)
+    kernel_feed_filter: bool = True  # the kernel's previous-vy feature: the filter's vy (else its own recursion)
+    interval_scale: float = 7.54  # reported 95 % half-width = 1.96 sqrt((this sigma)^2 + ...) (gain unchanged)
+    interval_disagreement: float = 0.0  # vy: ... + (this x RMS of kernel vy - filter vy over interval_tau_s)^2
+    interval_tau_s: float = 1.0
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.gate_reset_steps, int) and self.gate_reset_steps >= 1):
-            raise ValueError(f"FusedNoise: gate_reset_steps must be an integer >= 1, got {self.gate_reset_steps!r}")
+        for name in ("gate_reset_steps", "kernel_neighbours", "kernel_confidence_every"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ValueError(f"FusedNoise: {name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.kernel_feed_filter, bool):
+            raise ValueError(f"FusedNoise: kernel_feed_filter must be true or false, got {self.kernel_feed_filter!r}")
         for f in fields(self):
             v = getattr(self, f.name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"FusedNoise: {f.name} must be a finite number >= 0, got {v!r}")
         for name in ("q_v_mps", "p0_v_mps", "p0_bias_a_mps2", "p0_bias_r_radps", "wheel_mps", "gate_sigmas",
-                     "bicycle_ay_mps2", "u_min_mps", "kinematic_vy_mps", "kernel_floor_mps", "interval_scale"):
+                     "bicycle_ay_mps2", "u_min_mps", "kinematic_vy_mps", "kernel_floor_mps", "interval_scale",
+                     "interval_tau_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FusedNoise: {name} must be positive")
 
     def describe(self) -> str:
-        return ", ".join(f"{k}={v:g}" for k, v in asdict(self).items())
+        return ", ".join(f"{k}={str(v).lower() if isinstance(v, bool) else format(v, 'g')}"
+                         for k, v in asdict(self).items())
 
 
 class FusedResult(NamedTuple):
@@ -118,44 +150,46 @@ def _predict(x, P, q, ax_m, ay_m, r_m, dt):
     r = r_m - br
     x[0] = vx + dt * (ax_m - bax + r * vy)
     x[1] = vy + dt * (ay_m - bay - r * vx)
-    F = np.eye(5)
+    n = x.shape[0]
+    F = np.eye(n)
     F[0, 1], F[0, 2], F[0, 4] = dt * r, -dt, -dt * vy
     F[1, 0], F[1, 3], F[1, 4] = -dt * r, -dt, dt * vx
-    T = np.zeros((5, 5))
-    for i in range(5):
-        for j in range(5):
+    T = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
             acc = 0.0
-            for k in range(5):
+            for k in range(n):
                 acc += F[i, k] * P[k, j]
             T[i, j] = acc
-    for i in range(5):
-        for j in range(5):
+    for i in range(n):
+        for j in range(n):
             acc = 0.0
-            for k in range(5):
+            for k in range(n):
                 acc += T[i, k] * F[j, k]
             P[i, j] = acc
-    for i in range(5):
+    for i in range(n):
         P[i, i] += q[i] * (dt / DT_S)
 
 
 @numba.njit(cache=True)
 def _update(x, P, h, innovation, variance, gate):
     """Scalar EKF update in place; False (nothing changed) when |innovation| > gate sigmas (gate <= 0: none)."""
-    Ph = np.zeros(5)
-    for i in range(5):
+    n = x.shape[0]
+    Ph = np.zeros(n)
+    for i in range(n):
         acc = 0.0
-        for k in range(5):
+        for k in range(n):
             acc += P[i, k] * h[k]
         Ph[i] = acc
     s = variance
-    for i in range(5):
+    for i in range(n):
         s += h[i] * Ph[i]
     if gate > 0.0 and innovation * innovation > gate * gate * s:
         return False
-    for i in range(5):
+    for i in range(n):
         x[i] += Ph[i] / s * innovation
-    for i in range(5):
-        for j in range(i, 5):
+    for i in range(n):
+        for j in range(i, n):
             v = P[i, j] - Ph[i] * Ph[j] / s
             P[i, j] = v
             P[j, i] = v
@@ -163,7 +197,7 @@ def _update(x, P, h, innovation, variance, gate):
 
 
 class FusedFilter:
-    """The extended Kalman filter on x = [vx, vy, b_ax, b_ay, b_r] (module docstring); plain numbers only.
+    """The extended Kalman filter on x = [vx, vy, b_ax, b_ay, b_r, k_c] (module docstring); plain numbers only.
 
     ``axle_stiffness_n_per_rad``: (C_f, C_r) of the linear bicycle model, or ``None`` for no bicycle correction.
     """
@@ -176,18 +210,20 @@ class FusedFilter:
         self._y = (half, -half, half, -half)  # FL, FR, RL, RR
         n = noise
         self._q = np.array([n.q_v_mps ** 2, n.q_v_mps ** 2, n.q_bias_a_mps2_rts ** 2 * DT_S,
-                            n.q_bias_a_mps2_rts ** 2 * DT_S, n.q_bias_r_radps_rts ** 2 * DT_S])
-        self._h_vx = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
-        self._h_vy = np.array([0.0, 1.0, 0.0, 0.0, 0.0])
-        self._h_kin = np.array([0.0, 1.0, 0.0, 0.0, vehicle.cg_to_rear_m])
-        self._h_bike = np.zeros(5)
+                            n.q_bias_a_mps2_rts ** 2 * DT_S, n.q_bias_r_radps_rts ** 2 * DT_S,
+                            n.q_stiffness_rts ** 2 * DT_S])
+        self._h_vx = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+        self._h_vy = np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+        self._h_kin = np.array([0.0, 1.0, 0.0, 0.0, vehicle.cg_to_rear_m, 0.0])
+        self._h_bike = np.zeros(6)
         self.reset()
 
     def reset(self) -> None:
         n = self.noise
-        self.x = np.zeros(5)
+        self.x = np.zeros(6)
+        self.x[5] = 1.0
         self.P = np.diag([n.p0_v_mps ** 2, n.p0_v_mps ** 2, n.p0_bias_a_mps2 ** 2, n.p0_bias_a_mps2 ** 2,
-                          n.p0_bias_r_radps ** 2])
+                          n.p0_bias_r_radps ** 2, n.p0_stiffness ** 2])
         self.started = False
         self._imu = (0.0, 0.0, 0.0)
         self._wheels: list[float] | None = None
@@ -215,7 +251,7 @@ class FusedFilter:
 
     def update(self, h: np.ndarray, innovation: float, variance: float, gate: float | None = None,
                channel: str | None = None, may_reset: bool = True) -> bool:
-        """Scalar EKF update with row ``h`` (shape (5,)); refused (False) when |innovation| exceeds ``gate`` sigmas.
+        """Scalar EKF update with row ``h`` (shape (6,)); refused (False) when |innovation| exceeds ``gate`` sigmas.
 
         A gated ``channel`` refused ``gate_reset_steps`` times in a row is taken ungated once, the velocities'
         variance first raised by ``p0_v_mps**2`` (the state is suspect): a wrong state must not lock out the very
@@ -270,25 +306,32 @@ class FusedFilter:
             return self.update(self._h_kin, v.cg_to_rear_m * r - vy, n.kinematic_vy_mps ** 2)
         if self.stiffness is None:
             return False
-        c_f, c_r = self.stiffness
+        kc = float(self.x[5])
+        c_f, c_r = kc * self.stiffness[0], kc * self.stiffness[1]
         a, b, m = v.cg_to_front_m, v.cg_to_rear_m, v.mass_kg
         pred = (c_f * (delta - (vy + a * r) / vx) + c_r * (b * r - vy) / vx) / m
         h = self._h_bike
         h[0] = (c_f * (vy + a * r) - c_r * (b * r - vy)) / (m * vx * vx)
         h[1] = -(c_f + c_r) / (m * vx)
         h[4] = (c_f * a - c_r * b) / (m * vx)
+        h[5] = pred / kc if n.stiffness_ay_min_mps2 <= abs(ay_m) <= n.stiffness_ay_max_mps2 else 0.0
         sigma = n.bicycle_ay_mps2 + n.bicycle_ay_growth * abs(ay_m)
-        return self.update(h, ay_m - pred, sigma * sigma, n.gate_sigmas, "bicycle",
-                           may_reset=abs(ay_m) < n.gate_reset_ay_mps2)
+        ok = self.update(h, ay_m - pred, sigma * sigma, n.gate_sigmas, "bicycle",
+                         may_reset=abs(ay_m) < n.gate_reset_ay_mps2)
+        self.x[5] = min(max(float(self.x[5]), STIFFNESS_RANGE[0]), STIFFNESS_RANGE[1])
+        return ok
 
     def update_vy(self, value: float, sigma: float) -> bool:
         """A direct pseudo-measurement of vy (the kernel estimate) with standard deviation ``sigma``."""
         return self.update(self._h_vy, value - float(self.x[1]), sigma * sigma)
 
-    def interval(self, i: int) -> tuple[float, float]:
-        """95 % interval of state ``i``: +-1.96 sigma x ``interval_scale`` (the pseudo-measurements' errors last
-        seconds, not one sample, so the covariance of a filter that takes them as white is too small)."""
-        half = self.noise.interval_scale * Z95 * math.sqrt(max(float(self.P[i, i]), 0.0))
+    def interval(self, i: int, extra_var: float = 0.0) -> tuple[float, float]:
+        """95 % interval of state ``i``: +-1.96 sqrt((``interval_scale`` sigma)^2 + ``extra_var``) (the
+        pseudo-measurements' errors last seconds, not one sample, so the covariance of a filter that takes them as
+        white is too small; ``extra_var``: what the filter's covariance cannot see, e.g. its disagreement with the
+        kernel)."""
+        var = self.noise.interval_scale ** 2 * max(float(self.P[i, i]), 0.0) + max(extra_var, 0.0)
+        half = Z95 * math.sqrt(var)
         v = float(self.x[i])
         return v - half, v + half
 
@@ -315,8 +358,8 @@ class FusedEstimator:
     def fit(self, store: ReferenceStore) -> FusedEstimator:
         """Fit the kernel vy estimator; its speed feature u is the filter's vx (``speed='log'`` fed by us)."""
         self.kernel_ = KernelEstimator("vy", self.kernel, self.config, speed="log", **self.kernel_overrides).fit(store)
-        _predict(np.zeros(5), np.eye(5), np.zeros(5), 0.0, 0.0, 0.0, DT_S)  # compile here, not in the timed loop
-        _update(np.zeros(5), np.eye(5), np.ones(5), 0.0, 1.0, -1.0)
+        _predict(np.zeros(6), np.eye(6), np.zeros(6), 0.0, 0.0, 0.0, DT_S)  # compile here, not in the timed loop
+        _update(np.zeros(6), np.eye(6), np.ones(6), 0.0, 1.0, -1.0)
         self._fitted = True
         return self
 
@@ -375,7 +418,47 @@ class FusedStream:
         self.kernel = est.kernel_.stream(vehicle)
         self._gpr = est.kernel == "gpr"
         self._lo, self._hi = est.kernel_.y_range_
+        n = est.noise
+        self._neighbourhood = not self._gpr and (n.kernel_spread_gain > 0.0 or n.kernel_distance_mps > 0.0)
+        self._tree = est.kernel_.selector_.rotated().arrays if self._neighbourhood else None
+        self._confidence = (0, 0.0)  # (calls until the next neighbour search, the NW neighbourhood term)
+        self.disagreement2 = 0.0  # running mean square (m/s)^2 of kernel vy - filter vy over interval_tau_s
+        self._smooth = min(DT_S / n.interval_tau_s, 1.0)
         self.failures = 0  # numerical failures caught in step (counted, shown by the caller)
+
+    def kernel_sigma(self, k) -> float:
+        """Standard deviation (m/s) given to the kernel's vy ``k`` (a :class:`~estimator.core.StepResult`).
+
+        Floor (what no neighbourhood sees: the simulator-to-car mismatch) plus the neighbourhood's own doubt:
+        GPR its predictive standard deviation; NW a thin ellipsoid (n_ellipsoid), the disagreement of the store
+        rows nearest to the query (their vy spread) and how far away they are (their mean distance in ellipsoid
+        radii: the store does not cover the query; on simulator logs the kernel's error grows about as its square);
+        times ``kernel_extrapolation_factor`` outside the store's bounds."""
+        n = self.est.noise
+        if self._gpr and math.isfinite(k.upper):
+            sigma = n.kernel_floor_mps + n.kernel_gpr_gain * (k.upper - k.lower) / (2.0 * Z95)
+        else:
+            sigma = n.kernel_floor_mps + n.kernel_count_mps / math.sqrt(max(k.n_ellipsoid, 1))
+            if self._neighbourhood and self.kernel.last_features is not None:
+                sigma += self._neighbourhood_term()
+        if k.extrapolating:
+            sigma *= n.kernel_extrapolation_factor
+        return sigma
+
+    def _neighbourhood_term(self) -> float:
+        """NW's spread and distance term (m/s), from its ``kernel_neighbours`` nearest store rows, searched every
+        ``kernel_confidence_every`` calls (the exact k-nearest search in the kernel's own tree; held between)."""
+        left, term = self._confidence
+        if left <= 0:
+            n, kern = self.est.noise, self.est.kernel_
+            z = np.ascontiguousarray(kern.selector_.scaled(self.kernel.last_features), dtype=float)
+            idx, d2, _n, _cap = _tree_query(self._tree, z, MODE_NEIGHBOURS, n.kernel_neighbours, n.kernel_neighbours,
+                                            math.inf)
+            term = (n.kernel_spread_gain * float(kern.y_[idx].std())
+                    + n.kernel_distance_mps * float(np.sqrt(d2).mean()) ** n.kernel_distance_power)
+            left = n.kernel_confidence_every
+        self._confidence = (left - 1, term)
+        return term
 
     def step(self, sample: Mapping[str, float]) -> FusedResult:
         t = math.nan
@@ -410,16 +493,13 @@ class FusedStream:
         k = self.kernel.step(sample)
         f.update_bicycle(delta, ay, r)
         if k.valid:
-            if self._gpr and math.isfinite(k.upper):
-                sigma = n.kernel_floor_mps + (k.upper - k.lower) / (2.0 * Z95)
-            else:
-                sigma = n.kernel_floor_mps + n.kernel_count_mps / math.sqrt(max(k.n_ellipsoid, 1))
-            if k.extrapolating:
-                sigma *= n.kernel_extrapolation_factor
-            f.update_vy(k.estimate, sigma)
+            f.update_vy(k.estimate, self.kernel_sigma(k))
         if not (math.isfinite(f.x[0]) and math.isfinite(f.x[1])):
             raise FloatingPointError("non-finite fused state")
-        self.kernel.set_previous(min(max(float(f.x[1]), self._lo), self._hi))
+        if k.valid:
+            self.disagreement2 += self._smooth * ((k.estimate - float(f.x[1])) ** 2 - self.disagreement2)
+        if n.kernel_feed_filter:
+            self.kernel.set_previous(min(max(float(f.x[1]), self._lo), self._hi))
         return self._result(t, k.estimate, k.n_ellipsoid, k.n_used, True, k.extrapolating)
 
     def _result(self, t: float, kernel_vy: float, n_ell: int, n_used: int, valid: bool, extrap: bool) -> FusedResult:
@@ -428,7 +508,7 @@ class FusedStream:
             nan = math.nan
             return FusedResult(t, nan, nan, nan, nan, nan, nan, nan, 0, 0, False, False)
         vx_lo, vx_hi = f.interval(0)
-        vy_lo, vy_hi = f.interval(1)
+        vy_lo, vy_hi = f.interval(1, (self.est.noise.interval_disagreement ** 2) * self.disagreement2)
         return FusedResult(t, float(f.x[0]), vx_lo, vx_hi, float(f.x[1]), vy_lo, vy_hi, kernel_vy, int(n_ell),
                            int(n_used), valid, extrap)
 

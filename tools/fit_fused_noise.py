@@ -8,7 +8,7 @@ value the filter's bicycle model uses by a random factor in 0.7-1.3 (the paramet
 shipped or real log is read. Coordinate descent over a few settings on a log grid, objective: mean vy RMSE + mean vx RMSE over the runs; then ``interval_scale``, the
 factor on the reported half-widths that puts 95 % of the fit samples' vy inside (estimates unchanged).
 
-    .venv/bin/python tools/fit_fused_noise.py --store-dir /work/stores/fused_fit \
+    .venv/bin/python -m tools.fit_fused_noise --store-dir /work/stores/fused_fit \
         --out benchmarks/results/fused_noise_fit.md
 """
 
@@ -24,11 +24,15 @@ from pathlib import Path
 import numpy as np
 
 from velheal.estimator import ReferenceStore
+from velheal.estimator.core import SAMPLE_COLUMNS
 from velheal.estimator.fused import FusedEstimator, FusedNoise
+from velheal.estimator.gpr import Z95
+from velheal.estimator.selection import MODE_NEIGHBOURS
 from velheal.healing.library import LibrarySpec, library_runs
 from velheal.healing.reference import build_reference, heal, noise_seed, vehicle_constants
 from velheal.healing.sweep import SweepSpec, grid, run_sweep
-from velheal.models.logio import load_vehicle
+from velheal.models.logio import load_vehicle, read_log
+from velheal.models.observers import BicycleKalmanFilter
 from velheal.models.sensors import SensorNoise, apply_sensor_noise
 from velheal.sim.simulator import Road, Run, StopConditions, simulate
 
@@ -37,11 +41,73 @@ FIT_VEHICLES = ("c_class", "cadillac_escalade")
 STIFFNESS_ERROR = 0.3  # each simulated axle's cornering stiffness is the nominal one x U(0.7, 1.3)
 SWEEP_VEHICLE = "chevrolet_equinox"  # a store vehicle: its manifold heals the store as in `velheal demo`
 SEARCH = {
-    "bicycle_ay_mps2": (0.015, 0.05, 0.15, 0.5),
-    "bicycle_ay_growth": (0.1, 0.2, 0.4, 0.8, 1.6),
-    "kernel_floor_mps": (0.015, 0.03, 0.06, 0.12, 0.25),
-    "kernel_count_mps": (0.0, 0.25, 0.5, 1.0),
+    "kernel_distance_power": (1.0, 1.5, 2.0, 2.5),
+    "q_stiffness_rts": (0.001, 0.003, 0.01),
+    "stiffness_ay_max_mps2": (3.0, 4.0, 6.0),
+    "kernel_spread_gain": (0.0, 1.0, 3.0),
+    "bicycle_ay_growth": (0.05, 0.1, 0.2, 0.4),
+    "kernel_floor_mps": (0.015, 0.03, 0.06),
+    "kernel_extrapolation_factor": (1.0, 2.0, 4.0),
 }
+DISTANCE_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)  # x the fitted kernel error model, as a filter weight
+INTERVAL_SCALES = (1.0, 2.0, 3.0, 4.0, 6.0, 8.0)
+INTERVAL_DISAGREEMENTS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
+VX_TARGET_MPS = 0.083
+RATIO_FLOOR_MPS = 0.01  # a best single method below this counts as this (a ratio to 0.002 m/s says nothing)
+VX_WEIGHT = 0.1
+GPR_GAINS = (0.25, 0.5, 1.0, 2.0, 4.0)
+
+
+def commonroad_fit_maneuvers():
+    """CommonRoad multi-body maneuvers for the fit only: other cars, speeds, frictions and amplitudes than the
+    shipped logs (``tools.commonroad_logs.maneuvers``), the development logs (``tools.dev_logs``) and the held-out
+    calibration logs (``benchmarks/calibration.py``), so every figure on those stays held out. The independent
+    multi-body model gives the fit the simulator-to-car mismatch of the filter's bicycle model and of the kernel's
+    store that our own simulator cannot (its runs agree with the store they came from)."""
+    from tools.commonroad_logs import Maneuver as M
+    from tools.commonroad_logs import _const, _dlc, bump, smooth_step, tapered_sine
+
+    def step(amp, t0, t1):
+        return lambda t: amp * (smooth_step(t, t0, 0.4) - smooth_step(t, t1, 0.5))
+
+    return [
+        M("fit_step_60kph_escort_mu09", 1, 0.9, 12.0, "step steer", "fit", "Escort, 45 deg step at 60 kph",
+          swa_deg=step(45.0, 2.0, 8.5), speed_kph=_const(60.0)),
+        M("fit_step_90kph_vanagon", 3, 1.0, 12.0, "step steer", "fit", "Vanagon, 25 deg step at 90 kph",
+          swa_deg=step(25.0, 2.0, 9.0), speed_kph=_const(90.0)),
+        M("fit_step_40kph_bmw_mu07", 2, 0.7, 12.0, "step steer", "fit", "BMW, 90 deg step at 40 kph",
+          swa_deg=step(90.0, 2.0, 8.0), speed_kph=_const(40.0)),
+        M("fit_dlc_70kph_bmw_mu08", 2, 0.8, 12.0, "double lane change", "fit", "BMW, DLC at 70 kph",
+          swa_deg=_dlc(35.0, 2.0, 1.2, 1.0), speed_kph=_const(70.0)),
+        M("fit_dlc_50kph_vanagon_mu05", 3, 0.5, 13.0, "double lane change", "fit", "Vanagon, DLC at 50 kph",
+          swa_deg=_dlc(55.0, 2.0, 1.4, 1.2), speed_kph=_const(50.0)),
+        M("fit_sine_50kph_escort", 1, 1.0, 12.0, "sine steer", "fit", "Escort, 60 deg 0.8 Hz sine at 50 kph",
+          swa_deg=lambda t: 60.0 * tapered_sine(t, 2.0, 8.0, 0.8), speed_kph=_const(50.0)),
+        M("fit_sine_95kph_bmw_mu07", 2, 0.7, 12.0, "sine steer", "fit", "BMW, 20 deg 0.4 Hz sine at 95 kph",
+          swa_deg=lambda t: 20.0 * tapered_sine(t, 2.0, 8.0, 0.4), speed_kph=_const(95.0)),
+        M("fit_lowspeed_harsh_bmw_mu05", 2, 0.5, 14.0, "low-speed harsh steering", "fit",
+          "BMW at 15-22 kph on mu 0.5: 200-320 deg pulses",
+          swa_deg=lambda t: (280.0 * bump(t, 1.5, 1.3) - 320.0 * bump(t, 3.3, 1.4) + 200.0 * bump(t, 6.0, 1.1)
+                             - 260.0 * (smooth_step(t, 8.5, 0.6) - smooth_step(t, 12.0, 0.6))),
+          speed_kph=lambda t: 22.0 - 7.0 * smooth_step(t, 4.0, 4.0)),
+        M("fit_lowspeed_harsh_vanagon_mu08", 3, 0.8, 14.0, "low-speed harsh steering", "fit",
+          "Vanagon at 20-28 kph on mu 0.8: 150-250 deg pulses",
+          swa_deg=lambda t: (200.0 * bump(t, 1.5, 1.2) - 250.0 * bump(t, 3.0, 1.3) + 150.0 * bump(t, 5.5, 1.0)
+                             + 180.0 * tapered_sine(t, 8.0, 5.0, 0.6, 0.4)),
+          speed_kph=lambda t: 20.0 + 8.0 * smooth_step(t, 3.0, 4.0)),
+        M("fit_lowspeed_step_escort_mu03", 1, 0.3, 12.0, "low-speed intense step steer", "fit",
+          "Escort at 22 kph on mu 0.3: 240 deg step", swa_deg=step(240.0, 2.0, 8.0), speed_kph=_const(22.0)),
+        M("fit_flick_60kph_escort_mu08", 1, 0.8, 12.0, "flick", "fit", "Escort flick at 60 kph on mu 0.8",
+          swa_deg=lambda t: 70.0 * bump(t, 6.0, 0.8) - 160.0 * bump(t, 6.72, 0.9), speed_kph=_const(60.0),
+          stop_abs_beta_deg=20.0),
+        M("fit_flick_90kph_bmw_mu09", 2, 0.9, 12.0, "flick", "fit", "BMW flick at 90 kph on mu 0.9",
+          swa_deg=lambda t: 50.0 * bump(t, 6.0, 0.7) - 120.0 * bump(t, 6.62, 0.8), speed_kph=_const(90.0),
+          stop_abs_beta_deg=20.0),
+        M("fit_accel_brake_escort_mu05", 1, 0.5, 20.0, "acceleration and braking with steering", "fit",
+          "Escort on mu 0.5: 20 -> 70 -> 30 kph with a 30 deg 0.4 Hz weave",
+          swa_deg=lambda t: 30.0 * tapered_sine(t, 3.0, 14.0, 0.4),
+          speed_kph=lambda t: 20.0 + 50.0 * smooth_step(t, 1.0, 7.0) - 40.0 * smooth_step(t, 10.0, 4.0)),
+    ]
 
 
 def fit_runs(seed: int = 11, every: int = 4) -> list[tuple]:
@@ -74,30 +140,106 @@ def fit_runs(seed: int = 11, every: int = 4) -> list[tuple]:
     return out
 
 
-def interval_scale(est: FusedEstimator, runs, coverage: float = 0.95) -> float:
-    """The common factor on the 95 % half-widths that makes ``coverage`` of all fit samples' vy inside them."""
-    ratios = []
-    for _name, f, v in runs:
-        r = est.predict(f, vehicle_constants(v), axle_stiffness_n_per_rad=v.axle_cornering_stiffness)
-        ok = r["valid"].to_numpy(bool)
-        half = 0.5 * (r["vy_upper"] - r["vy_lower"]).to_numpy(float)[ok] / est.noise.interval_scale
-        err = np.abs(r["vy_est"].to_numpy(float)[ok] - f["vy"].to_numpy(float)[ok])
-        ratios.append(err / np.maximum(half, 1e-12))
-    return float(np.quantile(np.concatenate(ratios), coverage))
+def commonroad_fit_logs(out_dir: Path) -> list[tuple]:
+    """(name, noisy frame, sidecar vehicle) of :func:`commonroad_fit_maneuvers`, generated into ``out_dir`` once."""
+    from tools.commonroad_logs import write_maneuver
+
+    out = []
+    for m in commonroad_fit_maneuvers():
+        path = out_dir / f"{m.name}_noisy.parquet"
+        if not path.exists():
+            write_maneuver(m, out_dir, SensorNoise())
+        test = read_log(path, require=("vx", "vy"))
+        out.append((m.name, test.frame, test.vehicle))
+    return out
 
 
-def score(est: FusedEstimator, runs) -> dict:
-    vy_err, vx_err, cover = [], [], []
-    for _name, f, v in runs:
-        r = est.predict(f, vehicle_constants(v), axle_stiffness_n_per_rad=v.axle_cornering_stiffness)
-        ok = r["valid"].to_numpy(bool)
-        vy, vx = f["vy"].to_numpy(float)[ok], f["vx"].to_numpy(float)[ok]
-        vy_err.append(math.sqrt(np.mean((r["vy_est"].to_numpy(float)[ok] - vy) ** 2)))
-        vx_err.append(math.sqrt(np.mean((r["vx_est"].to_numpy(float)[ok] - vx) ** 2)))
-        lo, hi = r["vy_lower"].to_numpy(float)[ok], r["vy_upper"].to_numpy(float)[ok]
-        cover.append(float(np.mean((lo <= vy) & (vy <= hi))))
-    return {"vy": float(np.mean(vy_err)), "vx": float(np.mean(vx_err)), "coverage": float(np.mean(cover)),
-            "objective": float(np.mean(vy_err) + np.mean(vx_err))}
+def trace(est: FusedEstimator, frame, vehicle) -> dict:
+    """One fused pass over ``frame`` with per-sample arrays: estimates, the vy standard deviation of the filter's
+    covariance, the kernel-filter disagreement, the kernel's vy and its neighbours' mean distance."""
+    st = est.stream(vehicle_constants(vehicle), axle_stiffness_n_per_rad=vehicle.axle_cornering_stiffness)
+    sel = est.kernel_.selector_
+    cols = ["t", *SAMPLE_COLUMNS]
+    rows = []
+    every = est.noise.kernel_confidence_every
+    d = np.nan
+    for i, values in enumerate(zip(*[frame[c].to_numpy(dtype=float).tolist() for c in cols])):
+        r = st.step(dict(zip(cols, values)))
+        x = st.kernel.last_features
+        if x is not None and i % every == 0:
+            d = sel.query(sel.scaled(x), MODE_NEIGHBOURS, est.noise.kernel_neighbours, est.noise.kernel_neighbours,
+                          guess=math.inf)[0]
+        rows.append((r.valid, r.vx, r.vy, r.kernel_vy, math.sqrt(max(st.filter.P[1, 1], 0.0)),
+                     math.sqrt(max(st.disagreement2, 0.0)), float(np.mean(d))))
+    a = np.array(rows, dtype=float)
+    return {"valid": a[:, 0] > 0.5, "vx": a[:, 1], "vy": a[:, 2], "kernel": a[:, 3], "sigma": a[:, 4],
+            "disagreement": a[:, 5], "distance": a[:, 6], "vy_true": frame["vy"].to_numpy(float),
+            "vx_true": frame["vx"].to_numpy(float)}
+
+
+def _rmse(a, b) -> float:
+    return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
+
+
+def best_single(items, kernels: dict) -> list[float]:
+    """Per fit item the best vy RMSE of the single methods the issue compares against: ``kf`` and NW."""
+    out = []
+    for _name, f, v, store in items:
+        kf = np.asarray(BicycleKalmanFilter(v).run(f), dtype=float)
+        nw = kernels[store].predict(f, vehicle_constants(v))["estimate"].to_numpy(float)
+        out.append(min(_rmse(kf, f["vy"]), _rmse(nw, f["vy"])))
+    return out
+
+
+def score(ests: dict, items, best: list[float]) -> dict:
+    vy, vx, ratio = [], [], []
+    for (_name, f, v, store), b in zip(items, best):
+        tr = trace(ests[store], f, v)
+        ok = tr["valid"]
+        vy.append(_rmse(tr["vy"][ok], tr["vy_true"][ok]))
+        vx.append(_rmse(tr["vx"][ok], tr["vx_true"][ok]))
+        ratio.append(vy[-1] / max(b, RATIO_FLOOR_MPS))
+    return {"vy": float(np.mean(vy)), "vx": float(np.mean(vx)), "ratio": float(np.mean(ratio)),
+            "worst_ratio": float(np.max(ratio)),
+            "objective": float(np.mean(ratio) + VX_WEIGHT * np.mean(vx) / VX_TARGET_MPS)}
+
+
+def kernel_error_model(traces: list[dict], bins: int = 16) -> tuple[float, float]:
+    """(c, p) of RMS kernel error = c x distance^p: least squares on log RMS error against log mean distance in
+    equal-count distance bins of all fit samples (the kernel run on its own recursion)."""
+    d = np.concatenate([t["distance"][t["valid"]] for t in traces])
+    e = np.concatenate([(t["kernel"] - t["vy_true"])[t["valid"]] for t in traces])
+    ok = np.isfinite(d) & np.isfinite(e) & (d > 0)
+    d, e = d[ok], e[ok]
+    edges = np.quantile(d, np.linspace(0.0, 1.0, bins + 1))
+    which = np.clip(np.searchsorted(edges, d, side="right") - 1, 0, bins - 1)
+    x, y, w = [], [], []
+    for b in range(bins):
+        m = which == b
+        if m.sum() >= 20:
+            x.append(math.log(float(np.median(d[m]))))
+            y.append(math.log(max(float(np.sqrt(np.mean(e[m] ** 2))), 1e-4)))
+            w.append(float(m.sum()))
+    p, logc = np.polyfit(x, y, 1, w=np.sqrt(w))
+    return float(math.exp(logc)), float(p)
+
+
+def fit_interval(traces: list[dict], coverage: float = 0.95) -> tuple[float, float, list[float]]:
+    """(interval_scale, interval_disagreement): the grid pair whose per-run vy coverage is closest to ``coverage``
+    (least squares over the runs; ties: the narrower). Estimates are unchanged by either."""
+    best = None
+    for k_p in INTERVAL_SCALES:
+        for k_d in INTERVAL_DISAGREEMENTS:
+            covs, widths = [], []
+            for t in traces:
+                ok = t["valid"]
+                half = Z95 * np.sqrt((k_p * t["sigma"][ok]) ** 2 + (k_d * t["disagreement"][ok]) ** 2)
+                covs.append(float(np.mean(np.abs(t["vy"][ok] - t["vy_true"][ok]) <= half)))
+                widths.append(float(np.mean(half)))
+            key = (float(np.mean((np.array(covs) - coverage) ** 2)), float(np.mean(widths)))
+            if best is None or key < best[0]:
+                best = (key, k_p, k_d, covs)
+    return best[1], best[2], best[3]
 
 
 def main() -> None:
@@ -114,49 +256,93 @@ def main() -> None:
     if not (healed / "_manifest.json").exists():  # the store-side vehicle's harsh manifold, as `velheal demo` heals
         run_sweep(SweepSpec(vehicle=SWEEP_VEHICLE), store_dir / "sweep", workers=1, progress=False)
         heal(base, [store_dir / "sweep"], healed)
-    store = ReferenceStore.load(healed)
+    stores = {"base": ReferenceStore.load(base), "healed_manifold": ReferenceStore.load(healed)}
     t0 = time.perf_counter()
+    cr = commonroad_fit_logs(store_dir / "commonroad_fit")
     runs = fit_runs()
-    print(f"{len(runs)} fit runs simulated in {time.perf_counter() - t0:.0f} s", flush=True)
-    est = FusedEstimator("nw").fit(store)
-    noise = FusedNoise()
+    items = ([(n, f, v, s) for s in stores for n, f, v in cr]
+             + [(n, f, v, "healed_manifold") for n, f, v in runs])
+    print(f"{len(cr)} CommonRoad fit logs, {len(runs)} simulator runs in {time.perf_counter() - t0:.0f} s",
+          flush=True)
+    noise = replace(FusedNoise(), kernel_feed_filter=False)
+    ests = {s: FusedEstimator("nw", noise=noise).fit(st) for s, st in stores.items()}
+    best_of = best_single(items, {s: e.kernel_ for s, e in ests.items()})
+    c, pw = kernel_error_model([trace(ests[s], f, v) for _n, f, v, s in items])
+    print(f"kernel error model: RMS error = {c:.3g} x distance^{pw:.2f}", flush=True)
+    noise = replace(noise, kernel_distance_mps=float(f"{c:.3g}"), kernel_distance_power=round(pw, 2),
+                    kernel_count_mps=0.0, p0_stiffness=0.3, q_stiffness_rts=0.003)
+    search = {"p0_stiffness": (0.0, 0.15, 0.3, 0.5),
+              "kernel_feed_filter": (True, False),
+              "kernel_distance_mps": tuple(float(f"{noise.kernel_distance_mps * m:.3g}") for m in DISTANCE_FACTORS),
+              **SEARCH}
     log = []
 
     def evaluate(n: FusedNoise) -> dict:
-        est.noise = n
-        return score(est, runs)
+        for e in ests.values():
+            e.noise = n
+        return score(ests, items, best_of)
 
     best = evaluate(noise)
     log.append(("start", "", best))
     print("start", best, flush=True)
     for _ in range(args.passes):
-        for name, values in SEARCH.items():
+        for name, values in search.items():
             for value in values:
                 if value == getattr(noise, name):
                     continue
                 cand = replace(noise, **{name: value})
                 s = evaluate(cand)
                 log.append((name, value, s))
+                print(f"  {name}={value}: {s}", flush=True)
                 if s["objective"] < best["objective"]:
                     noise, best = cand, s
-                    print(f"  {name}={value}: {s}", flush=True)
-    est.noise = noise
-    k = round(interval_scale(est, runs), 2)
-    noise = replace(noise, interval_scale=k)
+    # GPR inside: the weight of its own predictive standard deviation, on the CommonRoad items (GPR is slow)
+    cr_items = [(i, it) for i, it in enumerate(items) if it[0] in {n for n, _f, _v in cr}]
+    gpr = {s: FusedEstimator("gpr", noise=noise).fit(st) for s, st in stores.items()}
+    sub, sub_best = [it for _i, it in cr_items], [best_of[i] for i, _it in cr_items]
+    gpr_log = []
+    best_gpr = None
+    for value in GPR_GAINS:
+        cand = replace(noise, kernel_gpr_gain=value)
+        for e in gpr.values():
+            e.noise = cand
+        s = score(gpr, sub, sub_best)
+        gpr_log.append(("kernel_gpr_gain (fused-gpr, CommonRoad items)", value, s))
+        print(f"  gpr gain {value}: {s}", flush=True)
+        if best_gpr is None or s["objective"] < best_gpr[1]["objective"]:
+            best_gpr = (value, s)
+    noise = replace(noise, kernel_gpr_gain=best_gpr[0])
+    log += gpr_log
+    for e in ests.values():
+        e.noise = noise
+    traces = [trace(ests[s], f, v) for _n, f, v, s in items]
+    k_p, k_d, covs = fit_interval(traces)
+    noise = replace(noise, interval_scale=k_p, interval_disagreement=k_d)
     best = evaluate(noise)
     print("final", noise.describe(), best, flush=True)
     lines = ["# Fused estimator noise settings, fitted on simulator data (tools/fit_fused_noise.py)", "",
-             f"Store: base library of {', '.join(STORE_VEHICLES)}, healed with the {SWEEP_VEHICLE} sweep; fit runs: "
-             f"{len(runs)} noisy simulator runs of "
-             f"{', '.join(FIT_VEHICLES)} (library maneuvers, seed 11, every 4th; flicks at 50/80 kph, mu 0.6/0.9), "
-             f"axle stiffness x U({1 - STIFFNESS_ERROR:g}, {1 + STIFFNESS_ERROR:g}) against the filter's model.",
-             "No shipped or real log is read.", "", "Fitted settings:", "", "```",
+             f"Stores: base library of {', '.join(STORE_VEHICLES)}, and it healed with the {SWEEP_VEHICLE} sweep. "
+             f"Fit items: {len(cr)} noisy CommonRoad multi-body logs made for the fit only "
+             f"(`commonroad_fit_maneuvers`: other maneuvers, speeds and frictions than the shipped, development "
+             f"and held-out calibration logs) on both stores, and {len(runs)} noisy simulator runs of "
+             f"{', '.join(FIT_VEHICLES)} (library maneuvers, seed 11, every 4th; flicks at 50/80 kph, mu 0.6/0.9; "
+             f"axle stiffness x U({1 - STIFFNESS_ERROR:g}, {1 + STIFFNESS_ERROR:g}) against the filter's model) on "
+             "the healed store. No shipped log, development log or real log is read.", "",
+             f"Kernel confidence (NW), fitted first on the kernel's own errors: RMS error = {c:.3g} x d^{pw:.2f}, "
+             "d the mean distance of its nearest store rows in ellipsoid radii (equal-count bins of all fit "
+             "samples, log-log least squares); the search below then scales it as a filter weight.", "",
+             "Objective: mean over the fit items of fused vy RMSE / the best of `kf` and NW on that item, "
+             f"+ {VX_WEIGHT:g} x mean vx RMSE / {VX_TARGET_MPS:g} m/s.", "", "Fitted settings:", "", "```",
              *[f"{k} = {v!r}" for k, v in asdict(noise).items()], "```", "",
-             f"Fit-set figures: vy RMSE {best['vy']:.4f} m/s, vx RMSE {best['vx']:.4f} m/s, vy 95 % coverage "
-             f"{best['coverage']:.3f} (with interval_scale).", "",
-             "Search (coordinate descent):", "", "| setting | value | vy RMSE | vx RMSE | coverage |",
-             "|---|---|---|---|---|",
-             *[f"| {n} | {v} | {s['vy']:.4f} | {s['vx']:.4f} | {s['coverage']:.3f} |" for n, v, s in log]]
+             f"Fit-set figures: vy RMSE {best['vy']:.4f} m/s, vy / best single {best['ratio']:.3f} (worst "
+             f"{best['worst_ratio']:.2f}), vx RMSE {best['vx']:.4f} m/s; vy 95 % coverage per item (interval "
+             f"settings fitted for the least squares of coverage - 0.95): median {np.median(covs):.3f}, "
+             f"range {min(covs):.3f}-{max(covs):.3f}, share in 0.90-0.97: "
+             f"{np.mean([(0.90 <= x <= 0.97) for x in covs]):.2f}.", "",
+             "Search (coordinate descent, kept when the objective falls):", "",
+             "| setting | value | vy RMSE | vy / best | worst | vx RMSE | objective |", "|---|---|---|---|---|---|---|",
+             *[f"| {n} | {v} | {s['vy']:.4f} | {s['ratio']:.3f} | {s['worst_ratio']:.2f} | {s['vx']:.4f} | "
+               f"{s['objective']:.4f} |" for n, v, s in log]]
     Path(args.out).write_text("\n".join(lines) + "\n", encoding="utf-8")
     print(args.out)
 

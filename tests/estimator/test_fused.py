@@ -58,7 +58,8 @@ def test_filter_recovers_constant_biases_and_bank_then_coasts_on_them():
             filt.update_vy(row.vy, 0.05)
         else:
             err_after.append(filt.x[1] - row.vy)
-    _vx, _vy, b_ax, b_ay, b_r = filt.x
+    _vx, _vy, b_ax, b_ay, b_r, k_c = filt.x
+    assert k_c == 1.0  # no bicycle correction: the stiffness factor is never touched
     assert b_ax == pytest.approx(0.12, abs=0.01)
     assert b_ay == pytest.approx(lumped, abs=0.01)  # sensor offset + g sin(bank), 0.43 m/s^2
     assert b_r == pytest.approx(0.004, abs=2e-4)
@@ -99,7 +100,7 @@ def test_bicycle_correction_is_the_linear_single_track_model():
     rng = np.random.default_rng(3)
     for _ in range(20):
         u, vy, r, delta = rng.uniform(5, 35), rng.uniform(-1, 1), rng.uniform(-0.5, 0.5), rng.uniform(-0.05, 0.05)
-        filt.x[:] = [u, vy, 0.0, 0.0, 0.0]
+        filt.x[:] = [u, vy, 0.0, 0.0, 0.0, 1.0]
         A, B = state_matrices(car, u)
         expected = float(A[0] @ np.array([vy, r]) + B[0, 0] * delta + u * r)
         P0 = filt.P.copy()
@@ -201,3 +202,65 @@ def test_a_wrong_state_does_not_lock_out_the_bicycle_correction():
         filt.update_bicycle(0.0, 0.0, 0.0)
     assert filt.rejected >= FusedNoise().gate_reset_steps
     assert abs(filt.x[1]) < 0.05
+
+
+def _bicycle_only_run(df, vehicle, stiffness, noise):
+    """Wheels and the bicycle correction only (no kernel): the filter's vy and its stiffness factor per sample."""
+    filt = FusedFilter(vehicle, noise, axle_stiffness_n_per_rad=stiffness)
+    vy, kc = [], []
+    for row in df.itertuples():
+        omega = [row.omega_fl, row.omega_fr, row.omega_rl, row.omega_rr]
+        delta = row.swa / vehicle.steering_ratio
+        if not filt.started:
+            filt.start(omega, delta, row.yaw_rate)
+        else:
+            filt.predict(row.ax, row.ay, row.yaw_rate)
+        filt.update_wheels(omega, delta, row.yaw_rate, row.ax)
+        filt.update_bicycle(delta, row.ay, row.yaw_rate)
+        vy.append(filt.x[1])
+        kc.append(filt.x[5])
+    return np.array(vy), np.array(kc)
+
+
+def test_stiffness_factor_recovers_a_planted_tire_stiffness():
+    """A car whose tires are 1.3x stiffer than the filter's model (linear range, exact single-track log): with the
+    stiffness factor free the filter finds 1.3 and vy, with it fixed the model's error stays in vy."""
+    from tools.synthetic import simulate, steering
+
+    v = VEHICLE
+    swa = steering("sine", 20.0, 0.8, 0.4)
+    df = simulate(v, swa, 20.0, mu=5.0)  # mu high: the tires stay linear
+    L = v.cg_to_front_m + v.cg_to_rear_m
+    planted = (10.0 * v.mass_kg * G_MPS2 * v.cg_to_rear_m / L, 11.5 * v.mass_kg * G_MPS2 * v.cg_to_front_m / L)
+    model = (planted[0] / 1.3, planted[1] / 1.3)
+    free = FusedNoise(p0_stiffness=0.5, q_stiffness_rts=0.001)
+    vy_free, kc = _bicycle_only_run(df, v, model, free)
+    vy_fixed, kc_fixed = _bicycle_only_run(df, v, model, FusedNoise(p0_stiffness=0.0))
+    assert kc[-1] == pytest.approx(1.3, abs=0.05)
+    assert np.all(kc_fixed == 1.0)
+    late = df["t"].to_numpy() > 10.0
+    err_free = np.sqrt(np.mean((vy_free[late] - df["vy"].to_numpy()[late]) ** 2))
+    err_fixed = np.sqrt(np.mean((vy_fixed[late] - df["vy"].to_numpy()[late]) ** 2))
+    assert err_free < 0.5 * err_fixed
+
+
+def test_kernel_sigma_grows_with_the_distance_to_the_store(fused, held_out_logs):
+    """NW's confidence: a query on a store row gets the floor, one far from every row a larger standard deviation."""
+    from velheal.estimator.core import StepResult
+
+    _df, v = _held_out(held_out_logs)
+    est = FusedEstimator("nw", noise=FusedNoise(kernel_count_mps=0.0, kernel_distance_mps=0.01, kernel_confidence_every=1,
+                                                kernel_distance_power=2.0, kernel_spread_gain=0.0))
+    est.kernel_, est._fitted = fused.kernel_, True
+    stream = est.stream(v, axle_stiffness_n_per_rad=(9e4, 1e5))
+    k = StepResult(0.0, 0.1, math.nan, math.nan, 0, 20, True, False)
+    X = fused.kernel_.selector_.Z[len(fused.kernel_.selector_.Z) // 2] / fused.kernel_.selector_.scale \
+        + fused.kernel_.selector_.lo
+    stream.kernel.last_features = X
+    near = stream.kernel_sigma(k)
+    stream.kernel.last_features = X + 5.0 * (fused.kernel_.hi_ - fused.kernel_.lo_)
+    far = stream.kernel_sigma(k)
+    assert near < 0.05
+    assert far > 10 * near
+    assert stream.kernel_sigma(k._replace(extrapolating=True)) == pytest.approx(
+        far * est.noise.kernel_extrapolation_factor)
