@@ -76,10 +76,10 @@ class FusedNoise:
     p0_v_mps: float = 0.5
     p0_bias_a_mps2: float = 0.3
     p0_bias_r_radps: float = 0.01
-    p0_stiffness: float = 0.0  # prior sd of the common cornering-stiffness factor k_c (0: the model's C fixed)
-    q_stiffness_rts: float = 0.0  # its random walk per sqrt(s)
+    p0_stiffness: float = 0.3  # prior sd of the common cornering-stiffness factor k_c (0: the model's C fixed)
+    q_stiffness_rts: float = 0.01  # its random walk per sqrt(s)
     stiffness_ay_min_mps2: float = 1.0  # k_c learned only for |a_y| in this band: below it the linear model's a_y
-    stiffness_ay_max_mps2: float = 4.0  # is sensor noise (a regression on it pulls k_c to 0), above it the tires
+    stiffness_ay_max_mps2: float = 6.0  # is sensor noise (a regression on it pulls k_c to 0), above it the tires
     # leave their linear range (k_c would take up the saturation)
     wheel_mps: float = 0.05  # a free-rolling wheel's speed noise at the CG
     wheel_slip_per_mps2: float = 0.02  # + this x |a_x| x vx: slip of a driven or braked wheel
@@ -88,21 +88,21 @@ class FusedNoise:
     gate_reset_steps: int = 20  # after this many refusals in a row the next correction is taken ungated
     gate_reset_ay_mps2: float = 1.0  # the bicycle's reset only below this |a_y| (where the linear tires hold)
     bicycle_ay_mps2: float = 0.015  # linear-tire a_y error at small a_y
-    bicycle_ay_growth: float = 0.1  # + this x |a_y| (share of the measured a_y the linear tires get wrong)
+    bicycle_ay_growth: float = 0.2  # + this x |a_y| (share of the measured a_y the linear tires get wrong)
     u_min_mps: float = 3.0  # below it the bicycle model is replaced by vy = b r
     kinematic_vy_mps: float = 0.1  # error of vy = b r at low speed
-    kernel_floor_mps: float = 0.015
-    kernel_count_mps: float = 0.25  # NW: + this / sqrt(n_ellipsoid)
-    kernel_spread_gain: float = 0.0  # NW: + this x the vy spread (std) of its kernel_neighbours nearest store rows
-    kernel_distance_mps: float = 0.0  # NW: + this x (their mean distance in ellipsoid radii) ** kernel_distance_power
+    kernel_floor_mps: float = 0.06
+    kernel_count_mps: float = 0.0  # NW: + this / sqrt(n_ellipsoid)
+    kernel_spread_gain: float = 3.0  # NW: + this x the vy spread (std) of its kernel_neighbours nearest store rows
+    kernel_distance_mps: float = 0.0736  # NW: + this x (their mean distance in ellipsoid radii) ** the power
     kernel_distance_power: float = 2.0
     kernel_neighbours: int = 20
     kernel_confidence_every: int = 4  # NW: the neighbours' spread and distance found every this many steps (cost)
-    kernel_gpr_gain: float = 1.0  # GPR: + this x its own predictive standard deviation
-    kernel_extrapolation_factor: float = 2.0
-    kernel_feed_filter: bool = True  # the kernel's previous-vy feature: the filter's vy (else its own recursion)
-    interval_scale: float = 7.54  # reported 95 % half-width = 1.96 sqrt((this sigma)^2 + ...) (gain unchanged)
-    interval_disagreement: float = 0.0  # vy: ... + (this x RMS of kernel vy - filter vy over interval_tau_s)^2
+    kernel_gpr_gain: float = 16.0  # GPR: + this x its own predictive standard deviation
+    kernel_extrapolation_factor: float = 1.0
+    kernel_feed_filter: bool = False  # the kernel's previous-vy feature: the filter's vy (else its own recursion)
+    interval_scale: float = 1.0  # reported 95 % half-width = 1.96 sqrt((this sigma)^2 + ...) (gain unchanged)
+    interval_disagreement: float = 1.0  # vy: ... + (this x RMS of kernel vy - filter vy over interval_tau_s)^2
     interval_tau_s: float = 1.0
 
     def __post_init__(self) -> None:

@@ -1,12 +1,18 @@
 """Fit the fused estimator's noise settings (``estimator.fused.FusedNoise``) on simulator data only.
 
-Leave-vehicles-out: a reference store is built from the base maneuver library of four Table 6.1 vehicles and
-healed with the harsh-maneuver sweep of one of them (as `velheal demo` heals with the Equinox); the fit runs are
-the other two vehicles' library maneuvers (another seed, so other speeds and levels) and a few of their harsh
-flicks, with automotive-grade sensor noise, each simulated with its axles' cornering stiffness off the nominal
-value the filter's bicycle model uses by a random factor in 0.7-1.3 (the parameter error of a real car). No
-shipped or real log is read. Coordinate descent over a few settings on a log grid, objective: mean vy RMSE + mean vx RMSE over the runs; then ``interval_scale``, the
-factor on the reported half-widths that puts 95 % of the fit samples' vy inside (estimates unchanged).
+Stores: the base maneuver library of four Table 6.1 vehicles, and it healed with the harsh-maneuver sweep of one
+of them (as `velheal demo` heals with the Equinox). Fit items, never a shipped, development, held-out or real log:
+13 noisy CommonRoad multi-body logs made here for the fit (:func:`commonroad_fit_maneuvers`: the independent model
+gives the fit the car-to-model mismatch of the bicycle model and of the store that our own simulator cannot) on
+both stores, and the other two vehicles' library maneuvers and harsh flicks from our simulator (another seed;
+automotive-grade sensor noise; each axle's cornering stiffness off the filter's nominal value by U(0.7, 1.3)) on
+the healed store.
+
+Steps: (1) the NW kernel's confidence model, RMS error = c d^p against the mean distance d of its nearest store
+rows (log-log least squares over equal-count bins of all fit samples, the kernel on its own recursion); (2)
+coordinate descent over the settings in SEARCH, objective the mean over items of fused vy RMSE / the best of
+``kf`` and NW on that item (+ a small vx term); (3) the GPR weight on the CommonRoad items; (4) the interval
+settings (estimates unchanged): the most items with 95 % coverage in 0.90-0.97.
 
     .venv/bin/python -m tools.fit_fused_noise --store-dir /work/stores/fused_fit \
         --out benchmarks/results/fused_noise_fit.md
@@ -50,12 +56,13 @@ SEARCH = {
     "kernel_extrapolation_factor": (1.0, 2.0, 4.0),
 }
 DISTANCE_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)  # x the fitted kernel error model, as a filter weight
-INTERVAL_SCALES = (1.0, 2.0, 3.0, 4.0, 6.0, 8.0)
-INTERVAL_DISAGREEMENTS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
+INTERVAL_SCALES = (1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0)
+INTERVAL_DISAGREEMENTS = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0)
+COVERAGE_BAND = (0.90, 0.97)
 VX_TARGET_MPS = 0.083
 RATIO_FLOOR_MPS = 0.01  # a best single method below this counts as this (a ratio to 0.002 m/s says nothing)
 VX_WEIGHT = 0.1
-GPR_GAINS = (0.25, 0.5, 1.0, 2.0, 4.0)
+GPR_GAINS = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 
 
 def commonroad_fit_maneuvers():
@@ -225,8 +232,9 @@ def kernel_error_model(traces: list[dict], bins: int = 16) -> tuple[float, float
 
 
 def fit_interval(traces: list[dict], coverage: float = 0.95) -> tuple[float, float, list[float]]:
-    """(interval_scale, interval_disagreement): the grid pair whose per-run vy coverage is closest to ``coverage``
-    (least squares over the runs; ties: the narrower). Estimates are unchanged by either."""
+    """(interval_scale, interval_disagreement): the grid pair with the most runs whose vy coverage lies in
+    COVERAGE_BAND (the issue's 90-97 %), then the least squares of coverage - ``coverage``, then the narrower.
+    Estimates are unchanged by either."""
     best = None
     for k_p in INTERVAL_SCALES:
         for k_d in INTERVAL_DISAGREEMENTS:
@@ -236,7 +244,9 @@ def fit_interval(traces: list[dict], coverage: float = 0.95) -> tuple[float, flo
                 half = Z95 * np.sqrt((k_p * t["sigma"][ok]) ** 2 + (k_d * t["disagreement"][ok]) ** 2)
                 covs.append(float(np.mean(np.abs(t["vy"][ok] - t["vy_true"][ok]) <= half)))
                 widths.append(float(np.mean(half)))
-            key = (float(np.mean((np.array(covs) - coverage) ** 2)), float(np.mean(widths)))
+            c = np.array(covs)
+            outside = int(np.sum((c < COVERAGE_BAND[0]) | (c > COVERAGE_BAND[1])))
+            key = (outside, float(np.mean((c - coverage) ** 2)), float(np.mean(widths)))
             if best is None or key < best[0]:
                 best = (key, k_p, k_d, covs)
     return best[1], best[2], best[3]
@@ -336,7 +346,8 @@ def main() -> None:
              *[f"{k} = {v!r}" for k, v in asdict(noise).items()], "```", "",
              f"Fit-set figures: vy RMSE {best['vy']:.4f} m/s, vy / best single {best['ratio']:.3f} (worst "
              f"{best['worst_ratio']:.2f}), vx RMSE {best['vx']:.4f} m/s; vy 95 % coverage per item (interval "
-             f"settings fitted for the least squares of coverage - 0.95): median {np.median(covs):.3f}, "
+             f"settings: the most items in 0.90-0.97, then least squares of coverage - 0.95): median "
+             f"{np.median(covs):.3f}, "
              f"range {min(covs):.3f}-{max(covs):.3f}, share in 0.90-0.97: "
              f"{np.mean([(0.90 <= x <= 0.97) for x in covs]):.2f}.", "",
              "Search (coordinate descent, kept when the objective falls):", "",

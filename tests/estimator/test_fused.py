@@ -235,7 +235,7 @@ def test_stiffness_factor_recovers_a_planted_tire_stiffness():
     model = (planted[0] / 1.3, planted[1] / 1.3)
     free = FusedNoise(p0_stiffness=0.5, q_stiffness_rts=0.001)
     vy_free, kc = _bicycle_only_run(df, v, model, free)
-    vy_fixed, kc_fixed = _bicycle_only_run(df, v, model, FusedNoise(p0_stiffness=0.0))
+    vy_fixed, kc_fixed = _bicycle_only_run(df, v, model, FusedNoise(p0_stiffness=0.0, q_stiffness_rts=0.0))
     assert kc[-1] == pytest.approx(1.3, abs=0.05)
     assert np.all(kc_fixed == 1.0)
     late = df["t"].to_numpy() > 10.0
@@ -249,8 +249,10 @@ def test_kernel_sigma_grows_with_the_distance_to_the_store(fused, held_out_logs)
     from velheal.estimator.core import StepResult
 
     _df, v = _held_out(held_out_logs)
-    est = FusedEstimator("nw", noise=FusedNoise(kernel_count_mps=0.0, kernel_distance_mps=0.01, kernel_confidence_every=1,
-                                                kernel_distance_power=2.0, kernel_spread_gain=0.0))
+    noise = FusedNoise(kernel_floor_mps=0.015, kernel_count_mps=0.0, kernel_distance_mps=0.01,
+                       kernel_distance_power=2.0, kernel_spread_gain=0.0, kernel_extrapolation_factor=2.0,
+                       kernel_confidence_every=1)
+    est = FusedEstimator("nw", noise=noise)
     est.kernel_, est._fitted = fused.kernel_, True
     stream = est.stream(v, axle_stiffness_n_per_rad=(9e4, 1e5))
     k = StepResult(0.0, 0.1, math.nan, math.nan, 0, 20, True, False)
@@ -264,3 +266,21 @@ def test_kernel_sigma_grows_with_the_distance_to_the_store(fused, held_out_logs)
     assert far > 10 * near
     assert stream.kernel_sigma(k._replace(extrapolating=True)) == pytest.approx(
         far * est.noise.kernel_extrapolation_factor)
+
+
+def test_interval_disagreement_widens_vy_only_and_leaves_the_estimates(fused, held_out_logs):
+    """The disagreement term of the interval: estimates and vx bounds unchanged, vy bounds wider where the kernel
+    and the filter disagree (and never narrower)."""
+    df, v = _held_out(held_out_logs)
+    outs = []
+    for k_d in (0.0, 2.0):
+        est = FusedEstimator("nw", noise=FusedNoise(interval_disagreement=k_d))
+        est.kernel_, est._fitted = fused.kernel_, True
+        outs.append(est.predict(df, v, axle_stiffness_n_per_rad=(9e4, 1e5)))
+    a, b = outs
+    np.testing.assert_array_equal(a["vy_est"].to_numpy(), b["vy_est"].to_numpy())
+    np.testing.assert_array_equal(a["vx_upper"].to_numpy(), b["vx_upper"].to_numpy())
+    wa, wb = (a["vy_upper"] - a["vy_lower"]).to_numpy(), (b["vy_upper"] - b["vy_lower"]).to_numpy()
+    assert np.all(wb >= wa - 1e-12)
+    gap = np.abs(a["kernel_vy"] - a["vy_est"]).to_numpy()
+    assert np.nanmax(wb - wa) > 0.0 and np.nanmax(gap) > 0.0
