@@ -9,7 +9,7 @@ the README's loop) and a figure. The fused noise settings were fitted on simulat
 (``tools/fit_fused_noise.py``), never on any of these logs.
 
     .venv/bin/python -m benchmarks.fused_acceptance --stores /work/stores/demo/stores \
-        --stanford-stores /work/stores/stan --held-out /work/stores/fused_held_out \
+        --stanford-stores /work/stores/stan /work/stores/stan2 --held-out /work/stores/fused_held_out \
         --out benchmarks/results/fused_acceptance.md
 """
 
@@ -81,8 +81,8 @@ def _row(test, stores: dict, est: dict) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--stores", required=True, help="folder with base/, healed_regen/, healed_manifold/")
-    p.add_argument("--stanford-stores", required=True,
-                   help="folder with healed_regen/ and healed_both/ made from Stanford's first 200 s only")
+    p.add_argument("--stanford-stores", required=True, nargs="+",
+                   help="folder(s) with healed_regen/ and healed_both/ made from Stanford's first 200 s only")
     p.add_argument("--held-out", required=True, help="folder of the held-out CommonRoad logs (made if absent)")
     p.add_argument("--out", required=True)
     p.add_argument("--figures", default="benchmarks/results/figures")
@@ -153,11 +153,12 @@ def main() -> None:
     test = read_log(data_root() / "real" / f"{STANFORD}.parquet", require=("vx", "vy"))
     f = test.frame
     seg = replace(test, frame=f[(f["t"] >= 200.0) & (f["t"] <= 275.0)].reset_index(drop=True))
-    stan = {"base": stores["base"], **{n: ReferenceStore.load(Path(args.stanford_stores) / n)
-                                       for n in STANFORD_STORES}}
+    stan = {"base": stores["base"], **{f"{Path(d).name}/{n}": ReferenceStore.load(Path(d) / n)
+                                       for d in args.stanford_stores for n in STANFORD_STORES}}
     lines += ["", "## Stanford run, 200-275 s, stores that never saw those seconds; target 0.3 m/s, goal 0.15", "",
-              "base: the demo's base store; healed_regen / healed_both: base healed with the regeneration of the "
-              "first 200 s (and the calibrated car's sweep), the README's Stanford loop.", "",
+              "base: the demo's base store; `<folder>/healed_regen`, `<folder>/healed_both`: base healed with the "
+              "regeneration of the first 200 s (and the calibrated car's sweep), the README's Stanford loop "
+              f"({', '.join(Path(d).name for d in args.stanford_stores)}: one folder per run of that loop).", "",
               "| method | store | vy RMSE (m/s) | sideslip RMSE (deg) | coverage |", "|---|---|---|---|---|"]
     vx_true = seg.frame["vx"].to_numpy(float)
     beta_true = np.degrees(np.arctan2(seg.frame["vy"].to_numpy(float), vx_true))
