@@ -134,6 +134,8 @@ class Batch(NamedTuple):
     inp: np.ndarray
     out: np.ndarray
     freeze_qpos: np.ndarray  # (nq,) where a stopped vehicle is held
+    start: np.ndarray  # (n_veh,) int64 global step at which each slot's run started (its local step 0)
+    n_steps: np.ndarray  # (n_veh,) int64 steps of each slot's run (its loop ends there, as a run alone)
 
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
@@ -603,30 +605,39 @@ def _vehicle_step(mj, b, v, step, t, dt, dt_in, record, row):
 
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
-def run(mp, dp, n_steps, k_sample, dt, dt_in, mj, b):
-    """Advance every vehicle ``n_steps`` physics steps of ``dt`` s; record every ``k_sample`` steps.
+def run(mp, dp, step0, n_steps, k_sample, dt, dt_in, mj, b, refill):
+    """Advance every vehicle from global step ``step0`` up to ``n_steps``; returns the step reached.
 
-    ``mp``, ``dp``: addresses of ``mjModel`` and ``mjData``; ``mj``: ``MjArrays``; ``b``: ``Batch``;
-    ``dt_in``: the input table's step (s).
+    Each slot runs on its own clock: local step = step - ``b.start``, time = local step * ``dt``, a sample
+    every ``k_sample`` local steps, and its run ends after ``b.n_steps`` local steps (as alone). Returns at
+    the top of a step where a slot's run is over if ``refill`` (the caller puts the next run there and calls
+    again from that step), or when every run is over. ``mp``, ``dp``: addresses of ``mjModel`` and
+    ``mjData``; ``mj``: ``MjArrays``; ``b``: ``Batch``; ``dt_in``: the input table's step (s).
     """
     n_veh = b.idx.shape[0]
     recorded = np.zeros(n_veh, dtype=np.bool_)
-    for step in range(n_steps):
-        t = step * dt
-        for v in range(n_veh):
-            if b.vs[v, S_STOPPED] == 0.0:
-                _steering(mj, b, v, t, dt, dt_in)
-        _mj_step1(mp, dp)
-        record = step % k_sample == 0
-        row = step // k_sample
-        for v in range(n_veh):
-            recorded[v] = _vehicle_step(mj, b, v, step, t, dt, dt_in, record, row)
-        _mj_step2(mp, dp)
+    for step in range(step0, n_steps):
         alive = False
+        free = False
         for v in range(n_veh):
-            if recorded[v] and b.vp[v, P_REF] == REF_SPRUNG_CG:
-                _record_accelerometer(mj, b, v, row)
+            if b.vs[v, S_STOPPED] == 0.0 and step - b.start[v] >= b.n_steps[v]:
+                b.vs[v, S_STOPPED] = 1.0  # ran all its steps (stop code stays STOP_NONE)
             if b.vs[v, S_STOPPED] == 0.0:
                 alive = True
-        if not alive:
-            break
+            else:
+                free = True
+        if not alive or (free and refill):
+            return step
+        for v in range(n_veh):
+            if b.vs[v, S_STOPPED] == 0.0:
+                _steering(mj, b, v, (step - b.start[v]) * dt, dt, dt_in)
+        _mj_step1(mp, dp)
+        for v in range(n_veh):
+            local = step - b.start[v]
+            recorded[v] = _vehicle_step(mj, b, v, local, local * dt, dt, dt_in, local % k_sample == 0,
+                                        local // k_sample)
+        _mj_step2(mp, dp)
+        for v in range(n_veh):
+            if recorded[v] and b.vp[v, P_REF] == REF_SPRUNG_CG:
+                _record_accelerometer(mj, b, v, (step - b.start[v]) // k_sample)
+    return n_steps

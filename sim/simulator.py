@@ -1,9 +1,10 @@
 """Running the MuJoCo vehicle: runs, roads, drivers, stop conditions, and 40 Hz logged-test output.
 
-``simulate(runs)`` puts every run's vehicle into one compiled model (they do not interact) and advances them
-together in the compiled loop of ``sim.kernel``; a run that hits a stop condition is frozen while the others
-go on, and a batch that MuJoCo itself had to reset is re-run one vehicle at a time, so one diverging vehicle
-never spoils the others. Results are DataFrames with the contract's logged-test columns plus sideslip, slip
+``simulate(runs, slots=N)`` puts N copies of a vehicle into one compiled model (they do not interact) and
+advances them together in the compiled loop of ``sim.kernel``; a slot whose run is over (a stop condition, the
+end of its run, divergence) takes the next waiting run at once, reset in place, so N keep running until the
+queue is empty; the runs that were in a model MuJoCo itself had to reset are re-run alone, so one diverging
+vehicle never spoils the others. Results are DataFrames with the contract's logged-test columns plus sideslip, slip
 angles and ratios, per-wheel F_z, F_x, F_y, mu, and the stop reason.
 """
 
@@ -193,20 +194,53 @@ def _inputs(run: Run, n_in: int) -> np.ndarray:
     return inp
 
 
-def _run_batch(runs: Sequence[Run], dt: float) -> tuple[list[SimResult], bool]:
+def _n_steps(run: Run, dt: float) -> int:
+    return int(math.floor(run.maneuver.duration_s / dt + 1e-9)) + 1
+
+
+def _n_inputs(run: Run) -> int:
+    return int(math.ceil(run.maneuver.duration_s / INPUT_DT_S)) + 2
+
+
+_WARNINGS = ("mjWARN_BADQACC", "mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADCTRL")
+
+
+def _was_reset(data) -> bool:
+    """Whether MuJoCo reset ``data`` for an instability since the last call (its warning counters, which a
+    reset clears and then sets again, so they are cleared here too)."""
     import mujoco
 
-    vehicles = [r.vehicle for r in runs]
-    model, data, lay = build(vehicles, dt)
-    n = len(runs)
-    duration = max(r.maneuver.duration_s for r in runs)
+    seen = False
+    for w in _WARNINGS:
+        stat = data.warning[getattr(mujoco.mjtWarning, w)]
+        if stat.number > 0:
+            seen = True
+            stat.number = 0
+    return seen
+
+
+def _run_queue(runs: Sequence[Run], dt: float, n_slots: int) -> tuple[list[SimResult | None], list[int]]:
+    """Simulate ``runs`` (all of one vehicle) in one compiled model of ``n_slots`` copies of it.
+
+    A slot whose run is over (stop condition, end of its run, divergence) takes the next waiting run at once:
+    that vehicle's positions, velocities, applied forces, controller state, inputs and output rows are reset in
+    place (the model is never rebuilt), and its run counts time from that step. Vehicles do not interact and
+    MuJoCo's step has no memory beyond positions, velocities and applied forces, so every run gives the same
+    bytes as alone. Returns the results in the order of ``runs`` and the indices of the runs that were in the
+    model when MuJoCo reset it for an instability (their results hold what they recorded until then: the caller
+    re-runs them alone).
+    """
+    import mujoco
+
+    vehicle = runs[0].vehicle
+    n = min(n_slots, len(runs))
+    model, data, lay = build([vehicle] * n, dt)
     k_sample = int(round(SAMPLE_DT_S / dt))
     if abs(k_sample * dt - SAMPLE_DT_S) > 1e-12:
         raise ValueError(f"physics step {dt} s does not divide the 25 ms sample period")
-    n_steps = int(math.floor(duration / dt + 1e-9)) + 1
-    n_out = (n_steps - 1) // k_sample + 1
-    n_in = int(math.ceil(duration / INPUT_DT_S)) + 2
-
+    steps = [_n_steps(r, dt) for r in runs]
+    n_in = max(_n_inputs(r) for r in runs)
+    n_out = (max(steps) - 1) // k_sample + 1
     idx = np.full((n, K.NI), -1, dtype=np.int64)
     for i in range(n):
         idx[i, K.I_CHASSIS] = lay.chassis_body[i]
@@ -225,44 +259,88 @@ def _run_batch(runs: Sequence[Run], dt: float) -> tuple[list[SimResult], bool]:
     roots = [int(model.body_rootid[b]) for b in lay.chassis_body]
     body_range = np.array([[roots[i], roots[i + 1] if i + 1 < n else model.nbody] for i in range(n)],
                           dtype=np.int64)
-    vp = np.stack([_vehicle_params(r) for r in runs])
-    vs = np.zeros((n, K.NS))
-    inp = np.stack([_inputs(r, n_in) for r in runs])
-    out = np.full((n, n_out, K.NCH), np.nan)
-    # initial state: rolling straight at the target's initial speed, wheels free-rolling, steering set
-    for i, r in enumerate(runs):
-        v0 = float(inp[i, 0, K.IN_VX])
+    b = K.Batch(body_range, idx, np.zeros((n, K.NP)), np.ones((n, K.NS)), np.zeros((n, n_in, K.NIN)),
+                np.full((n, n_out, K.NCH), np.nan), data.qpos.copy(), np.zeros(n, dtype=np.int64),
+                np.zeros(n, dtype=np.int64))
+    mj = K.MjArrays(data.xpos, data.xmat, data.xipos, data.cvel, data.subtree_com, data.qpos, data.qvel,
+                    data.qacc, data.xfrc_applied, data.qfrc_applied)
+    slot_run = [-1] * n
+    done: list[tuple[int, np.ndarray, np.ndarray]] = []
+    lost: list[int] = []
+
+    def load(i: int, j: int, step: int) -> None:
+        """Slot ``i`` takes run ``j`` at global ``step``: rolling straight at the target's initial speed,
+        wheels free-rolling, steering set, nothing applied."""
+        r = runs[j]
+        q0, q1 = lay.qpos_range[i]
+        d0, d1 = lay.dof_range[i]
+        data.qpos[q0:q1] = model.qpos0[q0:q1]
+        data.qvel[d0:d1] = 0.0
+        data.qfrc_applied[d0:d1] = 0.0
+        data.xfrc_applied[body_range[i, 0]:body_range[i, 1]] = 0.0
+        m = _n_inputs(r)
+        b.inp[i, :m] = _inputs(r, m)  # the run's own table, as alone (the smoothing at its end included)
+        b.inp[i, m:] = b.inp[i, m - 1]
+        b.vp[i] = _vehicle_params(r)
+        b.vs[i] = 0.0
+        b.out[i] = np.nan
+        v0 = float(b.inp[i, 0, K.IN_VX])
         data.qvel[lay.free_dof[i]] = v0
         for c in range(4):
             data.qvel[lay.spin_dof[i, c]] = v0 / r.vehicle.wheel_radius_m
-        delta0 = float(inp[i, 0, K.IN_SWA]) / r.vehicle.steering_ratio
-        vs[i, K.S_DELTA] = vs[i, K.S_STEER] = delta0
+        delta0 = float(b.inp[i, 0, K.IN_SWA]) / r.vehicle.steering_ratio
+        b.vs[i, K.S_DELTA] = b.vs[i, K.S_STEER] = delta0
         for c in range(2):
             data.qpos[lay.steer_qpos[i, c]] = delta0
+        b.freeze_qpos[q0:q1] = data.qpos[q0:q1]
+        b.start[i] = step
+        b.n_steps[i] = steps[j]
+        slot_run[i] = j
+
+    def harvest(i: int) -> None:
+        j = slot_run[i]
+        if j >= 0:
+            rows = int(b.vs[i, K.S_NOUT])
+            done.append((j, b.out[i, :rows].copy(), b.vs[i].copy()))
+            slot_run[i] = -1
+
+    queue = iter(range(len(runs)))
+    step = 0
+    for i, j in zip(range(n), queue):
+        load(i, j, step)
     mujoco.mj_forward(model, data)
-    freeze_qpos = data.qpos.copy()
-    mj = K.MjArrays(data.xpos, data.xmat, data.xipos, data.cvel, data.subtree_com, data.qpos, data.qvel,
-                    data.qacc, data.xfrc_applied, data.qfrc_applied)
+    pending = len(runs) - n
     compile_notice()
-    K.run(model._address, data._address, n_steps, k_sample, dt, INPUT_DT_S, mj,
-          K.Batch(body_range, idx, vp, vs, inp, out, freeze_qpos))
-    reset = any(int(data.warning[w].number) > 0 for w in (mujoco.mjtWarning.mjWARN_BADQACC,
-                                                          mujoco.mjtWarning.mjWARN_BADQPOS,
-                                                          mujoco.mjtWarning.mjWARN_BADQVEL,
-                                                          mujoco.mjtWarning.mjWARN_BADCTRL))
-    results = []
-    for i, r in enumerate(runs):
-        n_rows = int(vs[i, K.S_NOUT])
-        frame = pd.DataFrame(out[i, :n_rows], columns=list(K.CHANNELS))
-        code = int(vs[i, K.S_STOP_CODE])
+    _was_reset(data)
+    while True:
+        step = K.run(model._address, data._address, step, 2 ** 62, k_sample, dt, INPUT_DT_S, mj, b, pending > 0)
+        if _was_reset(data):  # MuJoCo reset the whole model: the runs that were in it are re-run alone
+            for i in range(n):
+                if slot_run[i] >= 0:
+                    lost.append(slot_run[i])
+                    harvest(i)
+                b.vs[i, K.S_STOPPED] = 1.0
+        for i in range(n):
+            if b.vs[i, K.S_STOPPED] > 0.0:
+                harvest(i)
+                if pending:
+                    load(i, next(queue), step)
+                    pending -= 1
+        if all(j < 0 for j in slot_run):
+            break
+    results: list[SimResult | None] = [None] * len(runs)
+    for j, rows, vs in done:
+        r = runs[j]
+        frame = pd.DataFrame(rows, columns=list(K.CHANNELS))
+        code = int(vs[K.S_STOP_CODE])
         reason = K.STOP_REASONS[code] if code != K.STOP_END else ""
         status = "failed" if code == K.STOP_DIVERGED else ("stopped" if reason else "ok")
-        stop_t = float(vs[i, K.S_STOP_T]) if code not in (K.STOP_NONE, K.STOP_END) else float("nan")
+        stop_t = float(vs[K.S_STOP_T]) if code not in (K.STOP_NONE, K.STOP_END) else float("nan")
         if r.sensor_noise is not None and len(frame):
             frame = apply_sensor_noise(frame, r.sensor_noise, r.seed, wheel_radius_m=r.vehicle.wheel_radius_m)
         frame["stop_reason"] = reason
-        results.append(SimResult(r, frame, reason, stop_t, status))
-    return results, reset
+        results[j] = SimResult(r, frame, reason, stop_t, status)
+    return results, lost
 
 
 def _invalid_inputs(run: Run) -> str:
@@ -280,29 +358,38 @@ def _failed(run: Run, reason: str) -> SimResult:
     return SimResult(run, frame, reason, 0.0, "failed")
 
 
-def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S) -> list[SimResult] | SimResult:
-    """Simulate one run or a batch of runs in one model.
+def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S, *, slots: int | None = None
+             ) -> list[SimResult] | SimResult:
+    """Simulate one run or many; the runs of one vehicle share one compiled model.
 
-    A run with non-finite inputs is not simulated (status 'failed', reason given); a batch in which MuJoCo
-    itself had to reset (any of its instability warnings) is re-run one vehicle at a time.
+    ``slots``: vehicles advanced together per model (default: all the runs of that vehicle at once); with fewer
+    slots than runs, a slot whose run is over takes the next run at once (``_run_queue``), so the model keeps
+    ``slots`` vehicles running until the queue is empty. Results are the same bytes whatever ``slots`` and the
+    order of the runs. A run with non-finite inputs is not simulated (status 'failed', reason given); the runs
+    that were in a model when MuJoCo itself had to reset it (any of its instability warnings) are re-run alone.
     """
     single = isinstance(runs, Run)
     batch = [runs] if single else list(runs)
     if not batch:
         return []
+    if slots is not None and slots < 1:
+        raise ValueError(f"slots must be >= 1, got {slots}")
     invalid = [_invalid_inputs(r) for r in batch]
-    if any(invalid):
-        good = [r for r, why in zip(batch, invalid) if not why]
-        done = iter(simulate(good, dt) if good else [])
-        results = [_failed(r, why) if why else next(done) for r, why in zip(batch, invalid)]
-        return results[0] if single else results
-    results, reset = _run_batch(batch, dt)
-    if reset:
-        if len(batch) == 1:
-            r = results[0]
-            results = [SimResult(r.run, r.frame, "non_finite", r.stop_time_s, "failed")]
-        else:
-            results = [simulate(r, dt) for r in batch]
+    results: list[SimResult | None] = [_failed(r, why) if why else None for r, why in zip(batch, invalid)]
+    groups: dict[Vehicle, list[int]] = {}
+    for k, r in enumerate(batch):
+        if not invalid[k]:
+            groups.setdefault(r.vehicle, []).append(k)
+    for ks in groups.values():
+        res, lost = _run_queue([batch[k] for k in ks], dt, slots or len(ks))
+        for k, r in zip(ks, res):
+            results[k] = r
+        for j in lost:
+            r = res[j]
+            if len(ks) == 1:  # alone and still reset by MuJoCo: a failure of this run
+                results[ks[j]] = SimResult(r.run, r.frame, "non_finite", r.stop_time_s, "failed")
+            else:
+                results[ks[j]] = simulate(batch[ks[j]], dt)
     return results[0] if single else results
 
 
