@@ -3,7 +3,8 @@
 Every file the product writes goes through this module (standard library only, so that every layer, the
 estimator included, may use it; it imports nothing of ours):
 
-* :func:`write_bytes`, :func:`write_text`, :func:`replacing` — a temporary file in the target's own folder,
+* :func:`write_bytes`, :func:`write_text`, :func:`replacing` (:func:`write_many`: many files, one flush)
+  — a temporary file in the target's own folder,
   flushed and fsync'ed, then renamed onto the target: a reader sees the old file or the new one, never half of
   one; the temporary is removed on every failure (``BaseException`` included).
 * :func:`new_folder` — a folder built under a temporary name beside the target and renamed into place; an
@@ -27,7 +28,7 @@ from pathlib import Path
 from typing import IO
 
 __all__ = ["OutputConflict", "exclusive", "file_mode", "new_folder", "replacing", "umask", "write_bytes",
-           "write_text"]
+           "write_many", "write_text"]
 
 
 class OutputConflict(FileExistsError):
@@ -98,6 +99,61 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     with replacing(path, "wb") as fh:
         fh.write(data)
     return Path(path)
+
+
+def write_many(files: list[tuple[str | os.PathLike, bytes]]) -> list[Path]:
+    """Replace each path of ``files`` atomically with its bytes, as :func:`write_bytes` one by one would, at the
+    cost of one flush per folder instead of two per file: every temporary file is written, then all are synced
+    together (``syncfs`` on Linux, one ``fsync`` each elsewhere), renamed in the given order, and each folder
+    synced once. On a failure before the renames nothing is replaced and every temporary file is removed."""
+    temps: list[tuple[str, Path]] = []
+    try:
+        for path, data in files:
+            path = Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+            temps.append((tmp, path))
+            os.chmod(tmp, file_mode())
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+        for folder in dict.fromkeys(path.parent for _, path in temps):
+            if _syncfs(folder):
+                continue
+            for tmp, path in temps:
+                if path.parent == folder:
+                    fd = os.open(tmp, os.O_RDONLY)
+                    try:
+                        os.fsync(fd)
+                    finally:
+                        os.close(fd)
+        for tmp, path in temps:
+            os.replace(tmp, path)
+    except BaseException:
+        for tmp, _ in temps:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        raise
+    for folder in dict.fromkeys(path.parent for _, path in temps):
+        _fsync_dir(folder)
+    return [path for _, path in temps]
+
+
+def _syncfs(folder: Path) -> bool:
+    """Flush the file system holding ``folder`` in one call (Linux ``syncfs``); False where not available."""
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        syncfs = ctypes.CDLL(None, use_errno=True).syncfs
+        fd = os.open(folder, os.O_RDONLY)
+    except (OSError, AttributeError):
+        return False
+    try:
+        return syncfs(fd) == 0
+    finally:
+        os.close(fd)
 
 
 def write_text(path: str | os.PathLike, text: str, *, encoding: str = "utf-8") -> Path:

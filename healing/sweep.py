@@ -41,9 +41,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from velheal.atomic import OutputConflict, write_text
+from velheal.atomic import OutputConflict, write_many, write_text
 from velheal.models.envelope import envelope, exceedance
-from velheal.models.logio import LOG_COLUMNS, load_vehicle, sidecar_path, sidecar_text, write_log
+from velheal.models.logio import LOG_COLUMNS, load_vehicle, log_files, sidecar_path, sidecar_text
 from velheal.models.vehicle import Vehicle
 from velheal.sim.maneuvers import Maneuver, acceleration_in_turn, flick
 from velheal.sim.simulator import DriverSettings, Road, Run, StopConditions
@@ -79,7 +79,7 @@ class SweepSpec:
     ait_v0_kph: float = 10.0
     ait_v1_kph: float = 150.0
     max_swa_deg: float = 700.0  # largest |swa| of any run, counter-steer included (the contract allows 4 pi)
-    batch_size: int = 8  # runs per simulate() call; part of the result's identity (see run_sweep)
+    batch_size: int = 8  # vehicles a worker simulates at once (slots of its refilling batch); no result depends on it
     stops: StopConditions = field(default_factory=StopConditions)
 
     def resolved_vehicle(self) -> Vehicle:
@@ -160,14 +160,31 @@ def grid(spec: SweepSpec = SweepSpec()) -> list[RunSpec]:
     return runs
 
 
-def batches(runs: Sequence[RunSpec], batch_size: int) -> list[list[RunSpec]]:
-    """Fixed partition of the runs into batches of similar duration (flicks together; acceleration in turn by
-    slope, then crossing speed): it depends on the grid only, never on which outputs exist."""
-    def key(r: RunSpec):
-        return (r.maneuver != FLICK, r.slope_mps2 if r.maneuver == AIT else 0.0, r.speed_kph, r.mu, r.level)
+def expected_duration_s(r: RunSpec) -> float:
+    """How long run ``r`` lasts if no stop condition ends it (s): its maneuver's duration."""
+    if r.maneuver == FLICK:
+        return float(r.duration_s)
+    return abs(r.v1_kph - r.v0_kph) / 3.6 / r.slope_mps2
 
-    ordered = sorted(runs, key=key)
-    return [ordered[i:i + batch_size] for i in range(0, len(ordered), max(1, batch_size))]
+
+def work_units(runs: Sequence[RunSpec], n_units: int) -> list[list[RunSpec]]:
+    """The runs dealt into ``n_units`` queues of similar total length, each longest first (so that the slots of
+    a refilling batch empty on short runs at the end). The partition only balances the work: a run's bytes do
+    not depend on its queue, its slot or its neighbours (``simulate(..., slots=)``)."""
+    def cost(r: RunSpec) -> float:
+        try:
+            return float(expected_duration_s(r))
+        except (TypeError, ZeroDivisionError):
+            return 0.0
+
+    ordered = sorted(runs, key=lambda r: (-cost(r), r.id))
+    units: list[list[RunSpec]] = [[] for _ in range(max(1, min(n_units, len(ordered))))]
+    load = [0.0] * len(units)
+    for r in ordered:  # longest first onto the least loaded queue
+        k = min(range(len(units)), key=lambda i: (load[i], i))
+        units[k].append(r)
+        load[k] += max(cost(r), 0.0) if math.isfinite(cost(r)) else 0.0
+    return [u for u in units if u]
 
 
 # --- envelope labels ---------------------------------------------------------------------------
@@ -218,14 +235,16 @@ def _finite_inputs(maneuver: Maneuver, dt_s: float = 0.005) -> bool:
 
 
 def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditions, runs: Sequence[RunSpec],
-                   out_dir: str, write_ids: Sequence[str]) -> list[str]:
-    """Simulate one batch in one MuJoCo model, label it, and write (atomically) the outputs named in
-    ``write_ids``: ``<id>.parquet`` + ``<id>.vehicle.toml`` whose ``[test]`` table holds the run's parameters,
-    envelope figures, status and stop reason. A run that cannot be built or raises is written as failed."""
+                   out_dir: str, write_ids: Sequence[str], slots: int = 8) -> list[str]:
+    """Simulate the runs named in ``write_ids`` as one queue through a refilling batch of ``slots`` vehicles
+    (one compiled MuJoCo model), label them, and write (atomically) ``<id>.parquet`` + ``<id>.vehicle.toml``
+    whose ``[test]`` table holds the run's parameters, envelope figures, status and stop reason. A run that
+    cannot be built or raises is written as failed. Returns the ids written."""
     from velheal.sim.simulator import simulate
 
     out = Path(out_dir)
     todo = set(write_ids)
+    runs = [r for r in runs if r.id in todo]
     built, errors = [], {}
     for r in runs:
         try:
@@ -238,7 +257,7 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
             continue
         built.append(Run(vehicle, maneuver, Road.uniform(r.mu), stops, driver, r.id))
     try:
-        results = {res.run.name: res for res in simulate(built)} if built else {}
+        results = {res.run.name: res for res in simulate(built, slots=slots)} if built else {}
     except Exception:  # one run broke the batch: each run alone, so the others still count
         results = {}
         for run in built:
@@ -246,7 +265,7 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
                 results[run.name] = simulate(run)
             except Exception as exc:
                 errors[run.name] = f"exception: {type(exc).__name__}: {exc}"
-    written = []
+    written, files = [], []
     for r in runs:
         if r.id not in todo:
             continue
@@ -266,14 +285,17 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
             test.update(status=res.status, stop_reason=res.stop_reason or "end", stop_time_s=res.stop_time_s)
         test.update(_run_figures(frame))
         test["lost_control"] = test["stop_reason"] in LOST_CONTROL_REASONS
-        write_log(out / f"{r.id}.parquet", frame, vehicle, test=test)
+        files += log_files(out / f"{r.id}.parquet", frame, vehicle, test=test)
         written.append(r.id)
+    write_many(files)  # the whole queue's logs with one flush
     return written
 
 
 # --- the sweep -----------------------------------------------------------------------------------
 
 SETTINGS_FILE = "sweep.json"
+UNITS_PER_WORKER = 2  # queues per worker: balance between workers against slots emptying at each queue's end
+SAMPLE_DT_S = 0.025
 
 
 class SweepFolderError(OutputConflict):
@@ -394,53 +416,68 @@ def write_runs_csv(out_dir: str | os.PathLike, runs: Sequence[RunSpec]) -> pd.Da
 
 def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep", workers: int = 2,
               scheduler: Any = None, progress: bool = True, runs: Sequence[RunSpec] | None = None,
-              force: bool = False) -> pd.DataFrame:
+              force: bool = False, timing: dict[str, float] | None = None) -> pd.DataFrame:
     """Run the sweep into ``out_dir`` and return the runs table (also written as ``out_dir/runs.csv``).
 
-    The unit of work is a batch of ``spec.batch_size`` runs of similar duration simulated in one MuJoCo model,
-    sent to a local process pool (``workers``) or to the Dask cluster at ``scheduler`` (executor.py). Each
-    worker writes its runs' outputs atomically. Resume: started again with the same arguments, only batches
-    holding a run without output are simulated, and only the missing outputs are written; a batch is always
-    re-simulated whole because the simulator's results depend (at the 1e-12 level) on a vehicle's slot in its
-    batch, so this gives the same bytes as an uninterrupted sweep. ``runs.csv`` is rebuilt from the sidecars
-    at the end. A run that diverges is written with status 'failed' and its reason; a batch whose worker died
-    leaves its runs 'missing' (a rerun retries them); the sweep goes on either way. ``runs`` replaces
-    ``grid(spec)`` (tests, partial sweeps).
+    The unit of work is a queue of runs simulated through a refilling batch of ``spec.batch_size`` vehicles in
+    one MuJoCo model (a slot whose run is over takes the next run), sent to a local process pool (``workers``)
+    or to the Dask cluster at ``scheduler`` (executor.py); the runs are dealt into ``UNITS_PER_WORKER`` queues
+    per worker of similar length (``work_units``). Each worker writes its runs' outputs atomically. Resume:
+    started again with the same arguments, only the runs without output are simulated and written; a run's
+    bytes do not depend on its queue, slot or neighbours, so this gives the same bytes as an uninterrupted
+    sweep. ``runs.csv`` is rebuilt from the sidecars at the end. A run that diverges is written with status
+    'failed' and its reason; a queue whose worker died leaves its runs 'missing' (a rerun retries them); the
+    sweep goes on either way. ``runs`` replaces ``grid(spec)`` (tests, partial sweeps). ``timing`` (a dict),
+    if given, receives ``vehicle_s`` (simulated in this call), ``wall_s`` and ``runs_simulated``.
 
     The folder records its settings and the project version (``sweep.json``, :func:`prepare_folder`): a rerun
     with other settings is refused unless ``force``. A finished run is one whose output verifies
     (:func:`_finished`); a damaged one is redone. The executor is opened (a scheduler reached) before anything
     is written.
     """
+    import time
+
     from tqdm.auto import tqdm
 
     from .executor import open_executor, run_all
 
+    started = time.perf_counter()
     out = Path(out_dir)
     errors: list[str] = []
     with open_executor(workers, scheduler) as ex:  # a scheduler is reached (or refused) first
+        warm = [ex.submit(_warm) for _ in range(max(1, workers))] if scheduler is None else []
         runs = list(grid(spec) if runs is None else runs)
         settings = sweep_settings(spec, runs)
         vehicle, driver = spec.resolved_vehicle(), spec.driver()
         prepare_folder(out, settings, force)
-        payloads = []
-        for batch in batches(runs, spec.batch_size):
-            missing = [r.id for r in batch if _finished(out, r.id) is None]
-            if missing:
-                payloads.append((vehicle, driver, spec.stops, batch, str(out), missing))
-        n_todo = sum(len(p[-1]) for p in payloads)
+        missing = [r for r in runs if _finished(out, r.id) is None]
+        payloads = [(vehicle, driver, spec.stops, unit, str(out), [r.id for r in unit], spec.batch_size)
+                    for unit in work_units(missing, UNITS_PER_WORKER * max(1, workers))]
+        for f in warm:
+            f.result()
+        n_todo = sum(len(p[-2]) for p in payloads)
         with tqdm(total=n_todo, unit="run", desc="sweep", disable=not progress) as bar:
             def done(i, result, error):
                 if error is not None:
-                    errors.append(f"batch {i}: {type(error).__name__}: {error}")
-                bar.update(len(payloads[i][-1]))
+                    errors.append(f"queue {i}: {type(error).__name__}: {error}")
+                bar.update(len(payloads[i][-2]))
 
             if payloads:
                 run_all(ex, simulate_batch, payloads, done)
     table = write_runs_csv(out, runs)
+    if timing is not None:
+        simulated = table[table["id"].isin({r.id for r in missing})]
+        timing.update(vehicle_s=float(pd.to_numeric(simulated["n_samples"], errors="coerce").fillna(0).sum()
+                                      * SAMPLE_DT_S),
+                      wall_s=time.perf_counter() - started, runs_simulated=len(missing))
     if errors:
-        warnings.warn("sweep: batches without output (rerun to retry): " + "; ".join(errors), stacklevel=2)
+        warnings.warn("sweep: queues without output (rerun to retry): " + "; ".join(errors), stacklevel=2)
     return table
+
+
+def _warm() -> None:
+    """Worker start-up while the parent builds the grid: the simulator's modules and compiled loop loaded."""
+    import velheal.sim.simulator  # noqa: F401
 
 
 # --- summaries -----------------------------------------------------------------------------------
@@ -469,7 +506,7 @@ __all__ = [
     "RunSpec",
     "SweepFolderError",
     "SweepSpec",
-    "batches",
+    "expected_duration_s",
     "envelope_labels",
     "envelope_share_table",
     "grid",
@@ -479,5 +516,6 @@ __all__ = [
     "runs_table",
     "simulate_batch",
     "sweep_settings",
+    "work_units",
     "write_runs_csv",
 ]

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 import tomli_w
 
-from velheal.atomic import write_bytes
+from velheal.atomic import write_many
 
 from .vehicle import SIDECAR_FIELDS, Vehicle, VehicleError
 
@@ -293,18 +293,56 @@ def write_log(path: str | os.PathLike, frame: pd.DataFrame, vehicle: Vehicle,
               test: Mapping[str, Any] | None = None, extra: Mapping[str, Any] | None = None) -> Path:
     """Write ``<stem>.parquet`` and its sidecar atomically (each via a temporary file and a rename).
 
-    The sidecar is written first, so a Parquet file that exists always has its sidecar.
+    The sidecar is renamed into place first, so a Parquet file that exists always has its sidecar.
     """
-    import io
+    write_many(log_files(path, frame, vehicle, test, extra))
+    return Path(path)
 
+
+def log_files(path: str | os.PathLike, frame: pd.DataFrame, vehicle: Vehicle,
+              test: Mapping[str, Any] | None = None, extra: Mapping[str, Any] | None = None
+              ) -> list[tuple[Path, bytes]]:
+    """The files of a logged test, sidecar first, as ``(path, bytes)`` for ``atomic.write_many`` (which writes
+    the logs of a whole batch with one flush); ``write_log`` writes them."""
     path = Path(path)
     if path.suffix != ".parquet":
         raise ValueError(f"{path}: logged tests are written as .parquet")
+    return [(sidecar_path(path), sidecar_text(vehicle, test, extra).encode("utf-8")),
+            (path, parquet_bytes(frame))]
+
+
+_SCHEMAS: dict[tuple, Any] = {}
+
+
+def parquet_bytes(frame: pd.DataFrame) -> bytes:
+    """The bytes of ``frame.reset_index(drop=True).to_parquet(index=False)``, built from the columns' arrays.
+
+    pandas' own conversion costs about 0.3 ms per column in pandas bookkeeping (a sweep run's 48 columns: more
+    than its simulation); here each column goes to Arrow once with pandas' null semantics and the schema
+    (pandas metadata included) is the one pandas made for the first frame of the same column names, dtypes and
+    Arrow types. Frames with attrs or extension dtypes take pandas' path.
+    """
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    frame = frame.reset_index(drop=True)
+    names = list(frame.columns)
+    dtypes = list(frame.dtypes)
+    if (frame.attrs or len(set(names)) != len(names) or not all(isinstance(c, str) for c in names)
+            or not all(isinstance(d, np.dtype) and d.kind in "fibO" for d in dtypes)):
+        buf = io.BytesIO()
+        frame.to_parquet(buf, index=False)
+        return buf.getvalue()
+    arrays = [pa.array(frame[c].to_numpy(), from_pandas=True) for c in names]
+    key = (tuple(names), tuple(map(str, dtypes)), tuple(str(a.type) for a in arrays))
+    schema = _SCHEMAS.get(key)
+    if schema is None:
+        schema = _SCHEMAS.setdefault(key, pa.Table.from_pandas(frame, preserve_index=False).schema)
     buf = io.BytesIO()
-    frame.reset_index(drop=True).to_parquet(buf, index=False)
-    write_bytes(sidecar_path(path), sidecar_text(vehicle, test, extra).encode("utf-8"))
-    write_bytes(path, buf.getvalue())
-    return path
+    pq.write_table(pa.Table.from_arrays(arrays, schema=schema), buf, compression="snappy")
+    return buf.getvalue()
 
 
 def data_root() -> Path:
@@ -349,5 +387,7 @@ __all__ = [
     "resample_40hz",
     "sidecar_path",
     "validate_frame",
+    "log_files",
+    "parquet_bytes",
     "write_log",
 ]

@@ -234,12 +234,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     load_vehicle(args.vehicle)  # an unknown vehicle is bad input
     spec = SweepSpec(vehicle=args.vehicle, drivetrain=None if args.drivetrain == "preset" else args.drivetrain,
                      traction_control=args.traction_control)
+    timing: dict[str, float] = {}
     runs = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet,
-                     force=args.force)
+                     force=args.force, timing=timing)
     print(f"{out}: {len(runs)} runs; status {runs['status'].value_counts().to_dict()}")
     print("share of runs that left the Bobier-Gerdes envelope:")
     print(envelope_share_table(runs).to_string(index=False))
     print(lost_control_table(runs).to_string(index=False))
+    wall = timing["wall_s"]
+    print(f"simulated {timing['runs_simulated']} runs, {timing['vehicle_s']:.0f} vehicle-seconds in {wall:.1f} s "
+          f"of wall time: {timing['vehicle_s'] / max(wall, 1e-9):.0f} vehicle-seconds per second")
     return 0
 
 

@@ -83,3 +83,22 @@ def test_an_output_has_one_writer_at_a_time(tmp_path):
     with atomic.exclusive(out):  # released: the next command goes ahead
         pass
     assert list(tmp_path.iterdir()) == []  # nothing put beside the output
+
+
+def test_write_many_replaces_every_file_with_the_users_bits_and_leaves_no_temporary(tmp_path, umask_027):
+    (tmp_path / "a.bin").write_bytes(b"old")
+    files = [(tmp_path / "a.bin", b"new a"), (tmp_path / "sub" / "b.txt", b"b"), (tmp_path / "c", b"")]
+    assert atomic.write_many(files) == [p for p, _ in files]
+    assert [p.read_bytes() for p, _ in files] == [b"new a", b"b", b""]
+    assert all(_mode(p) == 0o640 for p, _ in files)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["a.bin", "b.txt", "c", "sub"]
+
+
+def test_write_many_replaces_nothing_when_it_fails_before_the_renames(tmp_path):
+    (tmp_path / "a.bin").write_bytes(b"old")
+
+
+    with pytest.raises(TypeError):
+        atomic.write_many([(tmp_path / "a.bin", b"new"), (tmp_path / "b.bin", object())])
+    assert (tmp_path / "a.bin").read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin"]

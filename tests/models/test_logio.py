@@ -254,3 +254,32 @@ def test_a_string_in_the_simulator_table_names_the_field(tmp_path):
     sidecar = SIDECAR.replace("[test]", '[simulator]\nc_alpha_rear_n_per_rad = "fast"\n\n[test]')
     with pytest.raises(LogError, match=r"\[simulator\] key 'c_alpha_rear_n_per_rad' must be a number.*got 'fast'"):
         read_log(_write(tmp_path, _frame(), sidecar=sidecar))
+
+
+def _pandas_bytes(frame):
+    import io
+
+    buf = io.BytesIO()
+    frame.reset_index(drop=True).to_parquet(buf, index=False)
+    return buf.getvalue()
+
+
+def test_parquet_bytes_are_the_bytes_pandas_writes():
+    """Two paths agree: the column-wise writer against pandas' to_parquet, on frames with NaN, inf, strings,
+    booleans and integers, of two layouts (the second layout and a repeat reuse the cached schema)."""
+    from velheal.models.logio import parquet_bytes
+
+    rng = np.random.default_rng(3)
+    n = 57
+    a = pd.DataFrame({"t": np.arange(n) * 0.025, "vx": rng.normal(20, 3, n), "vy": rng.normal(0, 1, n)})
+    a.loc[[4, 9], "vy"] = np.nan
+    a.loc[11, "vx"] = np.inf
+    a["stop_reason"] = ["", "vy_max"] * 28 + [""]
+    a["envelope_inside"] = rng.random(n) > 0.5
+    a["n"] = np.arange(n, dtype=np.int64)
+    b = a.drop(columns=["n"]).iloc[10:]  # another layout, and an index that does not start at 0
+    for frame in (a, b, a.iloc[::-1], b.assign(extra=1.0)):
+        assert parquet_bytes(frame) == _pandas_bytes(frame)
+    cat = a.assign(stop_reason=a.stop_reason.astype("category"))  # an extension dtype: pandas' own path
+    assert parquet_bytes(cat) == _pandas_bytes(cat)
+    assert pd.read_parquet(__import__("io").BytesIO(parquet_bytes(a))).equals(a)
