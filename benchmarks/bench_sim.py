@@ -1,12 +1,19 @@
-"""Simulator speed: one vehicle, many vehicles on two processes, against a plain-Python reference integrator.
+"""Simulator speed: one vehicle, many vehicles on two processes, against a plain-Python reference integrator;
+the default sweep's 320 runs through refilling batches against fixed batches of 8 (stopped slots frozen, the
+path before issue 14), on the same two warm processes, alternated; where a vehicle-step's time goes (MuJoCo's
+mj_step1 + mj_step2, our compiled code, Python); and ``velheal sweep`` end to end, process start included.
 
-Run: ``.venv/bin/python -m benchmarks.bench_sim``. Figures are ratios measured in the same run (the machine is
-noisy); targets from issue 2: >= 150x real time for one vehicle, >= 600 vehicle-seconds per second in all.
+Run: ``.venv/bin/python -m benchmarks.bench_sim [--sweep-only]``. Figures are ratios measured in the same run
+(the machine is noisy); targets from issue 2: >= 150x real time for one vehicle, >= 600 vehicle-seconds per
+second in all; issue 14: mixed harsh sweeps >= 900 vehicle-seconds per second, the default sweep <= 4 s.
 """
 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+import tempfile
 import time
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -46,7 +53,134 @@ def _library_job(seed: int) -> float:
     return float(sum(len(r.frame) * 0.025 for r in res))
 
 
+def _sweep_runs(specs) -> list[Run]:
+    from velheal.healing.sweep import SweepSpec
+
+    spec = SweepSpec()
+    vehicle, driver = spec.resolved_vehicle(), spec.driver()
+    return [Run(vehicle, r.build(), Road.uniform(r.mu), spec.stops, driver, r.id) for r in specs]
+
+
+def _fixed_job(specs) -> float:
+    """One fixed batch of the old sweep: all its runs at once, a stopped run's slot frozen until the last ends."""
+    res = simulate(_sweep_runs(specs))
+    return float(sum(len(r.frame) * 0.025 for r in res))
+
+
+def _refill_job(specs) -> float:
+    """One queue of the sweep through a refilling batch of 8 slots."""
+    res = simulate(_sweep_runs(specs), slots=BATCH)
+    return float(sum(len(r.frame) * 0.025 for r in res))
+
+
+def _old_batches(specs, size):
+    """The sweep's former fixed partition: flicks together, acceleration in turn by slope then crossing speed."""
+    from velheal.healing.sweep import AIT, FLICK
+
+    def key(r):
+        return (r.maneuver != FLICK, r.slope_mps2 if r.maneuver == AIT else 0.0, r.speed_kph, r.mu, r.level)
+
+    ordered = sorted(specs, key=key)
+    return [ordered[i:i + size] for i in range(0, len(ordered), size)]
+
+
+def sweep_paths(passes: int = 2) -> dict:
+    """The default grid through both paths on one pool of 2 warm processes, alternated, best of ``passes``."""
+    from velheal.healing.sweep import grid, work_units
+
+    specs = grid()
+    fixed, units = _old_batches(specs, BATCH), work_units(specs, 4)
+    best = {"fixed": (0.0, 0.0), "refill": (0.0, 0.0)}
+    with process_pool(2) as pool:
+        list(pool.map(_refill_job, [specs[:2], specs[2:4]]))  # warm: kernels loaded
+        for _ in range(passes):
+            for name, fn, work in (("fixed", _fixed_job, fixed), ("refill", _refill_job, units)):
+                t = time.perf_counter()
+                veh_s = sum(pool.map(fn, work))
+                rate = veh_s / (time.perf_counter() - t)
+                if rate > best[name][1]:
+                    best[name] = (veh_s, rate)
+    return best
+
+
+def sweep_command() -> dict:
+    """``velheal sweep`` with the default grid into a new folder, as a user runs it (a fresh process, 2 workers)."""
+    exe = os.path.join(os.path.dirname(sys.executable), "velheal")
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        done = subprocess.run([exe, "sweep", "--out", os.path.join(tmp, "sweep"), "--quiet"], check=True,
+                              capture_output=True, text=True)
+        wall = time.perf_counter() - t
+    return {"wall_s": wall, "line": done.stdout.strip().splitlines()[-1]}
+
+
+def step_breakdown(n: int = 8, seconds: float = 20.0) -> dict:
+    """Per vehicle-step (us): the whole simulate() call, the compiled loop, and MuJoCo's two calls alone in a
+    compiled loop on the same model (no forces: MuJoCo's cost hardly depends on the state)."""
+    import numba
+
+    from velheal.sim import kernel as K
+    from velheal.sim.model import build
+
+    @numba.njit
+    def mj_only(mp, dp, n_steps):
+        for _ in range(n_steps):
+            K._mj_step1(mp, dp)
+            K._mj_step2(mp, dp)
+
+    v = load_vehicle("chevrolet_equinox")
+    runs = [Run(v, M.slalom(60 + 5 * i, 40.0, 0.5, seconds), Road.uniform(0.9), name=f"s{i}") for i in range(n)]
+    simulate(runs[:1])
+    loop = {"t": 0.0}
+    real = K.run
+
+    def timed(*a):
+        t = time.perf_counter()
+        out = real(*a)
+        loop["t"] += time.perf_counter() - t
+        return out
+
+    timed.signatures = real.signatures  # compiled already: no compile notice
+    K.run = timed
+    try:
+        t = time.perf_counter()
+        res = simulate(runs)
+        total = time.perf_counter() - t
+    finally:
+        K.run = real
+    steps = sum(len(r.frame) for r in res) * round(0.025 / PHYSICS_DT_S)
+    model, data, _ = build([v] * n, PHYSICS_DT_S)
+    k = steps // n
+    mj_only(model._address, data._address, 10)
+    t = time.perf_counter()
+    mj_only(model._address, data._address, k)
+    mj = time.perf_counter() - t
+    us = 1e6 / steps
+    return {"total": total * us, "loop": loop["t"] * us, "mujoco": mj * us, "ours": (loop["t"] - mj) * us,
+            "python": (total - loop["t"]) * us}
+
+
+def report_sweep() -> None:
+    paths = sweep_paths()
+    b = step_breakdown()
+    cmd = sweep_command()
+    (fv, fr), (rv, rr) = paths["fixed"], paths["refill"]
+    print(f"{'default sweep, 320 runs, 2 processes (veh-s/s)':52s} {'figure':>14s} {'target':>8s}")
+    print(f"{'  fixed batches of 8 (stopped slots frozen)':52s} {fr:14.0f}")
+    print(f"{'  refilling batches of 8 slots, 4 queues':52s} {rr:14.0f} {'>=900':>8s}")
+    print(f"{'  ratio refilling / fixed':52s} {rr / fr:14.2f}")
+    print(f"{'  vehicle-seconds simulated (each path)':52s} {rv:14.0f}")
+    print(f"{'velheal sweep, defaults, fresh process (wall s)':52s} {cmd['wall_s']:14.1f} {'<=4':>8s}")
+    print(f"  its last line: {cmd['line']}")
+    print(f"one vehicle-step in a batch of 8 (us): simulate() {b['total']:.2f} = compiled loop {b['loop']:.2f} "
+          f"(MuJoCo mj_step1+2 {b['mujoco']:.2f}, our numba code {b['ours']:.2f}) + Python {b['python']:.2f}")
+
+
 def main() -> None:
+    print(f"uptime: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} (load average 1, 5 min), {os.cpu_count()} cores")
+    report_sweep()
+    if "--sweep-only" in sys.argv:
+        return
     v = load_vehicle("chevrolet_equinox")
     simulate(Run(v, M.straight(80, 1.0)))  # compile / load the cached kernel
     man = M.slalom(80, 40.0, 0.5, 28)  # 60 s

@@ -320,7 +320,7 @@ def parquet_bytes(frame: pd.DataFrame) -> bytes:
     pandas' own conversion costs about 0.3 ms per column in pandas bookkeeping (a sweep run's 48 columns: more
     than its simulation); here each column goes to Arrow once with pandas' null semantics and the schema
     (pandas metadata included) is the one pandas made for the first frame of the same column names, dtypes and
-    Arrow types. Frames with attrs or extension dtypes take pandas' path.
+    Arrow types. Frames with attrs or extension dtypes other than pandas' strings take pandas' path.
     """
     import io
 
@@ -331,11 +331,13 @@ def parquet_bytes(frame: pd.DataFrame) -> bytes:
     names = list(frame.columns)
     dtypes = list(frame.dtypes)
     if (frame.attrs or len(set(names)) != len(names) or not all(isinstance(c, str) for c in names)
-            or not all(isinstance(d, np.dtype) and d.kind in "fibO" for d in dtypes)):
+            or not all((isinstance(d, np.dtype) and d.kind in "fibO") or isinstance(d, pd.StringDtype)
+                       for d in dtypes)):
         buf = io.BytesIO()
         frame.to_parquet(buf, index=False)
         return buf.getvalue()
-    arrays = [pa.array(frame[c].to_numpy(), from_pandas=True) for c in names]
+    arrays = [pa.array(col.to_numpy() if isinstance(col.dtype, np.dtype) else col, from_pandas=True)
+              for _, col in frame.items()]
     key = (tuple(names), tuple(map(str, dtypes)), tuple(str(a.type) for a in arrays))
     schema = _SCHEMAS.get(key)
     if schema is None:

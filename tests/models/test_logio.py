@@ -278,8 +278,13 @@ def test_parquet_bytes_are_the_bytes_pandas_writes():
     a["envelope_inside"] = rng.random(n) > 0.5
     a["n"] = np.arange(n, dtype=np.int64)
     b = a.drop(columns=["n"]).iloc[10:]  # another layout, and an index that does not start at 0
-    for frame in (a, b, a.iloc[::-1], b.assign(extra=1.0)):
+    from velheal.models import logio
+
+    logio._SCHEMAS.clear()
+    a_obj = a.assign(stop_reason=a.stop_reason.astype(object))  # numpy object strings beside pandas' str dtype
+    for frame in (a, b, a.iloc[::-1], b.assign(extra=1.0), a_obj):
         assert parquet_bytes(frame) == _pandas_bytes(frame)
+    assert len(logio._SCHEMAS) == 4  # the column-wise path was taken (a repeated layout reuses its schema)
     cat = a.assign(stop_reason=a.stop_reason.astype("category"))  # an extension dtype: pandas' own path
     assert parquet_bytes(cat) == _pandas_bytes(cat)
     assert pd.read_parquet(__import__("io").BytesIO(parquet_bytes(a))).equals(a)
