@@ -27,8 +27,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
-__all__ = ["OutputConflict", "exclusive", "file_mode", "new_folder", "replacing", "umask", "write_bytes",
-           "write_many", "write_text"]
+__all__ = ["OutputConflict", "exclusive", "file_mode", "file_sha256", "new_folder", "replacing", "umask",
+           "write_bytes", "write_many", "write_text"]
 
 
 class OutputConflict(FileExistsError):
@@ -52,6 +52,15 @@ def umask() -> int:
 def file_mode() -> int:
     """Permission bits of a new file: what ``open(path, 'w')`` would give (``0o666 & ~umask``)."""
     return 0o666 & ~umask()
+
+
+def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """SHA-256 of a file's bytes (hex): how outputs name the inputs they were made from."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _fsync_dir(folder: Path) -> None:

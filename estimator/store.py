@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from velheal.atomic import OutputConflict, new_folder
+from velheal.atomic import OutputConflict, file_sha256, new_folder
 
 from .features import FeatureSet, VehicleConstants, compute_features, get_feature_set, store_columns
 from .importance import VARIANTS, correlation, importance
@@ -46,14 +46,6 @@ class StoreError(ValueError):
         self.store = str(store)
         self.problem = problem
         super().__init__(f"reference store {self.store}: {problem}")
-
-
-def file_sha256(path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _input_record(item) -> dict:

@@ -52,12 +52,14 @@ def _ensure_output_dir(path: Path, flag: str = "--out") -> None:
     _outside_stores(path, flag)
 
 
+STORE_MANIFEST = "_manifest.json"  # velheal.estimator.store.MANIFEST (a test keeps them equal), named here so
+# that commands which never read a store (regen, sweep) do not import the estimator (scipy: 1-2 s of start-up)
+
+
 def _store_holding(path: Path) -> Path | None:
     """The reference store folder that ``path`` is (or lies inside), if any."""
-    from velheal.estimator.store import MANIFEST
-
     for p in (path, *path.parents):
-        if (p / MANIFEST).is_file():
+        if (p / STORE_MANIFEST).is_file():
             return p
     return None
 

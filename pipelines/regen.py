@@ -6,8 +6,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from velheal.estimator.store import file_sha256
-from velheal.models.logio import REGEN_COLUMNS, LogError, LoggedTest, read_log, write_log
+from velheal.atomic import file_sha256, write_many
+from velheal.models.logio import REGEN_COLUMNS, LogError, LoggedTest, log_files, read_log
 from velheal.models.vehicle import Vehicle
 from velheal.sim.regen import regenerate as simulate_regen
 from velheal.sim.simulator import StopConditions
@@ -58,7 +58,7 @@ def regenerate(log: Path, mus: Iterable[float], out_dir: Path, stops: bool = Tru
                                 f"({res.stop_reason or res.status}) with {len(res.frame)} samples: nothing written "
                                 "(is vx in m/s? --no-stop disables the stop conditions)")
     digest = file_sha256(log)
-    paths = []
+    paths, files = [], []
     for mu, res in zip(mus, results):
         path = out_dir / regen_name(test.name, mu)
         meta = {"maneuver": f"regeneration of {test.name}", "mu": mu, "source": "regen",
@@ -66,8 +66,10 @@ def regenerate(log: Path, mus: Iterable[float], out_dir: Path, stops: bool = Tru
                 "stop_reason": res.stop_reason}
         if res.stop_reason:
             meta["stop_time_s"] = res.stop_time_s
-        write_log(path, res.frame, test.vehicle, test=meta)
+        files += log_files(path, res.frame, test.vehicle, test=meta)
         paths.append(path)
+    write_many(files)  # every friction's log with one flush
+    for mu, res, path in zip(mus, results, paths):
         if progress:
             end = f"stopped at {res.stop_time_s:.2f} s ({res.stop_reason})" if res.stop_reason else "complete"
             print(f"  mu {mu:g}: {len(res.frame)} samples, {end} -> {path}", flush=True)

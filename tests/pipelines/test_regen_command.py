@@ -115,3 +115,19 @@ def test_regen_frictions_follow_the_calibration():
     assert mus == [0.62, 0.72, 0.82, 0.92] and "proved" in why
     assert regen_frictions(None)[0] == list(DEFAULT_MUS)
     assert regen_frictions({"parameters": {"mu": {"value": 1.0, "identifiable": False}}})[0] == list(DEFAULT_MUS)
+
+
+def test_regen_and_sweep_start_without_the_estimator():
+    """A store's manifest is recognised by the command line's own copy of its name (kept equal here), so that a
+    command that never reads a store does not pay for importing the estimator and scipy."""
+    import subprocess
+    import sys
+
+    from velheal.estimator.store import MANIFEST
+    from velheal.pipelines.cli import STORE_MANIFEST
+
+    assert STORE_MANIFEST == MANIFEST
+    code = ("import sys; from velheal.pipelines import cli, regen; cli._ensure_output_dir(cli.Path('x'));"
+            "print(sorted(m for m in sys.modules if m.startswith(('velheal.estimator', 'scipy.stats'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
