@@ -33,7 +33,7 @@ from .library import LibrarySpec, library_runs
 from .reduction import ReductionSettings, reduce
 
 HEAL_MODES = ("separate", "thesis")
-BATCH = 8
+BATCH = 8  # vehicles simulated at once per worker (slots of a refilling batch)
 
 
 def noise_seed(test: str, seed: int) -> int:
@@ -53,12 +53,24 @@ def rows_of_frame(frame: pd.DataFrame, vehicle: Vehicle, test: str, source: str,
 
 def _simulate_rows(runs: Sequence[Run], noise: SensorNoise | None = None, seed: int = 0) -> list[pd.DataFrame]:
     out = []
-    for res in simulate(list(runs)):
+    for res in simulate(list(runs), slots=BATCH):
         if res.failed or len(res.frame) < 8:
             continue
         out.append(rows_of_frame(res.frame, res.run.vehicle, res.run.name, "original", res.run.road.nominal_mu,
                                  noise, seed))
     return out
+
+
+def _units(runs: Sequence[Run]) -> list[list[Run]]:
+    """The runs cut where the vehicle or the road changes: one queue each, through ``BATCH`` refilling slots
+    (rows come out in the order of ``runs`` whatever the cut: a run's bytes do not depend on its neighbours)."""
+    units: list[list[Run]] = []
+    for r in runs:
+        if units and (units[-1][0].vehicle, units[-1][0].road) == (r.vehicle, r.road):
+            units[-1].append(r)
+        else:
+            units.append([r])
+    return units
 
 
 def _map_batches(fn: Callable, batches: list, workers: int, progress: bool, label: str) -> list:
@@ -113,7 +125,7 @@ def build_reference(out: Path, spec: LibrarySpec = LibrarySpec(), reduction: Red
 
     ``figure``: also draw the reduction (original vs reduced vy over road-wheel angle, thesis Figure 3.1)."""
     runs = library_runs(spec)
-    batches = [runs[i:i + BATCH] for i in range(0, len(runs), BATCH)]
+    batches = _units(runs)
     fn = partial(_simulate_rows, noise=spec.sensor_noise, seed=spec.seed)
     parts = [p for chunk in _map_batches(fn, batches, workers, progress, "base library") for p in chunk]
     rows = pd.concat(parts, ignore_index=True)

@@ -381,6 +381,7 @@ def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S, *, slots: int 
         if not invalid[k]:
             groups.setdefault(r.vehicle, []).append(k)
     for ks in groups.values():
+        ks.sort(key=lambda k: -batch[k].maneuver.duration_s)  # longest first: slots empty on short runs at the end
         res, lost = _run_queue([batch[k] for k in ks], dt, slots or len(ks))
         for k, r in zip(ks, res):
             results[k] = r
