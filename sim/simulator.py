@@ -25,25 +25,29 @@ from . import kernel as K
 _NOTICE = {"given": False}
 
 
+def kernel_cached() -> bool | None:
+    """Whether numba holds a build of the step loop on disk for the current source (None: unknown layout of
+    another numba's cache). A stale build (the code changed since) counts as none: it is compiled again."""
+    try:
+        return bool(K.run._cache._cache_file._load_index())
+    except Exception:  # another numba's cache layout, or a damaged index: say nothing rather than guess
+        return None
+
+
 def compile_notice(stream=None) -> bool:
     """Say once, on stderr, that the step loop is being compiled: true when numba has no cached build of it on
-    disk (the first run after install, or after a change of the code); the build is then cached for every later
-    process. Returns whether the notice was given now."""
-    import os
+    disk for this source (the first run after install, or after a change of the code); the build is then cached
+    for every later process. Returns whether the notice was given now."""
     import sys
 
-    if _NOTICE["given"] or K.run.signatures:
-        return False
-    try:
-        cached = os.path.exists(K.run._cache._cache_file._index_path)
-    except AttributeError:  # another numba's cache layout: say nothing rather than guess
-        return False
-    if cached:
+    if _NOTICE["given"] or K.run.signatures or kernel_cached() is not False:
         return False
     _NOTICE["given"] = True
     print("velheal: compiling the simulator's step loop (once after install; about a minute on 2 cores) ...",
           file=stream or sys.stderr, flush=True)
     return True
+
+
 from .maneuvers import KPH, Maneuver
 from .model import build, unloaded_radius_m
 

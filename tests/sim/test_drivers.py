@@ -73,18 +73,39 @@ def test_double_lane_change_is_two_opposite_sine_periods():
     assert np.degrees(swa.max()) == pytest.approx(60, rel=1e-3)
 
 
-def test_the_compile_notice_is_given_only_when_no_build_is_cached(monkeypatch, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def equinox():
+    return load_vehicle("chevrolet_equinox")
+
+
+def test_the_compile_notice_is_given_only_when_no_build_is_cached(monkeypatch, equinox):
     import io
 
     from velheal.sim import simulator as S
 
+    simulate(Run(equinox, M.straight(60, 0.1)))  # compiled or loaded: a build of this source is on disk now
+    assert S.kernel_cached() is True
     monkeypatch.setitem(S._NOTICE, "given", False)
-    monkeypatch.setattr(S.K.run._cache._cache_file, "_index_path", str(tmp_path / "none.nbi"))
-    monkeypatch.setattr(type(S.K.run), "signatures", property(lambda self: []))
+    monkeypatch.setattr(type(S.K.run), "signatures", property(lambda self: []))  # as in a fresh process
+    assert S.compile_notice(io.StringIO()) is False  # cached: nothing said
+    monkeypatch.setattr(S.K.run._cache._cache_file, "_source_stamp", ("another", "source"))  # the code changed
+    assert S.kernel_cached() is False
     out = io.StringIO()
     assert S.compile_notice(out) is True and "compiling" in out.getvalue()
     assert S.compile_notice(out) is False  # once per process
-    monkeypatch.setitem(S._NOTICE, "given", False)
-    (tmp_path / "cached.nbi").write_bytes(b"")
-    monkeypatch.setattr(S.K.run._cache._cache_file, "_index_path", str(tmp_path / "cached.nbi"))
-    assert S.compile_notice(io.StringIO()) is False
+
+
+def test_a_second_process_loads_the_step_loop_from_the_disk_cache(equinox):
+    """numba's cache=True works for the installed package: a fresh process compiles nothing."""
+    import subprocess
+    import sys
+
+    simulate(Run(equinox, M.straight(60, 0.1)))
+    code = ("from velheal.models.logio import load_vehicle; from velheal.sim import maneuvers as M;"
+            "from velheal.sim import simulator as S;"
+            "S.simulate(S.Run(load_vehicle('chevrolet_equinox'), M.straight(60, 0.1)));"
+            "print(S.K.run.stats.cache_hits and sum(S.K.run.stats.cache_hits.values()),"
+            " sum(S.K.run.stats.cache_misses.values()))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    hits, misses = map(int, out.stdout.split())
+    assert (hits, misses) == (1, 0) and "compiling" not in out.stderr
