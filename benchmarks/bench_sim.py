@@ -10,6 +10,7 @@ second in all; issue 14: mixed harsh sweeps >= 900 vehicle-seconds per second, t
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -103,6 +104,33 @@ def sweep_paths(passes: int = 2) -> dict:
     return best
 
 
+def slot_occupancy(table, slots: int = BATCH, workers: int = 2) -> dict:
+    """Machine-independent: of the slot-steps MuJoCo computes, the share that advance a running vehicle, from
+    each run's actual length (runs.csv), for the fixed batches and for the refilling queues (each queue's slots
+    take its runs longest first, as ``simulate`` orders them; queues go to the first free worker)."""
+    import heapq
+
+    from velheal.healing.sweep import expected_duration_s, grid, work_units
+
+    specs = grid()
+    n = dict(zip(table["id"], table["n_samples"].astype(int)))
+    useful = sum(n.values())
+    fixed = sum(slots * max(n[r.id] for r in b) for b in _old_batches(specs, slots))
+
+    def makespan(unit):
+        free = [0] * slots
+        for r in sorted(unit, key=lambda r: -expected_duration_s(r)):
+            heapq.heappush(free, heapq.heappop(free) + n[r.id])
+        return max(free)
+
+    spans = [makespan(u) for u in work_units(specs, 2 * workers)]
+    busy = [0] * workers
+    for s in spans:
+        busy[busy.index(min(busy))] += s
+    return {"fixed": useful / fixed, "refill": useful / (slots * sum(spans)),
+            "balance": useful / (slots * workers * max(busy))}
+
+
 def sweep_command() -> dict:
     """``velheal sweep`` with the default grid into a new folder, as a user runs it (a fresh process, 2 workers)."""
     exe = os.path.join(os.path.dirname(sys.executable), "velheal")
@@ -111,7 +139,29 @@ def sweep_command() -> dict:
         done = subprocess.run([exe, "sweep", "--out", os.path.join(tmp, "sweep"), "--quiet"], check=True,
                               capture_output=True, text=True)
         wall = time.perf_counter() - t
-    return {"wall_s": wall, "line": done.stdout.strip().splitlines()[-1]}
+        import pandas as pd
+
+        table = pd.read_csv(os.path.join(tmp, "sweep", "runs.csv"))
+    return {"wall_s": wall, "line": done.stdout.strip().splitlines()[-1], "occupancy": slot_occupancy(table)}
+
+
+def regen_command(passes: int = 3) -> dict:
+    """``velheal regen`` of the shipped 20 s step steer at its 4 default frictions, a fresh process each pass:
+    best wall time, and the simulated vehicle-seconds over it (x real time, process start included)."""
+    from velheal.models.logio import data_root
+
+    exe = os.path.join(os.path.dirname(sys.executable), "velheal")
+    log = data_root() / "logs" / "lat2_step_steer_70kph_noisy.parquet"
+    best = math.inf
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(passes):
+            t = time.perf_counter()
+            subprocess.run([exe, "regen", str(log), "--out", os.path.join(tmp, str(i)), "--quiet"], check=True,
+                           capture_output=True)
+            best = min(best, time.perf_counter() - t)
+    n = len(__import__("pandas").read_parquet(log, columns=["t"]))
+    sim_s = 4 * n * 0.025
+    return {"wall_s": best, "sim_s": sim_s, "x_real_time": sim_s / best}
 
 
 def step_breakdown(n: int = 8, seconds: float = 20.0) -> dict:
@@ -164,14 +214,20 @@ def report_sweep() -> None:
     paths = sweep_paths()
     b = step_breakdown()
     cmd = sweep_command()
+    rg = regen_command()
     (fv, fr), (rv, rr) = paths["fixed"], paths["refill"]
     print(f"{'default sweep, 320 runs, 2 processes (veh-s/s)':52s} {'figure':>14s} {'target':>8s}")
     print(f"{'  fixed batches of 8 (stopped slots frozen)':52s} {fr:14.0f}")
     print(f"{'  refilling batches of 8 slots, 4 queues':52s} {rr:14.0f} {'>=900':>8s}")
     print(f"{'  ratio refilling / fixed':52s} {rr / fr:14.2f}")
     print(f"{'  vehicle-seconds simulated (each path)':52s} {rv:14.0f}")
+    occ = cmd["occupancy"]
+    print(f"  slot-steps that advance a running vehicle: fixed {occ['fixed']:.2f}, refilling {occ['refill']:.2f}; "
+          f"2 workers busy {occ['balance']:.2f} of the sweep")
     print(f"{'velheal sweep, defaults, fresh process (wall s)':52s} {cmd['wall_s']:14.1f} {'<=4':>8s}")
     print(f"  its last line: {cmd['line']}")
+    print(f"{'velheal regen, 20 s log at 4 frictions (x real time)':52s} {rg['x_real_time']:14.0f} {'>=100':>8s}")
+    print(f"  best of 3 fresh processes: {rg['wall_s']:.2f} s for {rg['sim_s']:.0f} simulated s")
     print(f"one vehicle-step in a batch of 8 (us): simulate() {b['total']:.2f} = compiled loop {b['loop']:.2f} "
           f"(MuJoCo mj_step1+2 {b['mujoco']:.2f}, our numba code {b['ours']:.2f}) + Python {b['python']:.2f}")
 

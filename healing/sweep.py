@@ -168,22 +168,25 @@ def expected_duration_s(r: RunSpec) -> float:
 
 
 def work_units(runs: Sequence[RunSpec], n_units: int) -> list[list[RunSpec]]:
-    """The runs dealt into ``n_units`` queues of similar total length, each longest first (so that the slots of
-    a refilling batch empty on short runs at the end). The partition only balances the work: a run's bytes do
-    not depend on its queue, its slot or its neighbours (``simulate(..., slots=)``)."""
+    """The runs dealt into ``n_units`` queues of similar length, each longest first (so that the slots of a
+    refilling batch empty on short runs at the end): sorted by expected duration, then dealt back and forth
+    (0, 1, .., n-1, n-1, .., 0, ..) so that neighbours in the grid, which stop alike, are spread evenly: on the
+    default grid, 4 queues on 2 workers use 97 % of the slot time the two could give (dealt in turn: 92 %;
+    benchmarks/bench_sim.py). The partition only balances the work: a run's bytes do not depend on its queue,
+    its slot or its neighbours."""
     def cost(r: RunSpec) -> float:
         try:
-            return float(expected_duration_s(r))
+            c = float(expected_duration_s(r))
         except (TypeError, ZeroDivisionError):
             return 0.0
+        return c if math.isfinite(c) else 0.0
 
     ordered = sorted(runs, key=lambda r: (-cost(r), r.id))
-    units: list[list[RunSpec]] = [[] for _ in range(max(1, min(n_units, len(ordered))))]
-    load = [0.0] * len(units)
-    for r in ordered:  # longest first onto the least loaded queue
-        k = min(range(len(units)), key=lambda i: (load[i], i))
-        units[k].append(r)
-        load[k] += max(cost(r), 0.0) if math.isfinite(cost(r)) else 0.0
+    k = max(1, min(n_units, len(ordered)))
+    units: list[list[RunSpec]] = [[] for _ in range(k)]
+    for i, r in enumerate(ordered):
+        j = i % (2 * k)
+        units[j if j < k else 2 * k - 1 - j].append(r)
     return [u for u in units if u]
 
 
