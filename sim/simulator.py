@@ -224,7 +224,8 @@ def _was_reset(data) -> bool:
 
 
 def _run_queue(runs: Sequence[Run], dt: float, n_slots: int) -> tuple[list[SimResult | None], list[int]]:
-    """Simulate ``runs`` (all of one vehicle) in one compiled model of ``n_slots`` copies of it.
+    """Simulate ``runs`` in one compiled model of ``n_slots`` vehicles (all the runs' own vehicles when there are
+    as many slots as runs; else copies of the one vehicle they share).
 
     A slot whose run is over (stop condition, end of its run, divergence) takes the next waiting run at once:
     that vehicle's positions, velocities, applied forces, controller state, inputs and output rows are reset in
@@ -236,9 +237,10 @@ def _run_queue(runs: Sequence[Run], dt: float, n_slots: int) -> tuple[list[SimRe
     """
     import mujoco
 
-    vehicle = runs[0].vehicle
     n = min(n_slots, len(runs))
-    model, data, lay = build([vehicle] * n, dt)
+    if n < len(runs) and any(r.vehicle != runs[0].vehicle for r in runs):
+        raise ValueError("a refilling batch simulates one vehicle: group the runs by vehicle")
+    model, data, lay = build([r.vehicle for r in runs[:n]], dt)
     k_sample = int(round(SAMPLE_DT_S / dt))
     if abs(k_sample * dt - SAMPLE_DT_S) > 1e-12:
         raise ValueError(f"physics step {dt} s does not divide the 25 ms sample period")
@@ -364,11 +366,12 @@ def _failed(run: Run, reason: str) -> SimResult:
 
 def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S, *, slots: int | None = None
              ) -> list[SimResult] | SimResult:
-    """Simulate one run or many; the runs of one vehicle share one compiled model.
+    """Simulate one run or many in one compiled model.
 
-    ``slots``: vehicles advanced together per model (default: all the runs of that vehicle at once); with fewer
-    slots than runs, a slot whose run is over takes the next run at once (``_run_queue``), so the model keeps
-    ``slots`` vehicles running until the queue is empty. Results are the same bytes whatever ``slots`` and the
+    ``slots``: vehicles advanced together (default: every run at once, whatever its vehicle); with fewer slots
+    than runs, the runs of each vehicle go through their own model of ``slots`` copies of it, in which a slot
+    whose run is over takes the next run at once (``_run_queue``), so it keeps ``slots`` vehicles running until
+    the queue is empty. Results are the same bytes whatever ``slots`` and the
     order of the runs. A run with non-finite inputs is not simulated (status 'failed', reason given); the runs
     that were in a model when MuJoCo itself had to reset it (any of its instability warnings) are re-run alone.
     """
@@ -380,12 +383,18 @@ def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S, *, slots: int 
         raise ValueError(f"slots must be >= 1, got {slots}")
     invalid = [_invalid_inputs(r) for r in batch]
     results: list[SimResult | None] = [_failed(r, why) if why else None for r, why in zip(batch, invalid)]
-    groups: dict[Vehicle, list[int]] = {}
-    for k, r in enumerate(batch):
-        if not invalid[k]:
-            groups.setdefault(r.vehicle, []).append(k)
+    valid = [k for k in range(len(batch)) if not invalid[k]]
+    groups: dict[Vehicle | None, list[int]] = {}
+    if slots is None or slots >= len(valid):  # everything at once: one model, whatever the vehicles
+        groups[None] = valid
+    else:  # a refilling batch takes runs of its own vehicle only
+        for k in valid:
+            groups.setdefault(batch[k].vehicle, []).append(k)
     for ks in groups.values():
-        ks.sort(key=lambda k: -batch[k].maneuver.duration_s)  # longest first: slots empty on short runs at the end
+        if not ks:
+            continue
+        if slots is not None and slots < len(ks):  # longest first: the slots empty on short runs at the end
+            ks.sort(key=lambda k: -batch[k].maneuver.duration_s)
         res, lost = _run_queue([batch[k] for k in ks], dt, slots or len(ks))
         for k, r in zip(ks, res):
             results[k] = r

@@ -98,3 +98,17 @@ def test_runs_in_a_model_that_mujoco_reset_are_rerun_alone_and_the_others_kept(q
     monkeypatch.undo()
     for a, b in zip(together, (simulate(r) for r in queue)):
         _same(a, b)
+
+
+def test_runs_of_several_cars_share_one_model_at_once_and_refill_per_car(queue, monkeypatch):
+    other = load_vehicle("c_class_hatchback")
+    mixed = [r if i % 3 else Run(other, r.maneuver, r.road, r.stops, name=f"{r.name}_c") for i, r in enumerate(queue)]
+    alone = [simulate(r) for r in mixed]
+    builds = []
+    real = S.build
+    monkeypatch.setattr(S, "build", lambda vehicles, dt: builds.append(len(set(vehicles))) or real(vehicles, dt))
+    for slots, models in ((None, [2]), (3, [1, 1])):
+        builds.clear()
+        for a, b in zip(alone, simulate(mixed, slots=slots)):
+            _same(a, b)
+        assert builds == models
