@@ -62,16 +62,19 @@ def _sweep_runs(specs) -> list[Run]:
     return [Run(vehicle, r.build(), Road.uniform(r.mu), spec.stops, driver, r.id) for r in specs]
 
 
-def _fixed_job(specs) -> float:
-    """One fixed batch of the old sweep: all its runs at once, a stopped run's slot frozen until the last ends."""
+def _fixed_job(specs) -> tuple[float, float]:
+    """One fixed batch of the old sweep: all its runs at once, a stopped run's slot frozen until the last ends.
+    Returns the vehicle-seconds and the worker's CPU seconds."""
+    cpu = time.process_time()
     res = simulate(_sweep_runs(specs))
-    return float(sum(len(r.frame) * 0.025 for r in res))
+    return float(sum(len(r.frame) * 0.025 for r in res)), time.process_time() - cpu
 
 
-def _refill_job(specs) -> float:
-    """One queue of the sweep through a refilling batch of 8 slots."""
+def _refill_job(specs) -> tuple[float, float]:
+    """One queue of the sweep through a refilling batch of 8 slots (vehicle-seconds, CPU seconds)."""
+    cpu = time.process_time()
     res = simulate(_sweep_runs(specs), slots=BATCH)
-    return float(sum(len(r.frame) * 0.025 for r in res))
+    return float(sum(len(r.frame) * 0.025 for r in res)), time.process_time() - cpu
 
 
 def _old_batches(specs, size):
@@ -86,21 +89,23 @@ def _old_batches(specs, size):
 
 
 def sweep_paths(passes: int = 2) -> dict:
-    """The default grid through both paths on one pool of 2 warm processes, alternated, best of ``passes``."""
+    """The default grid through both paths on one pool of 2 warm processes, alternated, best of ``passes``:
+    (vehicle-seconds, per second of wall time, per CPU second of the workers). On a shared host the wall-time
+    rate follows the other users' load; the CPU rate much less."""
     from velheal.healing.sweep import grid, work_units
 
     specs = grid()
     fixed, units = _old_batches(specs, BATCH), work_units(specs, 4)
-    best = {"fixed": (0.0, 0.0), "refill": (0.0, 0.0)}
+    best = {"fixed": (0.0, 0.0, 0.0), "refill": (0.0, 0.0, 0.0)}
     with process_pool(2) as pool:
         list(pool.map(_refill_job, [specs[:2], specs[2:4]]))  # warm: kernels loaded
         for _ in range(passes):
             for name, fn, work in (("fixed", _fixed_job, fixed), ("refill", _refill_job, units)):
                 t = time.perf_counter()
-                veh_s = sum(pool.map(fn, work))
-                rate = veh_s / (time.perf_counter() - t)
-                if rate > best[name][1]:
-                    best[name] = (veh_s, rate)
+                done = list(pool.map(fn, work))
+                wall = time.perf_counter() - t
+                veh_s, cpu = sum(d[0] for d in done), sum(d[1] for d in done)
+                best[name] = (veh_s, max(best[name][1], veh_s / wall), max(best[name][2], veh_s / cpu))
     return best
 
 
@@ -215,12 +220,12 @@ def report_sweep() -> None:
     b = step_breakdown()
     cmd = sweep_command()
     rg = regen_command()
-    (fv, fr), (rv, rr) = paths["fixed"], paths["refill"]
-    print(f"{'default sweep, 320 runs, 2 processes (veh-s/s)':52s} {'figure':>14s} {'target':>8s}")
-    print(f"{'  fixed batches of 8 (stopped slots frozen)':52s} {fr:14.0f}")
-    print(f"{'  refilling batches of 8 slots, 4 queues':52s} {rr:14.0f} {'>=900':>8s}")
-    print(f"{'  ratio refilling / fixed':52s} {rr / fr:14.2f}")
-    print(f"{'  vehicle-seconds simulated (each path)':52s} {rv:14.0f}")
+    (fv, fr, fc), (rv, rr, rc) = paths["fixed"], paths["refill"]
+    print(f"{'default sweep, 320 runs, 2 processes (veh-s/s)':52s} {'wall':>8s} {'per CPU-s':>10s} {'target':>8s}")
+    print(f"{'  fixed batches of 8 (stopped slots frozen)':52s} {fr:8.0f} {fc:10.0f}")
+    print(f"{'  refilling batches of 8 slots, 4 queues':52s} {rr:8.0f} {rc:10.0f} {'>=900':>8s}")
+    print(f"{'  ratio refilling / fixed':52s} {rr / fr:8.2f} {rc / fc:10.2f}")
+    print(f"{'  vehicle-seconds simulated (each path)':52s} {rv:8.0f}")
     occ = cmd["occupancy"]
     print(f"  slot-steps that advance a running vehicle: fixed {occ['fixed']:.2f}, refilling {occ['refill']:.2f}; "
           f"2 workers busy {occ['balance']:.2f} of the sweep")
