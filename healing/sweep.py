@@ -46,7 +46,7 @@ from velheal.models.envelope import envelope, exceedance
 from velheal.models.logio import LOG_COLUMNS, load_vehicle, log_files, sidecar_path, sidecar_text
 from velheal.models.vehicle import Vehicle
 from velheal.sim.maneuvers import Maneuver, acceleration_in_turn, flick
-from velheal.sim.simulator import DriverSettings, Road, Run, StopConditions
+from velheal.sim.simulator import SAMPLE_DT_S, DriverSettings, Road, Run, StopConditions
 
 FLICK = "flick"
 AIT = "acceleration in turn"
@@ -298,7 +298,6 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
 
 SETTINGS_FILE = "sweep.json"
 UNITS_PER_WORKER = 2  # queues per worker: balance between workers against slots emptying at each queue's end
-SAMPLE_DT_S = 0.025
 
 
 class SweepFolderError(OutputConflict):
