@@ -91,7 +91,7 @@ def kth_distance(tree: cKDTree, Z: np.ndarray, k: int, *, exclude_self: bool) ->
     k_eff = min(k + int(exclude_self), tree.n)
     if len(Z) == 0:
         return np.empty(0)
-    d, _ = tree.query(np.ascontiguousarray(Z), k_eff)
+    d, _ = tree.query(np.ascontiguousarray(Z), k_eff, workers=-1)  # every core (half of a heal): same distances
     return np.asarray(d, dtype=float).reshape(len(Z), -1)[:, -1]
 
 
