@@ -52,12 +52,14 @@ def _ensure_output_dir(path: Path, flag: str = "--out") -> None:
     _outside_stores(path, flag)
 
 
+STORE_MANIFEST = "_manifest.json"  # velheal.estimator.store.MANIFEST (a test keeps them equal), named here so
+# that commands which never read a store (regen, sweep) do not import the estimator (scipy: 1-2 s of start-up)
+
+
 def _store_holding(path: Path) -> Path | None:
     """The reference store folder that ``path`` is (or lies inside), if any."""
-    from velheal.estimator.store import MANIFEST
-
     for p in (path, *path.parents):
-        if (p / MANIFEST).is_file():
+        if (p / STORE_MANIFEST).is_file():
             return p
     return None
 
@@ -238,12 +240,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     load_vehicle(args.vehicle)  # an unknown vehicle is bad input
     spec = SweepSpec(vehicle=args.vehicle, drivetrain=None if args.drivetrain == "preset" else args.drivetrain,
                      traction_control=args.traction_control, bank_rad=args.bank_rad, grade_rad=args.grade_rad)
+    timing: dict[str, float] = {}
     runs = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet,
-                     force=args.force)
+                     force=args.force, timing=timing)
     print(f"{out}: {len(runs)} runs; status {runs['status'].value_counts().to_dict()}")
     print("share of runs that left the Bobier-Gerdes envelope:")
     print(envelope_share_table(runs).to_string(index=False))
     print(lost_control_table(runs).to_string(index=False))
+    wall = timing["wall_s"]
+    print(f"simulated {timing['runs_simulated']} runs, {timing['vehicle_s']:.0f} vehicle-seconds in {wall:.1f} s "
+          f"of wall time: {timing['vehicle_s'] / max(wall, 1e-9):.0f} vehicle-seconds per second")
     return 0
 
 

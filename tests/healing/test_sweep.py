@@ -176,7 +176,7 @@ def test_a_banked_sweep_runs_on_its_road_and_records_it(tmp_path):
     spec = dataclasses.replace(SMALL, bank_rad=bank, grade_rad=grade)
     run = [r for r in grid(spec) if r.maneuver == FLICK][:1]
     simulate_batch(spec.resolved_vehicle(), spec.driver(), spec.stops, run, str(tmp_path), [run[0].id],
-                   (spec.bank_rad, spec.grade_rad))
+                   tilt_rad=(spec.bank_rad, spec.grade_rad))
     frame = pd.read_parquet(tmp_path / f"{run[0].id}.parquet")
     assert np.allclose(frame["bank_rad"], bank) and np.allclose(frame["grade_rad"], grade)
     straight = frame[(frame["t"] > 0.6) & (frame["t"] < 0.9)]  # before the flick, tires settled on the bank

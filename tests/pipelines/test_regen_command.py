@@ -149,3 +149,19 @@ def test_regen_refuses_a_bank_in_degrees_naming_the_column_and_row(logged, tmp_p
     err = capsys.readouterr().err
     assert "column 'bank_rad', row 4" in err and "bad.parquet" in err
     assert not out.exists()
+
+
+def test_regen_and_sweep_start_without_the_estimator():
+    """A store's manifest is recognised by the command line's own copy of its name (kept equal here), so that a
+    command that never reads a store does not pay for importing the estimator and scipy."""
+    import subprocess
+    import sys
+
+    from velheal.estimator.store import MANIFEST
+    from velheal.pipelines.cli import STORE_MANIFEST
+
+    assert STORE_MANIFEST == MANIFEST
+    code = ("import sys; from velheal.pipelines import cli, regen; cli._ensure_output_dir(cli.Path('x'));"
+            "print(sorted(m for m in sys.modules if m.startswith(('velheal.estimator', 'scipy.stats'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
