@@ -1,12 +1,18 @@
-"""Per-estimate cost of the streaming estimators on a 40 000-row store, lateral (kinematic_vy) feature set.
+"""Per-estimate cost of the streaming estimators, lateral (kinematic_vy) feature set, on the base store.
+
+The store is the shipped default (``velheal build-reference``, the demo's first step: 113 892 rows), read from
+``--store`` or built into a temporary folder first (about 100 s); the samples are the first 400 of the shipped
+noisy double lane change (``lat1_dlc_85kph_dry_noisy``, never in a store). ``--synthetic`` measures on the
+earlier 40 000-row synthetic store and its lane change instead (the history in results/bench_estimator.md).
 
 Each figure is set against a naive implementation run here on the same store and samples: scipy cKDTree
 neighbours with numpy Nadaraya–Watson, and scikit-learn's GaussianProcessRegressor fitted per point.
-Run: .venv/bin/python -m benchmarks.bench_estimator
+Run: .venv/bin/python -m benchmarks.bench_estimator [--store PATH | --synthetic]
 """
 
 from __future__ import annotations
 
+import argparse
 import tempfile
 import time
 import warnings
@@ -41,6 +47,19 @@ def build_store() -> tuple[ReferenceStore, pd.DataFrame, object]:
     test = maneuver_library(v, kinds=("lane_change",), speeds_mps=(18.0,), amplitudes_rad=(1.2,), noise=1.0,
                             seed=99, duration_s=10.0)[0][1]
     return store, test, v
+
+
+def base_store(path: str | None, tmp: Path) -> tuple[ReferenceStore, pd.DataFrame, object]:
+    """The base store (read from ``path`` or built into ``tmp``) and the held-out noisy double lane change."""
+    from velheal.healing.constants import vehicle_constants
+    from velheal.healing.reference import build_reference
+    from velheal.models.logio import data_root, read_log
+
+    if path is None:
+        path = tmp / "base"
+        build_reference(path, workers=2, progress=False)
+    test = read_log(data_root() / "logs" / "lat1_dlc_85kph_dry_noisy.parquet")
+    return ReferenceStore.load(path), test.frame, vehicle_constants(test.vehicle)
 
 
 REPEATS = 9  # every timing is the best of this many passes over the same samples (as timeit), ours and naive
@@ -113,9 +132,18 @@ def load_seconds(store: ReferenceStore) -> float:
         return time.perf_counter() - started
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store", help="the base store's folder (default: build it into a temporary folder)")
+    ap.add_argument("--synthetic", action="store_true", help="the earlier 40 000-row synthetic store instead")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        run(args, Path(tmp))
+
+
+def run(args: argparse.Namespace, tmp: Path) -> None:
     t0 = time.perf_counter()
-    store, test, vehicle = build_store()
+    store, test, vehicle = build_store() if args.synthetic else base_store(args.store, tmp)
     print(f"store: {len(store)} rows (from {store.manifest['rows_before_reduction']}), built in "
           f"{time.perf_counter() - t0:.1f} s; test log {len(test)} samples")
     nw = KernelEstimator("vy", "nw", speed="log").fit(store)
@@ -125,15 +153,15 @@ def main() -> None:
     Zq = naive_queries(nw, test, vehicle)
     nw_naive = lambda: naive_nw_ms(nw, Zq)
     rows = [
-        ("NW streaming (u from log)", *paired(step_pass(nw, test, vehicle, 400), nw_naive), 0.1),
+        ("NW streaming (u from log)", *paired(step_pass(nw, test, vehicle, 400), nw_naive), 0.03),
         ("NW streaming (u from NW vx estimator)",
          *paired(step_pass(nw_chain, test, vehicle, 400), lambda: 2 * nw_naive()), None),
         ("GPR fast (hyperparameters per store)",
          *paired(step_pass(gpr_fast, test, vehicle, 400), lambda: naive_gpr_ms(gpr_fast, Zq[:100], optimise=False)),
-         0.5),
+         0.1),
         ("GPR hyperparameters per estimate",
          *paired(step_pass(gpr_full, test, vehicle, 200), lambda: naive_gpr_ms(gpr_full, Zq[:60], optimise=True)),
-         5.0),
+         0.5),
     ]
     print(f"\n{'estimator':42s} {'ms/estimate':>11s} {'naive ms':>9s} {'speed-up':>8s} {'target ms':>9s}")
     for name, ms, naive, target in rows:

@@ -28,7 +28,14 @@ import numpy as np
 import pandas as pd
 
 from .features import DEFAULT_SETS, DT_S, THESIS_SETS, FeatureStream, VehicleConstants, get_feature_set
-from .gpr import Z95, GPRSettings, between_group_variance, fit_global_hyperparameters, gpr_predict
+from .gpr import (
+    Z95,
+    GPRSettings,
+    between_group_variance,
+    fit_global_hyperparameters,
+    gpr_predict,
+    gpr_tree_neighbours,
+)
 from .nw import NWSettings, bandwidth, nw_from_distances, nw_tree_step
 from .selection import EllipsoidSelector, SelectionSettings, StreamSelector, auto_r0, radii
 from .store import ReferenceStore, StoreError
@@ -268,6 +275,11 @@ class EstimatorStream:
             self._nw_fast = (np.ascontiguousarray(self._lo, dtype=float), np.ascontiguousarray(self._hi, dtype=float),
                              est.selector_.lo, est.selector_.scale, tree.arrays, est.y_, int(est.selection.k_min),
                              int(est.selection.k_max))
+        self._gpr_fast = None  # the arguments of the one-call GPR selection (gpr_tree_neighbours)
+        if est.method == "gpr":
+            self._gpr_fast = (np.ascontiguousarray(self._lo, dtype=float), np.ascontiguousarray(self._hi, dtype=float),
+                              est.selector_.lo, est.selector_.scale, est.selector_.rotated().arrays, est.selector_.Z,
+                              est.y_, int(est.gpr.n_neighbours), int(est.selection.k_max))
         self._guard = est.settings.guard != "none"
         self._nw_feedback = est.settings.guard == "nw_feedback" and est.method == "gpr"
         self._feedback = math.nan
@@ -347,13 +359,17 @@ class EstimatorStream:
             if not math.isfinite(value):
                 raise FloatingPointError("non-finite estimate")
             return StepResult(t, value, math.nan, math.nan, n_ell, n_used, True, extrapolating)
-        extrapolating = bool((x < self._lo).any() or (x > self._hi).any())
-        z = est.selector_.scaled(x)
-        d, idx, n_ell = self.selector.neighbours(z, est.gpr.n_neighbours, est.selection.k_max,
-                                                 est.selection.exact_count)
-        yk = est.y_[idx]
-        value, var, _theta, factored = gpr_predict(est.selector_.Z[idx], yk, z, est.theta_,
-                                                   est.gpr.hyperparameters == "per_estimate", est.gpr.max_iter)
+        stream = self.selector
+        z, d, idx, Zk, yk, n_ell, dcap2, extrapolating, finite = gpr_tree_neighbours(
+            x, *self._gpr_fast, stream.next_guess())
+        stream.queries += 1
+        if not finite:
+            raise ValueError("selection: the query point must be finite")
+        stream.record(n_ell, dcap2, est.gpr.n_neighbours)
+        if est.selection.exact_count and n_ell > est.selection.k_max:
+            n_ell = est.selector_.count(z)
+        value, var, _theta, factored = gpr_predict(Zk, yk, z, est.theta_, est.gpr.hyperparameters == "per_estimate",
+                                                   est.gpr.max_iter)
         if self._nw_feedback:
             self._feedback = nw_from_distances(d, yk, bandwidth(d, est.nw))
         if est.gpr.interval == "honest":

@@ -369,11 +369,13 @@ class FeatureStream:
         self._quantities = sorted({q for q, _ in self._plan})
         self._fns = [QUANTITIES[q].fn for q in self._quantities]
         self._slots = [(self._quantities.index(q), lag) for q, lag in self._plan]
-        self._depth = self.fs.max_lag + 1
+        self._depths = [max(lag for q2, lag in self._plan if q2 == q) + 1 for q in self._quantities]
+        self._lagged = [i for i, depth in enumerate(self._depths) if depth > 1]
         self.reset()
 
     def reset(self) -> None:
-        self._hist: list[list[float]] = []  # per quantity (sorted names), newest first, depth max_lag + 1
+        # per quantity (sorted names), newest first, as deep as its largest lag + 1
+        self._hist: list[list[float]] = []
         self._r_hist: list[float] = []
 
     def push(self, swa, omega_fl, omega_fr, omega_rl, omega_rr, ax, ay, r, u, prev) -> np.ndarray:
@@ -389,12 +391,16 @@ class FeatureStream:
              "ax": ax, "ay": ay, "r": r, "u": u, "prev": prev, "rdot": rdot}
         v, fs, hist = self.vehicle, self.fs, self._hist
         if not hist:
-            hist += [[float(fn(s, v, fs))] * self._depth for fn in self._fns]
+            hist += [[float(fn(s, v, fs))] * depth for fn, depth in zip(self._fns, self._depths)]
         else:
-            for fn, h in zip(self._fns, hist):
-                h.insert(0, float(fn(s, v, fs)))
-                h.pop()
-        return np.array([hist[i][lag] for i, lag in self._slots])
+            for i, fn in enumerate(self._fns):
+                hist[i][0] = float(fn(s, v, fs))
+        out = np.array([hist[i][lag] for i, lag in self._slots])
+        for i in self._lagged:  # age the histories for the next sample
+            h = hist[i]
+            h.insert(0, h[0])
+            h.pop()
+        return out
 
 
 def store_columns(feature_sets) -> list[str]:

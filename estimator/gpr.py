@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from .selection import MODE_NEIGHBOURS, _tree_query
+
 Z95 = 1.959963984540054
 HYPERPARAMETER_MODES = ("per_estimate", "fast")
 INTERVALS = ("gp", "honest")
@@ -124,12 +126,16 @@ def _factor(D2: np.ndarray, y: np.ndarray, p: np.ndarray) -> tuple:
     sn2 = math.exp(2.0 * p[2])
     Kf = np.empty((n, n))
     K = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
+    for i in range(n):  # D2 is symmetric: each exp once
+        v = sf2 * math.exp(-0.5 * D2[i, i] / ell2)
+        Kf[i, i] = v
+        K[i, i] = v + sn2
+        for j in range(i + 1, n):
             v = sf2 * math.exp(-0.5 * D2[i, j] / ell2)
             Kf[i, j] = v
+            Kf[j, i] = v
             K[i, j] = v
-        K[i, i] += sn2
+            K[j, i] = v
     L, ok = _cholesky(K)
     if not ok:
         return Kf, L, False, np.zeros(n), 0.0, np.zeros(n)
@@ -160,19 +166,19 @@ def _nlml_grad(D2s: np.ndarray, ys: np.ndarray, p: np.ndarray, want_grad: bool) 
         total += nl
         if not want_grad:
             continue
-        Linv = np.zeros((n, n))  # K^-1 = Linv^T Linv
+        T = np.zeros((n, n))  # K^-1 = T T^T, T = (L^-1)^T stored so that every inner loop runs along a row
         for j in range(n):
-            Linv[j, j] = 1.0 / L[j, j]
+            T[j, j] = 1.0 / L[j, j]
             for i in range(j + 1, n):
                 s = 0.0
                 for k in range(j, i):
-                    s -= L[i, k] * Linv[k, j]
-                Linv[i, j] = s / L[i, i]
+                    s -= L[i, k] * T[j, k]
+                T[j, i] = s / L[i, i]
         for i in range(n):
             for j in range(i, n):
                 kij = 0.0
                 for k in range(j, n):
-                    kij += Linv[k, i] * Linv[k, j]
+                    kij += T[i, k] * T[j, k]
                 w = kij - alpha[i] * alpha[j]
                 c = 1.0 if i == j else 2.0
                 g[0] += c * 0.5 * w * Kf[i, j] * D2[i, j] / ell2
@@ -180,6 +186,16 @@ def _nlml_grad(D2s: np.ndarray, ys: np.ndarray, p: np.ndarray, want_grad: bool) 
                 if i == j:
                     g[2] += sn2 * w
     return total, g
+
+
+@numba.njit(cache=True)
+def _ray(p: np.ndarray, step: np.ndarray, t: float, q: np.ndarray) -> bool:
+    """Whether the projected trial q = clip(p + t step) is p + t step in every coordinate but those held at a
+    bound, so that every shorter trial lies on the same ray from p (the projection changes nothing else)."""
+    for i in range(p.shape[0]):
+        if q[i] != p[i] + t * step[i] and q[i] != p[i]:
+            return False
+    return True
 
 
 @numba.njit(cache=True)
@@ -201,9 +217,12 @@ def _minimise(D2s: np.ndarray, ys: np.ndarray, p0: np.ndarray, lo: np.ndarray, h
         for _ls in range(30):
             q = np.minimum(np.maximum(p + t * step, lo), hi)
             fq, _g = _nlml_grad(D2s, ys, q, False)
-            if np.isfinite(fq) and fq <= f + 1e-4 * (g @ (q - p)):
+            slope = g @ (q - p)
+            if np.isfinite(fq) and fq <= f + 1e-4 * slope:
                 improved = True
                 break
+            if slope >= 0.0 and _ray(p, step, t, q):
+                break  # uphill along a ray that shorter steps keep: they fail too (to first order)
             t *= 0.5
         if not improved:
             break
@@ -277,6 +296,39 @@ def gpr_predict(Z: np.ndarray, y: np.ndarray, zq: np.ndarray, p: np.ndarray, fit
     return mean, max(var, sn2), p, True
 
 
+@numba.njit(cache=True)
+def gpr_tree_neighbours(x, lo, hi, slo, scale, tree, Z, y, k, k_max, guess):
+    """The selection of one streaming GPR estimate in a single call, the same floats as the step by step path
+    (as :func:`estimator.nw.nw_tree_step` for NW): extrapolation flag (x outside [lo, hi]), scaled
+    z = (x - slo) * scale, the k nearest by :func:`estimator.selection._tree_query` (``tree``:
+    :attr:`RotatedTree.arrays`, ``guess`` as there) and their rows of Z (n, d) and y (n,).
+    Returns (z, distances (k,), indices (k,), Z rows (k, d), targets (k,), ellipsoid count capped at k_max + 1,
+    squared (k_max + 1)-th distance or -1, extrapolating, z finite); a non-finite z searches nothing."""
+    d = x.shape[0]
+    extrapolating = False
+    finite = True
+    z = np.empty(d)
+    for i in range(d):
+        if x[i] < lo[i] or x[i] > hi[i]:
+            extrapolating = True
+        z[i] = (x[i] - slo[i]) * scale[i]
+        if not math.isfinite(z[i]):
+            finite = False
+    if not finite:
+        return (z, np.empty(0), np.empty(0, dtype=np.int64), np.empty((0, d)), np.empty(0), 0, -1.0,
+                extrapolating, False)
+    idx, d2, n_ell, dcap2 = _tree_query(tree, z, MODE_NEIGHBOURS, k, k_max, guess)
+    m = idx.shape[0]
+    dist = np.sqrt(d2)
+    Zk = np.empty((m, d))
+    yk = np.empty(m)
+    for j in range(m):
+        yk[j] = y[idx[j]]
+        for i in range(d):
+            Zk[j, i] = Z[idx[j], i]
+    return z, dist, idx, Zk, yk, n_ell, dcap2, extrapolating, True
+
+
 def fit_global_hyperparameters(Zs: np.ndarray, ys: np.ndarray, max_iter: int = 100) -> np.ndarray:
     """Fast mode: one set of log-hyperparameters maximising the summed marginal likelihood of m neighbourhoods.
 
@@ -323,5 +375,6 @@ __all__ = [
     "between_group_variance",
     "fit_global_hyperparameters",
     "gpr_predict",
+    "gpr_tree_neighbours",
     "initial_hyperparameters",
 ]
