@@ -255,7 +255,8 @@ class EstimatorStream:
     """Streaming twin of :meth:`KernelEstimator.predict`; keeps its own feature history and previous output.
 
     Selection goes through a :class:`~estimator.selection.StreamSelector` (``selector``; exact, warm-started
-    along a trajectory); NW runs the whole estimate in one numba call (:func:`~estimator.nw.nw_tree_step`). ``step`` never raises: a sample with a missing or non-finite channel gives ``valid=False``, holds the last
+    along a trajectory); NW runs the whole estimate in one numba call (:func:`~estimator.nw.nw_tree_step`), GPR
+    its selection in one (:func:`~estimator.gpr.gpr_tree_neighbours`) and its fit in another. ``step`` never raises: a sample with a missing or non-finite channel gives ``valid=False``, holds the last
     valid estimate (NaN before the first) and is not entered into the history; the next good sample recovers.
     """
 

@@ -201,7 +201,15 @@ def _ray(p: np.ndarray, step: np.ndarray, t: float, q: np.ndarray) -> bool:
 @numba.njit(cache=True)
 def _minimise(D2s: np.ndarray, ys: np.ndarray, p0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
               max_iter: int) -> np.ndarray:
-    """Projected BFGS with backtracking (Armijo) line search on the box lo <= p <= hi."""
+    """Projected BFGS with backtracking (Armijo) line search on the box lo <= p <= hi.
+
+    A line search ends early when a failed trial is uphill on a ray that every shorter trial keeps (:func:`_ray`):
+    at a bound (noise-free neighbourhoods put sn on its floor) the projected step often turns uphill, and the 30
+    halvings that followed all failed but for rounding-level "improvements" (|dp| < 2e-5), 44 of the 49 NLML
+    evaluations of an estimate on the shipped logs; the exit halves the cost of a per-estimate fit. The search
+    ends there as it did before (the projection is not an active-set method): on the shipped logs it stops a
+    median 3.7 nats short of the box optimum that scipy's L-BFGS-B finds, which was measured not to help
+    (held-out RMSE on 12 logs 0.2608 as is, 0.2613 at the box optimum)."""
     p = np.minimum(np.maximum(p0.copy(), lo), hi)
     f, g = _nlml_grad(D2s, ys, p, True)
     if not np.isfinite(f):
