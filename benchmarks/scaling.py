@@ -23,7 +23,7 @@ copy after the first with Gaussian jitter of 1 % of each numeric column's standa
 numeric column (features, targets, mu), so that no two rows coincide and the neighbourhoods fill as a store of
 that many distinct manoeuvre samples would.
 
-Run: ``python -m benchmarks.scaling`` (full: about 30 min on 2 cores) or ``--quick`` (about 3 min: the small
+Run: ``python -m benchmarks.scaling`` (full: about 35 min on the shared 2 cores) or ``--quick`` (a few minutes: the small
 sizes of each part); ``--parts estimate,reduce,...`` picks parts; results go to ``benchmarks/results/scaling.md``
 and ``scaling.json``, the figure to ``benchmarks/results/figures/scaling.png``.
 """
