@@ -130,7 +130,8 @@ def main() -> None:
         for p in cal.parameters:
             if p.identifiable:
                 params.append({"log": " + ".join(names), "parameter": p.key, "prior": p.prior, "value": p.value,
-                               "ratio": p.value / p.prior if p.prior else float("nan"), "sigma": p.sigma, "identifiable": True,
+                               "ratio": p.value / p.prior if p.prior else float("nan"), "sigma": p.sigma,
+                               "identifiable": True,
                                "lower_bound": p.lower_bound})
         for other, test in tests.items():
             if other in names or test.vehicle.name.removeprefix("CommonRoad ") != car:
