@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .selection import MODE_NEIGHBOURS, _tree_query
+from .selection import MODE_NEIGHBOURS, _tree_query, scaled_point
 
 Z95 = 1.959963984540054
 HYPERPARAMETER_MODES = ("per_estimate", "fast")
@@ -313,15 +313,7 @@ def gpr_tree_neighbours(x, lo, hi, slo, scale, tree, Z, y, k, k_max, guess):
     Returns (z, distances (k,), indices (k,), Z rows (k, d), targets (k,), ellipsoid count capped at k_max + 1,
     squared (k_max + 1)-th distance or -1, extrapolating, z finite); a non-finite z searches nothing."""
     d = x.shape[0]
-    extrapolating = False
-    finite = True
-    z = np.empty(d)
-    for i in range(d):
-        if x[i] < lo[i] or x[i] > hi[i]:
-            extrapolating = True
-        z[i] = (x[i] - slo[i]) * scale[i]
-        if not math.isfinite(z[i]):
-            finite = False
+    z, extrapolating, finite = scaled_point(x, lo, hi, slo, scale)
     if not finite:
         return (z, np.empty(0), np.empty(0, dtype=np.int64), np.empty((0, d)), np.empty(0), 0, -1.0,
                 extrapolating, False)

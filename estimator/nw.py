@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .selection import MODE_SELECT, _tree_query
+from .selection import MODE_SELECT, _tree_query, scaled_point
 
 BANDWIDTH_RULES = ("median", "fixed")
 H_FLOOR = 1e-9
@@ -65,16 +65,7 @@ def nw_tree_step(x, lo, hi, slo, scale, tree, y, k_min, k_max, guess, median, fa
     :func:`bandwidth` (``median`` rule or fixed, times ``factor``) and :func:`nw_from_distances`.
     Returns (estimate, ellipsoid count capped at k_max + 1, points used, extrapolating, squared (k_max + 1)-th
     distance or -1, z finite); a non-finite z returns NaN and False without a search."""
-    d = x.shape[0]
-    extrapolating = False
-    finite = True
-    z = np.empty(d)
-    for i in range(d):
-        if x[i] < lo[i] or x[i] > hi[i]:
-            extrapolating = True
-        z[i] = (x[i] - slo[i]) * scale[i]
-        if not math.isfinite(z[i]):
-            finite = False
+    z, extrapolating, finite = scaled_point(x, lo, hi, slo, scale)
     if not finite:
         return math.nan, 0, 0, extrapolating, -1.0, False
     idx, d2, n_ell, dcap2 = _tree_query(tree, z, MODE_SELECT, k_min, k_max, guess)

@@ -592,6 +592,23 @@ def _knn(t: TreeArrays, q: Point, K, thr, thr2, w: Scratch):
         plim = lim
 
 
+@numba.njit(inline="always")
+def scaled_point(x, lo, hi, slo, scale):
+    """One query point of a streaming estimate: z = (x - slo) * scale (d,), whether x lies outside
+    [lo, hi] (extrapolating), and whether every z is finite."""
+    d = x.shape[0]
+    extrapolating = False
+    finite = True
+    z = np.empty(d)
+    for i in range(d):
+        if x[i] < lo[i] or x[i] > hi[i]:
+            extrapolating = True
+        z[i] = (x[i] - slo[i]) * scale[i]
+        if not math.isfinite(z[i]):
+            finite = False
+    return z, extrapolating, finite
+
+
 @numba.njit(cache=True)
 def _tree_query(tree, z, mode, k_a, k_max, guess):
     """Section 3.6.2 (``mode`` 0, k_a = k_min) or the k_a nearest (1) by :func:`_knn` in ``tree``
