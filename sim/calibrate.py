@@ -40,11 +40,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from velheal.models.logio import LoggedTest
+from velheal.models.logio import TILT_COLUMNS, LoggedTest
 from velheal.models.vehicle import G, SIMULATOR_KEYS, Vehicle, VehicleError
 
 from .maneuvers import replay
-from .simulator import DriverSettings, Road, Run, StopConditions, simulate
+from .regen import logged_road
+from .simulator import DriverSettings, Run, StopConditions, simulate
 
 RESIDUAL_CHANNELS = ("yaw_rate", "ay", "ax", "omega_fl", "omega_fr", "omega_rl", "omega_rr")
 INPUT_COLUMNS = ("t", "swa", "vx")
@@ -186,11 +187,13 @@ class Calibration:
 
 
 def used_frame(test: LoggedTest) -> pd.DataFrame:
-    """The columns calibration may see (``USED_COLUMNS``), as float arrays; everything else is dropped."""
+    """The columns calibration may see (``USED_COLUMNS``, and the optional ``bank_rad``, ``grade_rad`` of the
+    road), as float arrays; everything else is dropped."""
     missing = [c for c in USED_COLUMNS if c not in test.frame.columns]
     if missing:
         raise CalibrationError(f"{test.name}: column '{missing[0]}' is needed for calibration", missing[0])
-    return test.frame.loc[:, list(USED_COLUMNS)].astype(float).reset_index(drop=True)
+    road = [c for c in TILT_COLUMNS if c in test.frame.columns]  # the road's bank and grade drive the replay too
+    return test.frame.loc[:, list(USED_COLUMNS) + road].astype(float).reset_index(drop=True)
 
 
 def channel_noise(frame: pd.DataFrame) -> dict[str, float]:
@@ -306,7 +309,7 @@ class _Problem:
                 for i, f in enumerate(self.logs):
                     man = replay(f["t"].to_numpy(), f["swa"].to_numpy(), f["vx"].to_numpy(),
                                  name=f"calibration replay of {self.names[i]}")
-                    runs.append(Run(vehicle, man, Road.uniform(float(mu)), StopConditions.none(), self.driver,
+                    runs.append(Run(vehicle, man, logged_road(f, float(mu)), StopConditions.none(), self.driver,
                                     name=self.names[i]))
             results = simulate(runs) if runs else []
             self.n_replays += len(runs)

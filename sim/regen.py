@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 import numpy as np
+import pandas as pd
 
 from velheal.models.logio import TILT_COLUMNS, LoggedTest
 
@@ -12,18 +13,23 @@ from .maneuvers import replay
 from .simulator import DriverSettings, Road, Run, SimResult, StopConditions, simulate
 
 
+def logged_road(frame: pd.DataFrame, mu: float) -> Road:
+    """The road of a logged test at friction ``mu``: its bank and grade (the optional ``bank_rad``, ``grade_rad``
+    columns, sample by sample from the log's first time stamp; absent or zero: level)."""
+    t = frame["t"].to_numpy(dtype=float)
+    zeros = np.zeros(len(frame))
+    bank, grade = (frame[c].to_numpy(dtype=float) if c in frame.columns else zeros for c in TILT_COLUMNS)
+    tilt = () if not (bank.any() or grade.any()) else tuple(zip((t - t[0]).tolist(), bank.tolist(), grade.tolist()))
+    return Road(Road.uniform(float(mu)).schedule, tilt)
+
+
 def regen_runs(test: LoggedTest, mus: Iterable[float], stops: StopConditions | None = None,
                driver: DriverSettings | None = None) -> list[Run]:
-    """One run per road friction, replaying ``test`` on its own vehicle and on its road's bank and grade (the
-    optional ``bank_rad``, ``grade_rad`` columns, sample by sample; absent: level)."""
+    """One run per road friction, replaying ``test`` on its own vehicle and on its road's bank and grade."""
     f = test.frame
-    t = f["t"].to_numpy(dtype=float)
-    man = replay(t, f["swa"].to_numpy(), f["vx"].to_numpy(), name=f"replay of {test.name}")
-    zeros = np.zeros(len(f))
-    bank, grade = (f[c].to_numpy(dtype=float) if c in f.columns else zeros for c in TILT_COLUMNS)
-    tilt = () if not (bank.any() or grade.any()) else tuple(zip((t - t[0]).tolist(), bank.tolist(), grade.tolist()))
-    return [Run(test.vehicle, man, Road(Road.uniform(float(mu)).schedule, tilt), stops or StopConditions(),
-                driver or DriverSettings(), name=f"{test.name}_mu{mu:g}") for mu in mus]
+    man = replay(f["t"].to_numpy(dtype=float), f["swa"].to_numpy(), f["vx"].to_numpy(), name=f"replay of {test.name}")
+    return [Run(test.vehicle, man, logged_road(f, mu), stops or StopConditions(), driver or DriverSettings(),
+                name=f"{test.name}_mu{mu:g}") for mu in mus]
 
 
 def regenerate(test: LoggedTest, mus: Iterable[float], stops: StopConditions | None = None,
@@ -71,4 +77,4 @@ def replay_fidelity(test: LoggedTest, vehicle_from_eight_numbers: bool = True) -
                                 * 3.6),
     }
 
-__all__ = ["regen_runs", "regenerate", "replay_fidelity"]
+__all__ = ["logged_road", "regen_runs", "regenerate", "replay_fidelity"]

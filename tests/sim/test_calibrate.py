@@ -125,6 +125,21 @@ def test_the_yaw_inertia_is_held_at_the_sidecar_value_unless_freed(prior):
     assert err.value.field == "hold" and "yaw_inertia" in str(err.value)
 
 
+def test_a_banked_log_is_replayed_on_its_road(prior):
+    """A sine steer on a 3 deg bank with 2 % grade (the log's bank_rad, grade_rad columns): the replays run on
+    that road, so the planted stiffness is found as on a level road and the road's columns reach the fit."""
+    true = prior.replace(c_alpha_front_n_per_rad=1.15 * prior.c_alpha_front_n_per_rad)
+    res = simulate(Run(true, M.sine_steer(80, 60.0, 0.8, cycles=2), Road.uniform(0.9).tilted(np.radians(3.0), 0.02),
+                       sensor_noise=SensorNoise(), seed=4))
+    log = LoggedTest(res.frame, prior, {"mu": 0.9}, {}, None)
+    assert {"bank_rad", "grade_rad"} <= set(C.used_frame(log).columns)
+    cal = C.calibrate([log], prior, candidates=_subset("c_alpha_front_n_per_rad"), max_nfev=6)
+    front = next(p for p in cal.parameters if p.key == "c_alpha_front_n_per_rad")
+    assert front.identifiable
+    assert front.value == pytest.approx(true.c_alpha_front_n_per_rad, rel=0.05)
+    assert cal.residuals_after["ay"] < 0.5 * cal.residuals_before["ay"]
+
+
 def test_planted_friction_is_recovered_on_a_limit_maneuver(prior):
     """Friction 0.6 on a sine steer that uses about 95 % of it; the prior says 0.8."""
     true = prior.replace(c_alpha_front_n_per_rad=1.1 * prior.c_alpha_front_n_per_rad)
