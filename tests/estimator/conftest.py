@@ -38,3 +38,26 @@ def held_out_logs():
 def store(ref_logs):
     return ReferenceStore.build([d for _, d, _ in ref_logs], [v for _, _, v in ref_logs],
                                 tests=[n for n, _, _ in ref_logs])
+
+
+def _wheels_and_bicycle(filt, frame, steering_ratio):
+    """Run a FusedFilter through ``frame`` with its wheel and bicycle-model corrections only (no kernel);
+    returns the state after every row, shape (n, n_states)."""
+    states = []
+    for row in frame.itertuples():
+        omega = [row.omega_fl, row.omega_fr, row.omega_rl, row.omega_rr]
+        delta = row.swa / steering_ratio
+        if not filt.started:
+            filt.start(omega, delta, row.yaw_rate)
+        else:
+            filt.predict(row.ax, row.ay, row.yaw_rate)
+        filt.update_wheels(omega, delta, row.yaw_rate, row.ax)
+        filt.update_bicycle(delta, row.ay, row.yaw_rate)
+        states.append(filt.x.copy())
+    return np.array(states)
+
+
+@pytest.fixture(scope="session")
+def wheels_and_bicycle():
+    """The fused filter without a kernel, sample by sample: ``wheels_and_bicycle(filt, frame, steering_ratio)``."""
+    return _wheels_and_bicycle

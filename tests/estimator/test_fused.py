@@ -204,25 +204,7 @@ def test_a_wrong_state_does_not_lock_out_the_bicycle_correction():
     assert abs(filt.x[1]) < 0.05
 
 
-def _bicycle_only_run(df, vehicle, stiffness, noise):
-    """Wheels and the bicycle correction only (no kernel): the filter's vy and its stiffness factor per sample."""
-    filt = FusedFilter(vehicle, noise, axle_stiffness_n_per_rad=stiffness)
-    vy, kc = [], []
-    for row in df.itertuples():
-        omega = [row.omega_fl, row.omega_fr, row.omega_rl, row.omega_rr]
-        delta = row.swa / vehicle.steering_ratio
-        if not filt.started:
-            filt.start(omega, delta, row.yaw_rate)
-        else:
-            filt.predict(row.ax, row.ay, row.yaw_rate)
-        filt.update_wheels(omega, delta, row.yaw_rate, row.ax)
-        filt.update_bicycle(delta, row.ay, row.yaw_rate)
-        vy.append(filt.x[1])
-        kc.append(filt.x[5])
-    return np.array(vy), np.array(kc)
-
-
-def test_stiffness_factor_recovers_a_planted_tire_stiffness():
+def test_stiffness_factor_recovers_a_planted_tire_stiffness(wheels_and_bicycle):
     """A car whose tires are 1.3x stiffer than the filter's model (linear range, exact single-track log): with the
     stiffness factor free the filter finds 1.3 and vy, with it fixed the model's error stays in vy."""
     from tools.synthetic import simulate, steering
@@ -234,8 +216,10 @@ def test_stiffness_factor_recovers_a_planted_tire_stiffness():
     planted = (10.0 * v.mass_kg * G_MPS2 * v.cg_to_rear_m / L, 11.5 * v.mass_kg * G_MPS2 * v.cg_to_front_m / L)
     model = (planted[0] / 1.3, planted[1] / 1.3)
     free = FusedNoise(p0_stiffness=0.5, q_stiffness_rts=0.001)
-    vy_free, kc = _bicycle_only_run(df, v, model, free)
-    vy_fixed, kc_fixed = _bicycle_only_run(df, v, model, FusedNoise(p0_stiffness=0.0, q_stiffness_rts=0.0))
+    fixed = FusedNoise(p0_stiffness=0.0, q_stiffness_rts=0.0)
+    x_free, x_fixed = (wheels_and_bicycle(FusedFilter(v, noise, axle_stiffness_n_per_rad=model), df, v.steering_ratio)
+                       for noise in (free, fixed))
+    (vy_free, kc), (vy_fixed, kc_fixed) = (x_free[:, 1], x_free[:, 5]), (x_fixed[:, 1], x_fixed[:, 5])
     assert kc[-1] == pytest.approx(1.3, abs=0.05)
     assert np.all(kc_fixed == 1.0)
     late = df["t"].to_numpy() > 10.0

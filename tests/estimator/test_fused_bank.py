@@ -39,21 +39,11 @@ def banked():
     return v, f, level.frame
 
 
-def run_filter(vehicle, frame, noise=FusedNoise()):
-    """The fused filter's prediction, wheel and bicycle corrections on every row: states, shape (n, 5)."""
+def run_filter(run, vehicle, frame, noise=FusedNoise()):
+    """The fused filter's prediction, wheel and bicycle corrections on every row (``run``: the
+    ``wheels_and_bicycle`` fixture): states, shape (n, n_states)."""
     filt = FusedFilter(vehicle_constants(vehicle), noise, axle_stiffness_n_per_rad=vehicle.axle_cornering_stiffness)
-    states = []
-    for row in frame.itertuples():
-        omega = [row.omega_fl, row.omega_fr, row.omega_rl, row.omega_rr]
-        delta = row.swa / vehicle.steering_ratio
-        if not filt.started:
-            filt.start(omega, delta, row.yaw_rate)
-        else:
-            filt.predict(row.ax, row.ay, row.yaw_rate)
-        filt.update_wheels(omega, delta, row.yaw_rate, row.ax)
-        filt.update_bicycle(delta, row.ay, row.yaw_rate)
-        states.append(filt.x.copy())
-    return np.array(states)
+    return run(filt, frame, vehicle.steering_ratio)
 
 
 def _vy_rms(x, frame):
@@ -61,9 +51,9 @@ def _vy_rms(x, frame):
     return float(np.sqrt(np.mean((x[late, 1] - frame["vy"].to_numpy()[late]) ** 2)))
 
 
-def test_bias_states_converge_to_the_planted_offsets_plus_the_banks_gravity(banked):
+def test_bias_states_converge_to_the_planted_offsets_plus_the_banks_gravity(banked, wheels_and_bicycle):
     vehicle, f, level = banked
-    x = run_filter(vehicle, f)
+    x = run_filter(wheels_and_bicycle, vehicle, f)
     late = f["t"].to_numpy() > LATE_S
     b_ax, b_ay, b_r = (x[late, i].mean() for i in (2, 3, 4))
     assert b_ay == pytest.approx(B_AY + G_MPS2 * math.sin(BANK_RAD), abs=0.05)  # 0.393 m/s^2: offset + bank
@@ -71,14 +61,15 @@ def test_bias_states_converge_to_the_planted_offsets_plus_the_banks_gravity(bank
     assert b_r == pytest.approx(B_R, abs=math.radians(0.1))
     assert np.sqrt(np.mean((x[late, 0] - f["vx"].to_numpy()[late]) ** 2)) < 0.03
     # vy as good as on the level road without offsets (where the bicycle model's own mismatch is all there is)
-    rms_bank, rms_level = _vy_rms(x, f), _vy_rms(run_filter(vehicle, level), level)
+    rms_bank, rms_level = _vy_rms(x, f), _vy_rms(run_filter(wheels_and_bicycle, vehicle, level), level)
     assert rms_bank < 0.045
     assert rms_bank < rms_level + 0.01
 
 
-def test_without_the_bias_states_the_bank_and_offsets_spoil_vy(banked):
+def test_without_the_bias_states_the_bank_and_offsets_spoil_vy(banked, wheels_and_bicycle):
     """The same filter with the offsets frozen at zero (no bias states): vy is off by far more, so the test above
     checks what the bias states learned."""
     vehicle, f, _level = banked
     frozen = FusedNoise(q_bias_a_mps2_rts=0.0, q_bias_r_radps_rts=0.0, p0_bias_a_mps2=1e-9, p0_bias_r_radps=1e-9)
-    assert _vy_rms(run_filter(vehicle, f, frozen), f) > 3 * _vy_rms(run_filter(vehicle, f), f)
+    run = wheels_and_bicycle
+    assert _vy_rms(run_filter(run, vehicle, f, frozen), f) > 3 * _vy_rms(run_filter(run, vehicle, f), f)
