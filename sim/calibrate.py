@@ -510,8 +510,7 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
             limit = SIMULATOR_KEYS[c.key].hi
             raised[j] = min(proven[c.key], limit)
             lo[j] = c.theta(priors[j], raised[j])
-            hi[j] = max(hi[j], lo[j] + c.resolution)
-            hi[j] = min(hi[j], c.theta(priors[j], limit))
+            hi[j] = max(min(max(hi[j], lo[j] + c.resolution), c.theta(priors[j], limit)), lo[j] + 1e-6)
 
     theta_prior = np.zeros(n)
     cost = lambda th: float(np.sum(prob.replays([th])[0] ** 2))
