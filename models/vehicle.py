@@ -85,6 +85,12 @@ SIMULATOR_KEYS: dict[str, SimulatorKey] = {
                                                "ground; the sprung mass rolls about the axis through the two "
                                                "roll centres, where the lateral tire forces reach it"),
     "roll_centre_height_rear_m": SimulatorKey("m", -0.3, 1.0, meaning="rear roll-centre height above the ground"),
+    "roll_steer_front": SimulatorKey("rad/rad", -0.3, 0.3, meaning="front wheels' steer per rad of body roll, "
+                                     "positive toward the roll (the outside of the turn: roll understeer); "
+                                     "also carries roll camber's thrust as an equivalent slip (C_gamma / "
+                                     "C_alpha x camber per roll)"),
+    "roll_steer_rear": SimulatorKey("rad/rad", -0.3, 0.3, meaning="rear wheels' steer per rad of body roll, "
+                                    "positive toward the roll (roll oversteer at the rear)"),
     "reference_point": SimulatorKey("", choices=REFERENCE_POINTS, meaning="where vx, vy, ax, ay, yaw_rate are "
                                     "taken: 'cg' the whole car's CG, 'sprung_cg' the sprung mass's CG"),
     "steer_lag_s": SimulatorKey("s", 0.0, 0.2, meaning="time constant of the first-order lag by which the "
@@ -151,6 +157,8 @@ class Vehicle:
     roll_stiffness_front_share: float = 0.6  # front-heavy roll stiffness: mild understeer
     roll_centre_height_front_m: float = 0.0  # ground level: the wheels slide vertically in the body
     roll_centre_height_rear_m: float = 0.0
+    roll_steer_front: float = 0.0  # rad of steer per rad of roll (K&C roll steer); 0: the wheels keep heading
+    roll_steer_rear: float = 0.0
     reference_point: str = "cg"  # the contract's reference point: the whole car's CG
     drivetrain: str = "rwd"
     drive_split_front: float | None = None  # share of drive torque on the front axle (awd)

@@ -94,6 +94,9 @@ def cmd_regen(args: argparse.Namespace) -> int:
     from velheal.models.logio import load_vehicle, read_sidecar, sidecar_path
     from velheal.pipelines.regen import regen_frictions, regen_name, regenerate
 
+    if args.mu and args.mu_from_log:
+        raise UsageError("--mu and --mu-from-log exclude each other (give the frictions, or let the log's "
+                         "proven friction choose them)")
     out = Path(args.out)
     _ensure_output_dir(out)
     log = Path(args.log)
@@ -102,7 +105,13 @@ def cmd_regen(args: argparse.Namespace) -> int:
     if not mus:
         car = Path(args.vehicle) if args.vehicle and Path(args.vehicle).suffix == ".toml" else sidecar_path(log)
         meta = read_sidecar(car)[2] if car.is_file() else {}
-        mus, why = regen_frictions(meta.get("calibration"))
+        proven = None
+        if args.mu_from_log:
+            from velheal.models.logio import REGEN_COLUMNS, read_log
+            from velheal.sim.calibrate import friction_lower_bound
+
+            proven = friction_lower_bound(read_log(log, require=REGEN_COLUMNS, trust_log=args.trust_log).frame)
+        mus, why = regen_frictions(meta.get("calibration"), proven_mu=proven)
         print(f"regen: mu {', '.join(f'{m:g}' for m in mus)}: {why}", file=sys.stderr)
     stem = log.name.removesuffix(".parquet").removesuffix(".csv")
     _not_an_input([out / regen_name(stem, float(m)) for m in mus], [log])
@@ -328,6 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mu", type=_positive_mu, action="append",
                    help="road friction (repeat; default: around the calibrated friction of a calibrated car, "
                         "else 0.3 0.5 0.7 0.9)")
+    r.add_argument("--mu-from-log", action="store_true",
+                   help="without --mu and a calibrated friction: start at the friction the log proves (its peak "
+                        "use of the friction circle) and go up by 0.1, 0.2, 0.3")
     r.add_argument("--out", required=True, help="output directory (one logged test per mu)")
     r.add_argument("--vehicle", help="car to simulate instead of the log's sidecar: preset name or (calibrated) "
                                      "sidecar path")
@@ -422,7 +434,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--hold", action="append", default=[], metavar="KEY",
                    help="keep this candidate at the prior car's value (repeat)")
     k.add_argument("--free", action="append", default=[], metavar="KEY",
-                   help="fit a candidate held by default: yaw_inertia_kgm2, a sidecar's measured value (repeat)")
+                   help="fit a candidate held by default: yaw_inertia_kgm2 (a sidecar's measured value), "
+                        "roll_steer_front, roll_steer_rear (separated from the stiffnesses only by transients) "
+                        "(repeat)")
     k.add_argument("--quiet", action="store_true", help="no progress output")
 
     v = sub.add_parser("vehicles", help="list the vehicle presets")

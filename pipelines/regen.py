@@ -23,18 +23,26 @@ MIN_REGEN_SAMPLES = 2  # a regeneration that stops before its second sample is n
 DEFAULT_MUS = (0.3, 0.5, 0.7, 0.9)  # the thesis's regeneration frictions (6.3)
 
 
-def regen_frictions(calibration: Mapping[str, Any] | None) -> tuple[list[float], str]:
+MIN_PROVEN_MU = 0.1  # a log whose friction circle use stays below this proves nothing about its road
+
+
+def regen_frictions(calibration: Mapping[str, Any] | None, *,
+                    proven_mu: float | None = None) -> tuple[list[float], str]:
     """The frictions to regenerate at when none are given, and why: around a calibrated friction mu
-    (0.8, 0.9, 1.0, 1.1 times it), from the lower bound a calibration proved upward (+0, 0.1, 0.2, 0.3), else the
+    (0.8, 0.9, 1.0, 1.1 times it), from the lower bound a calibration proved upward (+0, 0.1, 0.2, 0.3), from
+    ``proven_mu`` upward in the same steps (the friction the log itself proves, ``--mu-from-log``), else the
     thesis's 0.3, 0.5, 0.7, 0.9. ``calibration``: the ``[calibration]`` table of a calibrated sidecar."""
     entry = ((calibration or {}).get("parameters") or {}).get("mu") or {}
     value, bound = entry.get("value"), entry.get("lower_bound")
     if entry.get("identifiable") and isinstance(value, (int, float)) and value > 0:
         mus = [round(min(max(k * float(value), 0.05), 2.0), 3) for k in (0.8, 0.9, 1.0, 1.1)]
         return list(dict.fromkeys(mus)), f"around the calibrated friction {float(value):.3g}"
+    upward = lambda b: list(dict.fromkeys(round(min(float(b) + d, 2.0), 3) for d in (0.0, 0.1, 0.2, 0.3)))
     if isinstance(bound, (int, float)) and bound > 0:
-        mus = [round(min(float(bound) + d, 2.0), 3) for d in (0.0, 0.1, 0.2, 0.3)]
-        return list(dict.fromkeys(mus)), f"from the friction the calibration proved, {float(bound):.3g}, upward"
+        return upward(bound), f"from the friction the calibration proved, {float(bound):.3g}, upward"
+    if proven_mu is not None and proven_mu >= MIN_PROVEN_MU:
+        return upward(proven_mu), (f"from the friction the log proves (its peak use of the friction circle), "
+                                   f"{proven_mu:.3g}, upward")
     return list(DEFAULT_MUS), "the thesis's frictions (no calibrated friction)"
 
 

@@ -32,6 +32,7 @@ does not know (yet) is skipped, and a parameter set the ``Vehicle`` refuses coun
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -105,9 +106,11 @@ CANDIDATES: tuple[Candidate, ...] = (
     Candidate("roll_stiffness_front_share", 0.3, 0.8, "linear", 0.05, LATERAL),
     Candidate("roll_centre_height_front_m", -0.1, 0.3, "linear", 0.03, LATERAL),
     Candidate("roll_centre_height_rear_m", -0.1, 0.3, "linear", 0.03, LATERAL),
-    Candidate("fiala_shape", 0.5, 1.6, "log", 0.05, LATERAL),
+    Candidate("roll_steer_front", -0.15, 0.15, "linear", 0.01, LATERAL),
+    Candidate("roll_steer_rear", -0.15, 0.15, "linear", 0.01, LATERAL),
+    Candidate("fiala_shape", 0.45, 1.6, "log", 0.05, LATERAL),
     Candidate("friction_load_sensitivity", 0.0, 0.4, "linear", 0.03, LATERAL),
-    Candidate("c_alpha_peak_load_ratio", 0.5, 2.0, "log", 0.05, LATERAL),
+    Candidate("c_alpha_peak_load_ratio", 0.5, 2.98, "log", 0.05, LATERAL),
     Candidate("steering_ratio", 0.8, 1.25, "log", 0.01, LATERAL),
     Candidate("max_drive_accel_g", 0.3, 2.5, "log", 0.05, ("ax", *WHEELS)),
     Candidate("power_to_mass_w_per_kg", 0.3, 3.0, "log", 0.05, ("ax", *WHEELS)),
@@ -124,11 +127,19 @@ COARSE_GAIN = 0.98  # the coarse start replaces the prior only if it lowers the 
 # holds more grip than its prior's CG height allows tips up in the replay).
 COARSE_FRICTION_OVER_PROOF = 1.3
 COARSE_CG_SCALES = (1.0, 0.8)
+# Tire forms the coarse start tries beside the prior's: (fiala_shape, c_alpha_peak_load_ratio). A Magic-Formula
+# tire whose stiffness and friction are both linear in load (CommonRoad's multi-body tire, K_y = PKY1 F_z)
+# sits in another basin of the least squares than Fiala's curve on Pacejka's saturating load curve: the fit
+# started from the prior's form compensates with stiffnesses 1.4-1.9x the tire's (issue 10).
+COARSE_TIRE_FORMS = ((1.5, 5.9),)
 # Held at the prior car's value unless the caller frees them: the yaw inertia of a sidecar is a measured number
 # (CONTRACT.md 1), and r and ay alone trade it against the cornering stiffnesses along a valley whose floor does
 # not fix the front/rear balance that sets vy (measured on a BMW step steer: inertia free 1.6 x its value, vy
 # correlation -0.35; held, 0.97).
-HELD_BY_DEFAULT = ("yaw_inertia_kgm2",)
+# Roll steer is held too: in a steady turn it scales an axle's force per g exactly as a change of its cornering
+# stiffness does, so only transients separate them; freed on logs without them it trades against the
+# stiffnesses and friction (a mu 0.2 harsh steer lost its identified friction).
+HELD_BY_DEFAULT = ("yaw_inertia_kgm2", "roll_steer_front", "roll_steer_rear")
 
 
 class CalibrationError(ValueError):
@@ -535,7 +546,6 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
     cost_prior = cost(theta_base)
 
     # 1. coarse start: common stiffness scale x friction (from the proven lower bound to above the prior) x CG
-    theta0 = theta_base
     index = {c.key: j for j, c in enumerate(cands)}
     i_cf, i_cr, i_h = (index.get(k) for k in ("c_alpha_front_n_per_rad", "c_alpha_rear_n_per_rad", "cg_height_m"))
     grid = []
@@ -547,26 +557,42 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
         if top > 1.1 * max(mu_prior, lower_bound):
             mus = sorted({*mus, *(m - mu_prior for m in np.linspace(1.1 * max(mu_prior, lower_bound), top, 2))})
     cg_scales = COARSE_CG_SCALES if i_h is not None else (1.0,)
-    for s in COARSE_STIFFNESS_SCALES:
-        for dm in mus:
-            for h in cg_scales:
-                th = theta_base.copy()
-                for j in (i_cf, i_cr):
-                    if j is not None:
-                        th[j] = math.log(s)
-                if i_mu is not None:
-                    th[i_mu] = float(np.clip(dm, lo[i_mu], hi[i_mu]))
-                if i_h is not None:
-                    th[i_h] = float(np.clip(math.log(h), lo[i_h], hi[i_h]))
-                grid.append(th)
+    i_n, i_pk = index.get("fiala_shape"), index.get("c_alpha_peak_load_ratio")
+    forms: list[tuple[float, float] | None] = [None]
+    if i_n is not None and i_pk is not None:
+        for shape, peak in COARSE_TIRE_FORMS:
+            form = (math.log(shape / priors[i_n]), math.log(peak / priors[i_pk]))
+            if lo[i_n] <= form[0] <= hi[i_n] and lo[i_pk] <= form[1] <= hi[i_pk]:
+                forms.append(form)
+    for s, dm, h, form in itertools.product(COARSE_STIFFNESS_SCALES, mus, cg_scales, forms):
+        th = theta_base.copy()
+        if form is not None:
+            th[i_n], th[i_pk] = form
+        for j in (i_cf, i_cr):
+            if j is not None:
+                th[j] = math.log(s)
+        if i_mu is not None:
+            th[i_mu] = float(np.clip(dm, lo[i_mu], hi[i_mu]))
+        if i_h is not None:
+            th[i_h] = float(np.clip(math.log(h), lo[i_h], hi[i_h]))
+        grid.append(th)
+    # one start per tire form: its best grid point if that clearly beats the prior, else the prior itself
+    starts: list[tuple[np.ndarray, np.ndarray]] = [(theta_base, theta_base)]  # (start, where unfitted rests)
     if len(grid) > 1:
         costs = [math.inf if prob.failed_at(th) else float(np.sum(r ** 2))
                  for th, r in zip(grid, prob.replays(grid))]
-        best = int(np.argmin(costs))
-        if costs[best] < COARSE_GAIN * cost_prior:
-            theta0 = grid[best]
+        of_form = lambda th: None if i_n is None or i_pk is None else (th[i_n], th[i_pk])
+        starts = []
+        for form in dict.fromkeys(of_form(th) for th in grid):
+            members = [k for k, th in enumerate(grid) if of_form(th) == form]
+            best = min(members, key=lambda k: costs[k])
+            base = theta_base.copy()
+            if form is not None:
+                base[i_n], base[i_pk] = form  # a tire form is a choice of model: unfitted, its keys rest there
+            if costs[best] < COARSE_GAIN * cost(base) or (form == of_form(theta_base) and not starts):
+                starts.append((grid[best] if costs[best] < COARSE_GAIN * cost(base) else base, base))
         prob.say(f"  coarse start: {len(grid)} replays, cost {cost_prior:.4g} at the prior, "
-                 f"{min(costs):.4g} at the best grid point{'' if theta0 is grid[best] else ' (prior kept)'}")
+                 f"{min(costs):.4g} at the best grid point; {len(starts)} start(s) fitted")
 
     from scipy.optimize import least_squares
 
@@ -596,49 +622,70 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
                  f"{2 * sol.cost:.4g} in {sol.nfev} evaluations ({prob.n_replays} replays so far)")
         return out
 
-    # 2. identifiability at the coarse start, channel variances from the sensor noise
-    _, jac0 = prob.jacobian(theta0, list(range(n)))
-    kept, _, reasons = _selection(jac0, list(range(n)), res_tol, None, keys)
-    prob.say(f"  identifiable at the start: {[keys[k] for k in kept] or 'nothing'}")
-    sigmas: dict[int, float] = {}
-    theta = np.where(np.isin(np.arange(n), kept), theta0, theta_base)  # what is not fitted keeps its prior
-    w = None
-    for _ in range(MAX_FITS):
-        if not kept:
-            break
-        # 3. least squares on them
-        theta = fit(theta, kept)
-        # 4. at the fit, each channel's variance from its residual (model error counts as noise); the weights
-        # are those of the first (widest) fit, so that a narrower refit cannot talk itself out of everything
-        r1, jac1 = prob.jacobian(theta, kept)
-        if w is None:
-            w = residual_weights(r1, prob.channel_blocks())
-        kept2, sigmas, why = _selection(jac1, kept, AT_FIT_FACTOR * res_tol, w, keys)
-        if i_mu is not None and i_mu in kept2:
-            mu_fit = cands[i_mu].value(priors[i_mu], theta[i_mu])
-            if peak_use < NEAR_LIMIT * mu_fit:
-                kept2.remove(i_mu)
-                why[i_mu] = f"the logs use {peak_use / mu_fit:.0%} of the friction (< {NEAR_LIMIT:.0%})"
-                _, sigmas, _ = _selection(jac1, kept2, np.full(n, np.inf), w, keys)
-        reasons.update(why)
-        if kept2 == kept:
-            break
-        prob.say(f"  not identifiable at the fit: {[keys[k] for k in kept if k not in kept2]}; "
-                 "those return to their priors, the rest is refitted")
-        theta = np.where(np.isin(np.arange(n), kept2), theta, theta_base)
-        kept = kept2
-    else:
-        if kept:
-            notes.append(f"the identifiable set still changed after {MAX_FITS} fits; the last fit is kept")
+    def identify_and_fit(theta0: np.ndarray, theta_base: np.ndarray, notes: list[str]):
+        """Steps 2-4 from ``theta0``; unfitted parameters rest at ``theta_base``."""
+        # 2. identifiability at the coarse start, channel variances from the sensor noise
+        _, jac0 = prob.jacobian(theta0, list(range(n)))
+        kept, _, reasons = _selection(jac0, list(range(n)), res_tol, None, keys)
+        prob.say(f"  identifiable at the start: {[keys[k] for k in kept] or 'nothing'}")
+        sigmas: dict[int, float] = {}
+        theta = np.where(np.isin(np.arange(n), kept), theta0, theta_base)  # what is not fitted keeps its prior
+        w = None
+        for _ in range(MAX_FITS):
+            if not kept:
+                break
+            # 3. least squares on them
+            theta = fit(theta, kept)
+            # 4. at the fit, each channel's variance from its residual (model error counts as noise); the weights
+            # are those of the first (widest) fit, so that a narrower refit cannot talk itself out of everything
+            r1, jac1 = prob.jacobian(theta, kept)
+            if w is None:
+                w = residual_weights(r1, prob.channel_blocks())
+            kept2, sigmas, why = _selection(jac1, kept, AT_FIT_FACTOR * res_tol, w, keys)
+            if i_mu is not None and i_mu in kept2:
+                mu_fit = cands[i_mu].value(priors[i_mu], theta[i_mu])
+                if peak_use < NEAR_LIMIT * mu_fit:
+                    kept2.remove(i_mu)
+                    why[i_mu] = f"the logs use {peak_use / mu_fit:.0%} of the friction (< {NEAR_LIMIT:.0%})"
+                    _, sigmas, _ = _selection(jac1, kept2, np.full(n, np.inf), w, keys)
+            reasons.update(why)
+            if kept2 == kept:
+                break
+            prob.say(f"  not identifiable at the fit: {[keys[k] for k in kept if k not in kept2]}; "
+                     "those return to their priors, the rest is refitted")
+            theta = np.where(np.isin(np.arange(n), kept2), theta, theta_base)
+            kept = kept2
+        else:
+            if kept:
+                notes.append(f"the identifiable set still changed after {MAX_FITS} fits; the last fit is kept")
 
-    if kept:  # a fit must never leave the car worse than its prior (a long log can end a refit off its basin)
-        cost_fit = cost(theta)
-        if not cost_fit < cost_prior:
-            notes.append(f"the fit ended with a scaled cost of {cost_fit:.4g} against {cost_prior:.4g} at the prior: "
-                         f"the prior is kept ({', '.join(keys[k] for k in kept)} not identifiable from these logs)")
-            for k in kept:
-                reasons[k] = "the fit did not improve on the prior"
-            kept, theta = [], theta_base.copy()
+        if kept:  # a fit must never leave the car worse than its prior (a long log can end a refit off its basin)
+            cost_fit = cost(theta)
+            if not cost_fit < cost_prior:
+                notes.append(f"the fit ended with a scaled cost of {cost_fit:.4g} against {cost_prior:.4g} at the prior: "
+                             f"the prior is kept ({', '.join(keys[k] for k in kept)} not identifiable from these logs)")
+                for k in kept:
+                    reasons[k] = "the fit did not improve on the prior"
+                kept, theta = [], theta_base.copy()
+        return theta, kept, sigmas, reasons, theta_base
+
+    fits = []
+    for start, base in starts:
+        trial_notes: list[str] = []
+        out = identify_and_fit(start, base, trial_notes)
+        fits.append((cost(out[0]), out, trial_notes, base))
+    best = min(range(len(fits)), key=lambda k: fits[k][0])
+    _, (theta, kept, sigmas, reasons, theta_base), trial_notes, _ = fits[best]
+    notes.extend(trial_notes)
+    if len(fits) > 1:
+        def form_name(base: np.ndarray) -> str:
+            if base[i_n] == 0.0 and base[i_pk] == 0.0:
+                return "the prior's"
+            return (f"fiala_shape {cands[i_n].value(priors[i_n], base[i_n]):.3g} with c_alpha_peak_load_ratio "
+                    f"{cands[i_pk].value(priors[i_pk], base[i_pk]):.3g}")
+        tried = "; ".join(f"{form_name(f[3])}: fitted cost {f[0]:.4g}" for f in fits)
+        notes.append(f"tire form {form_name(fits[best][3])} kept, the lowest fitted cost of the forms tried ({tried})")
+        prob.say(f"  {notes[-1]}")
     for k in kept:
         if theta[k] <= lo[k] + 1e-6 or theta[k] >= hi[k] - 1e-6:
             side = "lower" if theta[k] <= lo[k] + 1e-6 else "upper"

@@ -68,8 +68,9 @@ NI = 36
 (P_MASS, P_RE, P_SR, P_KT, P_CT, P_R0F, P_R0R, P_CAF, P_CAR, P_FZF, P_FZR, P_FZ0, P_CK, P_ARBF, P_ARBR,
  P_TDRIVE, P_POWER, P_TBRAKE, P_DSPLIT, P_BSPLIT, P_FRR, P_CDA, P_STEER_RATE, P_KP, P_KI, P_KD, P_TC, P_ABS,
  P_STOP_VX, P_STOP_VY, P_STOP_R, P_STOP_FZ, P_END_T, P_IW, P_SLIP_ON, P_SLIP_BAND, P_PKY2, P_MU_LOAD,
- P_SHAPE, P_REF, P_STEER_LAG, P_TILT, P_M_CHASSIS, P_M_CARRIER, P_M_WHEEL) = range(45)
-NP = 45  # P_TILT: 1.0 when the road has a bank or grade; P_M_*: body masses (the tilt's force per body)
+ P_SHAPE, P_REF, P_STEER_LAG, P_TILT, P_M_CHASSIS, P_M_CARRIER, P_M_WHEEL, P_ROLL_STEER_F,
+ P_ROLL_STEER_R) = range(47)
+NP = 47  # P_TILT: 1.0 when the road has a bank or grade; P_M_*: body masses (the tilt's force per body)
 REF_CG, REF_SPRUNG_CG = 0.0, 1.0  # values of P_REF
 
 # --- state columns -------------------------------------------------------------------------
@@ -373,6 +374,11 @@ def _corner(mj, b, v, c, t, dt, dt_in, t_drive, t_brake, record, row):
     ax_, ay_, az_ = mj.xmat[wb, 1], mj.xmat[wb, 4], mj.xmat[wb, 7]  # spin axis (wheel y) in world
     nrm = math.sqrt(ax_ * ax_ + ay_ * ay_)
     fwx, fwy = ay_ / nrm, -ax_ / nrm  # heading of the wheel in the ground plane
+    eps = vp[v, P_ROLL_STEER_F] if front else vp[v, P_ROLL_STEER_R]
+    if eps != 0.0:  # roll steer: the heading turns by -eps phi (yaw sense), toward the roll for eps > 0
+        phi = math.asin(max(-1.0, min(1.0, mj.xmat[idx[v, I_CHASSIS], 7])))
+        cr_, sr_ = math.cos(eps * phi), math.sin(eps * phi)
+        fwx, fwy = cr_ * fwx + sr_ * fwy, -sr_ * fwx + cr_ * fwy
     ltx, lty = -fwy, fwx
     # velocity of the carrier at the contact patch (cvel: [omega, v] at the tree's CoM)
     w0, w1, w2 = mj.cvel[crb, 0], mj.cvel[crb, 1], mj.cvel[crb, 2]

@@ -124,6 +124,26 @@ def test_regen_frictions_follow_the_calibration():
     assert regen_frictions({"parameters": {"mu": {"value": 1.0, "identifiable": False}}})[0] == list(DEFAULT_MUS)
 
 
+def test_regen_frictions_from_the_log_start_at_what_it_proves(logged, tmp_path, capsys):
+    """``--mu-from-log``: the log's peak use of its friction circle (a lower bound of its road's friction, here a
+    0.8 road), then +0.1, +0.2, +0.3; a calibrated friction still comes first, a log that proves < 0.1 nothing."""
+    from velheal.pipelines.regen import DEFAULT_MUS, regen_frictions
+    from velheal.sim.calibrate import friction_lower_bound
+
+    proven = friction_lower_bound(read_log(logged).frame)
+    assert 0.3 < proven <= 0.8
+    out = tmp_path / "regen"
+    assert main(["regen", str(logged), "--mu-from-log", "--out", str(out), "--quiet"]) == 0
+    expected = [round(proven + d, 3) for d in (0.0, 0.1, 0.2, 0.3)]
+    assert sorted(read_log(p).mu for p in out.glob("*.parquet")) == pytest.approx(expected)
+    assert "the log proves" in capsys.readouterr().err
+    assert regen_frictions({"parameters": {"mu": {"value": 0.5, "identifiable": True}}}, proven_mu=0.7)[0] == \
+        [0.4, 0.45, 0.5, 0.55]
+    assert regen_frictions(None, proven_mu=0.05)[0] == list(DEFAULT_MUS)
+    assert main(["regen", str(logged), "--mu-from-log", "--mu", "0.5", "--out", str(tmp_path / "both")]) == 2
+    assert not (tmp_path / "both").exists()
+
+
 def test_regen_carries_the_logs_bank_and_grade_into_its_runs(tmp_path):
     """A lane change simulated on a 3 deg bank and 2 deg grade, regenerated at its own friction: the runs are on
     the log's road (columns carried, the accelerometer's gravity offset reproduced), not on a level one."""

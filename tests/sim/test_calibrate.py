@@ -106,6 +106,25 @@ def test_planted_stiffness_and_inertia_are_recovered_from_a_noisy_sine_steer(pri
     assert cal.residuals_after["yaw_rate"] < 0.5 * cal.residuals_before["yaw_rate"]
 
 
+def test_a_planted_tire_form_is_chosen_over_the_priors_and_its_stiffness_recovered(prior):
+    """A car whose tires are a steep brush curve with stiffness linear in load (a Magic-Formula-like tire):
+    fitted from the prior's Fiala form the stiffnesses would compensate; the form of ``COARSE_TIRE_FORMS``
+    fits lower and is kept, with the planted stiffnesses within 5 %."""
+    shape, peak = C.COARSE_TIRE_FORMS[0]
+    true = prior.replace(c_alpha_front_n_per_rad=1.1 * prior.c_alpha_front_n_per_rad,
+                         c_alpha_rear_n_per_rad=1.1 * prior.c_alpha_rear_n_per_rad,
+                         fiala_shape=shape, c_alpha_peak_load_ratio=peak)
+    log = _logged(true, M.sine_steer(80, 50.0, 0.6, cycles=2), 0.9, 0.9)  # up to 6.5 m/s^2
+    cal = C.calibrate([log], prior, candidates=_subset("c_alpha_front_n_per_rad", "c_alpha_rear_n_per_rad",
+                                                       "fiala_shape", "c_alpha_peak_load_ratio"), max_nfev=8)
+    kept = next(n for n in cal.notes if "kept, the lowest fitted cost" in n)
+    assert kept.startswith(f"tire form fiala_shape {shape:.3g}") and "the prior's: fitted cost" in kept
+    assert cal.vehicle.fiala_shape == pytest.approx(shape, rel=0.05)  # identifiable here: fitted from the form
+    assert cal.vehicle.c_alpha_peak_load_ratio > 0.8 * peak
+    for key in ("c_alpha_front_n_per_rad", "c_alpha_rear_n_per_rad"):
+        assert getattr(cal.vehicle, key) == pytest.approx(getattr(true, key), rel=0.05), key
+
+
 def test_the_yaw_inertia_is_held_at_the_sidecar_value_unless_freed(prior):
     """Held by default (a measured number): even where the log says otherwise it keeps its prior, is reported
     held, and the stiffnesses are fitted around it."""

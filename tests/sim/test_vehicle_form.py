@@ -205,3 +205,37 @@ def test_a_sliding_tire_gives_its_load_sensitive_friction(equinox):
         checked += int(sliding.sum())
     assert checked > 50
     assert sensitive.ay.abs().max() < 0.97 * plain.ay.abs().max()
+
+
+def _steady_turn(vehicle, front, rear, swa_deg=30.0, speed_kph=60.0):
+    """Steady state of a step steer with roll steer (front, rear): means of yaw rate, vy, roll, vx after 4 s."""
+    v = vehicle.replace(roll_steer_front=front, roll_steer_rear=rear)
+    ss = simulate(Run(v, M.step_steer(speed_kph, swa_deg, 6.0), Road.uniform(0.9))).frame.query("t > 4.5")
+    return ss.yaw_rate.mean(), ss.vy.mean(), ss.roll.mean(), ss.vx.mean(), ss.delta.mean()
+
+
+def test_roll_steer_acts_on_the_steady_yaw_rate_through_the_steer_difference_of_the_axles(equinox):
+    """Linear bicycle model: the steady yaw rate depends on delta_f - delta_r only, and roll steer eps turns an
+    axle by -eps phi (toward the roll for eps > 0). So a front roll understeer of e and a rear roll steer of -e
+    give the same yaw rate (within 0.5 %), and the yaw rate falls to (delta - e phi) / delta of the plain car's
+    (within 3 %: the tires' small non-linearity at 2.5 m/s^2)."""
+    e = 0.1
+    r0, _, _, _, delta = _steady_turn(equinox, 0.0, 0.0)
+    r_front, _, phi_front, _, _ = _steady_turn(equinox, e, 0.0)
+    r_rear, _, _, _, _ = _steady_turn(equinox, 0.0, -e)
+    assert phi_front > 0.01  # a left turn rolls the body to the right (ISO roll > 0)
+    assert r_front == pytest.approx(r_rear, rel=0.005)
+    assert r_front == pytest.approx(r0 * (delta - e * phi_front) / delta, rel=0.03)
+    assert r_front < r0
+
+
+def test_rear_roll_steer_adds_its_steer_angle_times_speed_to_the_lateral_velocity(equinox):
+    """With the same yaw rate and axle forces, the rear slip angle is the same, so steering the rear wheels by
+    delta_r = e phi (eps_r = -e) moves the CG's lateral velocity by u delta_r (v = b r - u alpha_r + u delta_r),
+    against the run with the same steer difference put on the front axle; within 10 %."""
+    e = 0.1
+    _, vy_front, phi_a, _, _ = _steady_turn(equinox, e, 0.0)
+    _, vy_rear, phi_b, u, _ = _steady_turn(equinox, 0.0, -e)
+    expected = u * e * 0.5 * (phi_a + phi_b)
+    assert expected > 0.03
+    assert vy_rear - vy_front == pytest.approx(expected, rel=0.1)
