@@ -16,6 +16,7 @@ the README's loop) and a figure. The fused noise settings were fitted on simulat
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import warnings
 from dataclasses import replace
@@ -40,6 +41,7 @@ STORES = ("base", "healed_regen", "healed_manifold")
 STANFORD = "stanford_20140222_01_01_03_250lm_first_half"
 STANFORD_STORES = ("healed_regen", "healed_both")
 METHODS = ("nw", "gpr", "fused-nw", "fused-gpr")
+COVER_BAND = (0.90, 0.97)
 
 
 def _rmse(a, b) -> float:
@@ -63,8 +65,18 @@ def held_out_logs(folder: Path) -> list[Path]:
     return out
 
 
-def _row(test, stores: dict, est: dict) -> dict:
-    """vy RMSE of every method on every store, fused coverage and vx RMSE."""
+def _previous(est):
+    """The fused estimator ``est`` with the vy interval settings before the coverage fit (estimates unchanged)."""
+    from tools.fit_fused_noise import PREVIOUS_INTERVAL
+
+    old = copy.copy(est)
+    old.noise = replace(est.noise, **PREVIOUS_INTERVAL)
+    return old
+
+
+def _row(test, stores: dict, est: dict, previous: bool = False) -> dict:
+    """vy RMSE of every method on every store, fused coverage (and valid points) and vx RMSE; ``previous``: also
+    the coverage with the interval settings before the coverage fit."""
     row = {"kf": metrics_of(test, run_estimation(test, "vy", "kf"))["rmse"]}
     for s in stores:
         for m in METHODS:
@@ -74,7 +86,11 @@ def _row(test, stores: dict, est: dict) -> dict:
             row[(m, s)] = mm["rmse"]
             if method == "fused":
                 row[("cov", m, s)] = mm["coverage"]
+                row[("n", m, s)] = mm["n_points"]
                 row[("vx", m, s)] = _rmse(res.frame["vx_est"], test.frame["vx"])
+                if previous:
+                    row[("cov_prev", m, s)] = metrics_of(test, run_estimation(test, "vy", method, _previous(
+                        est[(m, s)])))["coverage"]
     return row
 
 
@@ -100,7 +116,7 @@ def main() -> None:
     held = [(p_.name.removesuffix(".parquet"), p_) for p_ in held_out_logs(Path(args.held_out))]
     rows = {}
     for name, path in shipped + held:
-        rows[name] = _row(read_log(path), stores, est)
+        rows[name] = _row(read_log(path), stores, est, previous=name.endswith("_noisy") and path.parent == logs)
         print(name, {k: round(v, 4) for k, v in rows[name].items() if isinstance(k, str) or len(k) == 2},
               flush=True)
 
@@ -125,8 +141,10 @@ def main() -> None:
             harsh = HARSH.get(base_name) == s
             limit = 0.80 if harsh else 1.05
             (met["harsh"] if harsh else met["mild"]).append((name, s, rn <= limit, rg <= limit))
-            if name.endswith("_noisy") and not name.startswith(("dev_", "ho_")):
-                met["cover"].append((name, s, row[("cov", "fused-nw", s)], row[("cov", "fused-gpr", s)]))
+            if ("cov_prev", "fused-nw", s) in row:
+                met["cover"].append((name, s, row[("cov", "fused-nw", s)], row[("cov", "fused-gpr", s)],
+                                     row[("cov_prev", "fused-nw", s)], row[("cov_prev", "fused-gpr", s)],
+                                     row[("n", "fused-nw", s)], row[("n", "fused-gpr", s)]))
             mark = lambda r: f"**{r:.2f}**" if r <= limit else f"{r:.2f}"  # noqa: E731
             lines.append(
                 f"| {name}{' (H)' if harsh else ''} | {s} | {row['kf']:.4f} | {row[('nw', s)]:.4f} | "
@@ -187,16 +205,41 @@ def main() -> None:
     lines.append(f"\n![Stanford 200-275 s]({Path(fig).relative_to(Path(args.out).parent)})")
 
     cov = met["cover"]
-    in_band = [(n, s, a, b) for n, s, a, b in cov]
+    band = lambda c: COVER_BAND[0] <= c <= COVER_BAND[1]  # noqa: E731
+    lines += ["", "## vy 95 % coverage on the noisy shipped logs (valid samples)", "",
+              "Previous: the interval before the coverage fit (interval_scale 1, interval_disagreement 1, z 1.96); "
+              "now: the shipped settings (`interval_*`, fitted on the fit items of `tools/fit_fused_noise.py` "
+              "only, their leave-one-log-out coverage in `benchmarks/results/fused_noise_fit.md`). The estimates "
+              "are the same.", "",
+              "| log | store | fused-nw previous | fused-nw | fused-gpr previous | fused-gpr |", "|---|---|---|---|---|---|",
+              *[f"| {n} | {s} | {pn:.3f} | {cn:.3f} | {pg:.3f} | {cg:.3f} |"
+                for n, s, cn, cg, pn, pg, _nn, _ng in cov]]
+
+    def pooled(i, w):
+        return float(np.average([c[i] for c in cov], weights=[c[w] for c in cov]))
+
+    def summary(i, w):
+        vals = [c[i] for c in cov]
+        return (f"{sum(map(band, vals))} of {len(vals)} rows in {COVER_BAND[0]:.2f}-{COVER_BAND[1]:.2f}, median "
+                f"{np.median(vals):.3f}, range {min(vals):.3f}-{max(vals):.3f}, pooled over all valid samples "
+                f"{pooled(i, w):.3f}")
+
+    lines += ["", f"- fused-nw now: {summary(2, 6)}; previous: {summary(4, 6)}.",
+              f"- fused-gpr now: {summary(3, 7)}; previous: {summary(5, 7)}."]
+    fit_md = Path(__file__).parent / "results" / "fused_noise_fit.md"
+    fit_line = next((ln for ln in fit_md.read_text(encoding="utf-8").splitlines()
+                     if ln.startswith("vy 95 % coverage per fit item")), None) if fit_md.exists() else None
+    if fit_line:
+        lines.append(f"- On the fit data (`{fit_md.name}`, per fit item there): {fit_line[0].lower()}{fit_line[1:]}")
     lines += ["", "## Acceptance (issue 12 item 4)", "",
               f"- vy within 5 % of the best single method: fused-nw {tally(met['mild'], 2)}, fused-gpr "
               f"{tally(met['mild'], 3)} rows (non-harsh rows of every log x store).",
               f"- vy at least 20 % below the best on the harsh logs with their healed store: fused-nw "
               f"{tally(met['harsh'], 2)}, fused-gpr {tally(met['harsh'], 3)}.",
               f"- 95 % coverage in 0.90-0.97 on the noisy shipped logs: fused-nw "
-              f"{sum(0.90 <= a <= 0.97 for _, _, a, _ in in_band)} of {len(in_band)}, fused-gpr "
-              f"{sum(0.90 <= b <= 0.97 for _, _, _, b in in_band)} of {len(in_band)} log x store rows (median "
-              f"{np.median([a for _, _, a, _ in in_band]):.2f} / {np.median([b for _, _, _, b in in_band]):.2f}).",
+              f"{sum(band(c[2]) for c in cov)} of {len(cov)}, fused-gpr {sum(band(c[3]) for c in cov)} of "
+              f"{len(cov)} log x store rows (median {np.median([c[2] for c in cov]):.2f} / "
+              f"{np.median([c[3] for c in cov]):.2f}; pooled {pooled(2, 6):.3f} / {pooled(3, 7):.3f}).",
               f"- vx within 0.083 m/s on the longitudinal logs: {sum(vx_ok)} of {len(vx_ok)}.",
               f"- Stanford 200-275 s <= 0.3 m/s: best fused {min(stan_best.values()):.3f} m/s "
               f"({min(stan_best, key=stan_best.get)}).",

@@ -32,10 +32,17 @@ Scalar corrections, each a pseudo-measurement with its own variance (extended Ka
   simulator logs: off the store it is wrong by metres per second); times ``kernel_extrapolation_factor`` outside
   the store's bounds.
 
-The 95 % interval of each target is +-1.96 sqrt((``interval_scale`` sigma)^2 + extra) from the state covariance;
-for vy the extra is (``interval_disagreement`` x the RMS of kernel vy - filter vy over ``interval_tau_s``)^2: the
-covariance of a filter that takes time-correlated pseudo-measurement errors as white is too small where they
-disagree and too wide where they agree. A sample with a missing or non-finite channel is flagged
+The 95 % interval of vx is +-1.96 ``interval_scale`` sigma from the state covariance. That of vy comes from a
+variance model of the fused vy error fitted on simulator data (:func:`calibrate_vy_interval`):
+
+    s^2 = (``interval_covariance`` sigma_vy)^2 + (``interval_disagreement`` d)^2 + ``interval_floor_mps``^2
+          + (``interval_relative`` vy)^2,      half-width = ``interval_z`` s
+
+with d the RMS of kernel vy - filter vy over ``interval_tau_s``: the covariance of a filter that takes
+time-correlated pseudo-measurement errors as white says little about its error (on the fit logs its weight
+came out at zero when free; it is held at 1 so that a coasting or starting filter still widens), the
+disagreement and the size of vy (the model mismatch of tires and store scales with the sideslip) say more.
+A sample with a missing or non-finite channel is flagged
 ``valid=False``: the filter predicts through it with the last good IMU sample and recovers. The noise settings
 (:class:`FusedNoise` defaults) were fitted once on simulator data, never on a log being estimated
 (``tools/fit_fused_noise.py``, ``benchmarks/results/fused_noise_fit.md``).
@@ -101,8 +108,14 @@ class FusedNoise:
     kernel_gpr_gain: float = 16.0  # GPR: + this x its own predictive standard deviation
     kernel_extrapolation_factor: float = 1.0
     kernel_feed_filter: bool = False  # the kernel's previous-vy feature: the filter's vy (else its own recursion)
-    interval_scale: float = 1.0  # reported 95 % half-width = 1.96 sqrt((this sigma)^2 + ...) (gain unchanged)
-    interval_disagreement: float = 1.0  # vy: ... + (this x RMS of kernel vy - filter vy over interval_tau_s)^2
+    interval_scale: float = 1.0  # vx: 95 % half-width = 1.96 x this x its sigma (the gain is unchanged)
+    # vy: 95 % half-width = interval_z sqrt((interval_covariance sigma_vy)^2 + (interval_disagreement d)^2
+    #     + interval_floor_mps^2 + (interval_relative vy)^2), d the RMS of kernel vy - filter vy over interval_tau_s
+    interval_covariance: float = 1.0
+    interval_disagreement: float = 0.627
+    interval_floor_mps: float = 0.0
+    interval_relative: float = 0.0901
+    interval_z: float = 2.0
     interval_tau_s: float = 1.0
 
     def __post_init__(self) -> None:
@@ -118,7 +131,7 @@ class FusedNoise:
                 raise ValueError(f"FusedNoise: {f.name} must be a finite number >= 0, got {v!r}")
         for name in ("q_v_mps", "p0_v_mps", "p0_bias_a_mps2", "p0_bias_r_radps", "wheel_mps", "gate_sigmas",
                      "bicycle_ay_mps2", "u_min_mps", "kinematic_vy_mps", "kernel_floor_mps", "interval_scale",
-                     "interval_tau_s"):
+                     "interval_z", "interval_tau_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FusedNoise: {name} must be positive")
 
@@ -325,15 +338,63 @@ class FusedFilter:
         """A direct pseudo-measurement of vy (the kernel estimate) with standard deviation ``sigma``."""
         return self.update(self._h_vy, value - float(self.x[1]), sigma * sigma)
 
-    def interval(self, i: int, extra_var: float = 0.0) -> tuple[float, float]:
-        """95 % interval of state ``i``: +-1.96 sqrt((``interval_scale`` sigma)^2 + ``extra_var``) (the
-        pseudo-measurements' errors last seconds, not one sample, so the covariance of a filter that takes them as
-        white is too small; ``extra_var``: what the filter's covariance cannot see, e.g. its disagreement with the
-        kernel)."""
-        var = self.noise.interval_scale ** 2 * max(float(self.P[i, i]), 0.0) + max(extra_var, 0.0)
-        half = Z95 * math.sqrt(var)
+    def interval(self, i: int, extra_var: float = 0.0, *, scale: float | None = None, z: float = Z95
+                 ) -> tuple[float, float]:
+        """Interval of state ``i``: +-``z`` sqrt((``scale`` sigma)^2 + ``extra_var``), ``scale`` by default
+        ``interval_scale`` (``extra_var``: what the filter's covariance cannot see, e.g. its disagreement with
+        the kernel)."""
+        scale = self.noise.interval_scale if scale is None else scale
+        var = scale ** 2 * max(float(self.P[i, i]), 0.0) + max(extra_var, 0.0)
+        half = z * math.sqrt(var)
         v = float(self.x[i])
         return v - half, v + half
+
+
+def vy_interval_extra(noise: FusedNoise, disagreement2, vy):
+    """The vy variance model's terms beyond the covariance (m/s)^2 (module docstring); floats or arrays alike."""
+    return (noise.interval_disagreement ** 2 * disagreement2 + noise.interval_floor_mps ** 2
+            + (noise.interval_relative * vy) ** 2)
+
+
+def calibrate_vy_interval(logs, *, coverage: float = 0.95, covariance: float = 1.0) -> dict:
+    """Fit the vy interval settings on logs with a known truth (the fit data, never a log being scored).
+
+    ``logs``: per log a tuple (error, var_vy, disagreement2, vy) of arrays of shape (n_i,) over its valid samples:
+    fused vy - true vy, the filter's vy variance, the running mean square kernel-filter disagreement, the fused vy.
+    Two steps: (1) the variance model's weights (``interval_disagreement``, ``interval_floor_mps``,
+    ``interval_relative``; ``interval_covariance`` held at ``covariance``) such that on every log the mean of
+    error^2 / s^2 is near 1 (least squares of its log over the logs: each log calibrated, not the pooled samples,
+    which one bad log would rule); (2) ``interval_z``, a conformal quantile: the median over the logs of each
+    log's ``coverage`` quantile of |error| / s (a typical log covers ``coverage``). Returns those five settings."""
+    from scipy.optimize import minimize
+
+    logs = [tuple(np.asarray(a, dtype=float) for a in log) for log in logs if len(log[0])]
+    if not logs:
+        raise ValueError("calibrate_vy_interval: no log with a valid sample")
+
+    e, var, d2, vy = (np.concatenate([log[i] for log in logs]) for i in range(4))
+    starts = np.cumsum([0] + [len(log[0]) for log in logs[:-1]])
+    counts = np.array([len(log[0]) for log in logs], dtype=float)
+
+    def s2(theta):
+        w = np.exp(theta)
+        return covariance ** 2 * var + w[0] * d2 + w[1] + w[2] * vy * vy
+
+    def objective(theta):
+        msq = np.add.reduceat(e * e / s2(theta), starts) / counts
+        return float(np.mean(np.log(np.maximum(msq, 1e-12)) ** 2))
+
+    best = None
+    for start in (-4.0, -8.0):
+        r = minimize(objective, np.full(3, start), method="Nelder-Mead",
+                     options={"maxiter": 3000, "xatol": 1e-3, "fatol": 1e-9})
+        if best is None or r.fun < best.fun:
+            best = r
+    w = np.sqrt(np.exp(best.x))
+    ratio = np.abs(e) / np.sqrt(s2(best.x))
+    z = float(np.median([np.quantile(ratio[a:a + int(c)], coverage) for a, c in zip(starts, counts)]))
+    return {"interval_covariance": float(covariance), "interval_disagreement": float(w[0]),
+            "interval_floor_mps": float(w[1]), "interval_relative": float(w[2]), "interval_z": z}
 
 
 class FusedEstimator:
@@ -508,10 +569,12 @@ class FusedStream:
             nan = math.nan
             return FusedResult(t, nan, nan, nan, nan, nan, nan, nan, 0, 0, False, False)
         vx_lo, vx_hi = f.interval(0)
-        vy_lo, vy_hi = f.interval(1, (self.est.noise.interval_disagreement ** 2) * self.disagreement2)
+        n = self.est.noise
+        vy_lo, vy_hi = f.interval(1, vy_interval_extra(n, self.disagreement2, float(f.x[1])),
+                                  scale=n.interval_covariance, z=n.interval_z)
         return FusedResult(t, float(f.x[0]), vx_lo, vx_hi, float(f.x[1]), vy_lo, vy_hi, kernel_vy, int(n_ell),
                            int(n_used), valid, extrap)
 
 
 __all__ = ["FUSED_COLUMNS", "KERNELS", "FusedEstimator", "FusedFilter", "FusedNoise", "FusedResult", "FusedStream",
-           "results_frame"]
+           "calibrate_vy_interval", "results_frame", "vy_interval_extra"]

@@ -11,17 +11,21 @@ the healed store.
 Steps: (1) the NW kernel's confidence model, RMS error = c d^p against the mean distance d of its nearest store
 rows (log-log least squares over equal-count bins of all fit samples, the kernel on its own recursion); (2)
 coordinate descent over the settings in SEARCH, objective the mean over items of fused vy RMSE / the best of
-``kf`` and NW on that item (+ a small vx term); (3) the GPR weight on the CommonRoad items; (4) the interval
-settings (estimates unchanged): the most items with 95 % coverage in 0.90-0.97.
+``kf`` and NW on that item (+ a small vx term); (3) the GPR weight on the CommonRoad items; (4) the vy interval
+settings (estimates unchanged): a variance model of the fused vy error calibrated per fit item and a conformal
+quantile (``estimator.fused.calibrate_vy_interval``), on NW and GPR inside, judged leave-one-log-out.
 
     .venv/bin/python -m tools.fit_fused_noise --store-dir /work/stores/fused_fit \
         --out benchmarks/results/fused_noise_fit.md
+    .venv/bin/python -m tools.fit_fused_noise --store-dir /work/stores/fused_fit \
+        --out benchmarks/results/fused_noise_fit.md --interval-only      # step 4 alone, shipped defaults
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import re
 import time
 import warnings
 from dataclasses import asdict, replace
@@ -31,7 +35,7 @@ import numpy as np
 
 from velheal.estimator import ReferenceStore
 from velheal.estimator.core import SAMPLE_COLUMNS
-from velheal.estimator.fused import FusedEstimator, FusedNoise
+from velheal.estimator.fused import FusedEstimator, FusedNoise, calibrate_vy_interval, vy_interval_extra
 from velheal.estimator.gpr import Z95
 from velheal.estimator.selection import MODE_NEIGHBOURS
 from velheal.healing.library import LibrarySpec, library_runs
@@ -56,8 +60,6 @@ SEARCH = {
     "kernel_extrapolation_factor": (1.0, 2.0, 4.0),
 }
 DISTANCE_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)  # x the fitted kernel error model, as a filter weight
-INTERVAL_SCALES = (1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0)
-INTERVAL_DISAGREEMENTS = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0)
 COVERAGE_BAND = (0.90, 0.97)
 VX_TARGET_MPS = 0.083
 RATIO_FLOOR_MPS = 0.01  # a best single method below this counts as this (a ratio to 0.002 m/s says nothing)
@@ -231,25 +233,81 @@ def kernel_error_model(traces: list[dict], bins: int = 16) -> tuple[float, float
     return float(math.exp(logc)), float(p)
 
 
-def fit_interval(traces: list[dict], coverage: float = 0.95) -> tuple[float, float, list[float]]:
-    """(interval_scale, interval_disagreement): the grid pair with the most runs whose vy coverage lies in
-    COVERAGE_BAND (the issue's 90-97 %), then the least squares of coverage - ``coverage``, then the narrower.
-    Estimates are unchanged by either."""
-    best = None
-    for k_p in INTERVAL_SCALES:
-        for k_d in INTERVAL_DISAGREEMENTS:
-            covs, widths = [], []
-            for t in traces:
-                ok = t["valid"]
-                half = Z95 * np.sqrt((k_p * t["sigma"][ok]) ** 2 + (k_d * t["disagreement"][ok]) ** 2)
-                covs.append(float(np.mean(np.abs(t["vy"][ok] - t["vy_true"][ok]) <= half)))
-                widths.append(float(np.mean(half)))
-            c = np.array(covs)
-            outside = int(np.sum((c < COVERAGE_BAND[0]) | (c > COVERAGE_BAND[1])))
-            key = (outside, float(np.mean((c - coverage) ** 2)), float(np.mean(widths)))
-            if best is None or key < best[0]:
-                best = (key, k_p, k_d, covs)
-    return best[1], best[2], best[3]
+def _interval_log(t: dict) -> tuple:
+    """(error, var_vy, disagreement2, vy) over a trace's valid samples, for :func:`calibrate_vy_interval`."""
+    ok = t["valid"] & np.isfinite(t["vy_true"])
+    return t["vy"][ok] - t["vy_true"][ok], t["sigma"][ok] ** 2, t["disagreement"][ok] ** 2, t["vy"][ok]
+
+
+def vy_coverage(t: dict, noise: FusedNoise) -> float:
+    """Share of a trace's valid samples whose true vy lies inside the vy interval ``noise`` gives (the stream's
+    formula, from the trace's covariance and disagreement: the estimates do not depend on the interval)."""
+    e, var, d2, vy = _interval_log(t)
+    half = noise.interval_z * np.sqrt(noise.interval_covariance ** 2 * var + vy_interval_extra(noise, d2, vy))
+    return float(np.mean(np.abs(e) <= half))
+
+
+def fit_interval(traces: list[dict], names: list[str], noise: FusedNoise) -> tuple[dict, dict]:
+    """The vy interval settings fitted on all ``traces`` (:func:`calibrate_vy_interval`, 3 significant digits),
+    and per trace its coverage with :data:`PREVIOUS_INTERVAL` (``before``), with the settings fitted on all (``in_sample``) and with
+    those fitted leaving out every trace of its log, whatever its store or kernel (``held_out``: the figure to
+    judge them by). ``names``: the log of each trace."""
+    logs = [_interval_log(t) for t in traces]
+    fitted = {k: 0.0 if abs(v) < 1e-6 else float(f"{v:.3g}")  # a weight at the optimiser's zero edge: 0
+              for k, v in calibrate_vy_interval(logs).items()}
+    cov = {"before": [vy_coverage(t, replace(noise, **PREVIOUS_INTERVAL)) for t in traces],
+           "in_sample": [vy_coverage(t, replace(noise, **fitted)) for t in traces],
+           "held_out": [math.nan] * len(traces)}
+    for name in dict.fromkeys(names):
+        rest = [lg for lg, n in zip(logs, names) if n != name]
+        other = replace(noise, **calibrate_vy_interval(rest))
+        for i, n in enumerate(names):
+            if n == name:
+                cov["held_out"][i] = vy_coverage(traces[i], other)
+    return fitted, cov
+
+
+INTERVAL_HEADING = "## vy interval (step 4)"
+PREVIOUS_INTERVAL = {"interval_covariance": 1.0, "interval_disagreement": 1.0, "interval_floor_mps": 0.0,
+                     "interval_relative": 0.0, "interval_z": Z95}  # before issue 12's coverage fit, for comparison
+
+
+def interval_section(fitted: dict, cov: dict, labels: list[tuple[str, str, str]]) -> list[str]:
+    """Markdown lines of the interval fit: the settings, then per fit item (log, store, kernel) its coverage."""
+    def summary(c):
+        c = np.asarray(c)
+        return (f"median {np.median(c):.3f}, range {c.min():.3f}-{c.max():.3f}, in {COVERAGE_BAND[0]:.2f}-"
+                f"{COVERAGE_BAND[1]:.2f}: {int(np.sum((c >= COVERAGE_BAND[0]) & (c <= COVERAGE_BAND[1])))} of "
+                f"{len(c)}, below: {int(np.sum(c < COVERAGE_BAND[0]))}, above: {int(np.sum(c > COVERAGE_BAND[1]))}")
+
+    lines = [INTERVAL_HEADING, "",
+             "With every other setting as above (the estimates do not depend on these), the fused vy error's variance "
+             "model s^2 = (interval_covariance sigma_vy)^2 + (interval_disagreement d)^2 + interval_floor_mps^2 + "
+             "(interval_relative vy)^2 (`estimator.fused.calibrate_vy_interval`: interval_covariance held at 1, the "
+             "rest such that on every fit item the mean of error^2 / s^2 is near 1), and interval_z, the median over "
+             "the items of each item's 95 % quantile of |error| / s. Fitted on the fit items of NW inside and of GPR "
+             "inside (GPR on the CommonRoad items only); judged leave-one-log-out (every item of the left-out log, "
+             "both stores and kernels, out of the fit).", "",
+             "```", *[f"{k} = {v!r}" for k, v in fitted.items()], "```", "",
+             f"vy 95 % coverage per fit item, leave-one-log-out: {summary(cov['held_out'])}; with the settings "
+             f"fitted on all: {summary(cov['in_sample'])}; with the previous settings (interval_scale 1, "
+             f"interval_disagreement 1, z 1.96): {summary(cov['before'])}.", "",
+             "| item | store | kernel | previous | in-sample | leave-one-log-out |", "|---|---|---|---|---|---|",
+             *[f"| {n} | {s} | {k} | {b:.3f} | {a:.3f} | {h:.3f} |" for (n, s, k), b, a, h
+               in zip(labels, cov["before"], cov["in_sample"], cov["held_out"])]]
+    return lines
+
+
+def interval_traces(stores: dict, items, cr_names: set, noise: FusedNoise) -> tuple[list, list]:
+    """Traces for the interval fit, NW inside on every item and GPR inside on the CommonRoad ones, with labels."""
+    traces, labels = [], []
+    for kernel in ("nw", "gpr"):
+        ests = {s: FusedEstimator(kernel, noise=noise).fit(st) for s, st in stores.items()}
+        for n, f, v, s in items:
+            if kernel == "nw" or n in cr_names:
+                traces.append(trace(ests[s], f, v))
+                labels.append((n, s, kernel))
+    return traces, labels
 
 
 def main() -> None:
@@ -257,6 +315,9 @@ def main() -> None:
     p.add_argument("--store-dir", required=True, help="where the leave-vehicles-out store is (built if absent)")
     p.add_argument("--out", required=True, help="markdown file with the fitted settings and the search")
     p.add_argument("--passes", type=int, default=1)
+    p.add_argument("--interval-only", action="store_true",
+                   help="only step 4 with the shipped FusedNoise defaults; rewrites the settings block and the "
+                        "interval section of --out")
     args = p.parse_args()
     warnings.simplefilter("ignore")
     store_dir = Path(args.store_dir)
@@ -274,6 +335,16 @@ def main() -> None:
              + [(n, f, v, "healed_manifold") for n, f, v in runs])
     print(f"{len(cr)} CommonRoad fit logs, {len(runs)} simulator runs in {time.perf_counter() - t0:.0f} s",
           flush=True)
+    cr_names = {n for n, _f, _v in cr}
+    if args.interval_only:
+        noise = FusedNoise()
+        traces, labels = interval_traces(stores, items, cr_names, noise)
+        fitted, cov = fit_interval(traces, [n for n, _s, _k in labels], noise)
+        noise = replace(noise, **fitted)
+        print("interval", fitted, flush=True)
+        _rewrite(Path(args.out), noise, interval_section(fitted, cov, labels))
+        print(args.out)
+        return
     noise = replace(FusedNoise(), kernel_feed_filter=False)
     ests = {s: FusedEstimator("nw", noise=noise).fit(st) for s, st in stores.items()}
     best_of = best_single(items, {s: e.kernel_ for s, e in ests.items()})
@@ -323,11 +394,9 @@ def main() -> None:
             best_gpr = (value, s)
     noise = replace(noise, kernel_gpr_gain=best_gpr[0])
     log += gpr_log
-    for e in ests.values():
-        e.noise = noise
-    traces = [trace(ests[s], f, v) for _n, f, v, s in items]
-    k_p, k_d, covs = fit_interval(traces)
-    noise = replace(noise, interval_scale=k_p, interval_disagreement=k_d)
+    traces, labels = interval_traces(stores, items, cr_names, noise)
+    fitted, cov = fit_interval(traces, [n for n, _s, _k in labels], noise)
+    noise = replace(noise, **fitted)
     best = evaluate(noise)
     print("final", noise.describe(), best, flush=True)
     lines = ["# Fused estimator noise settings, fitted on simulator data (tools/fit_fused_noise.py)", "",
@@ -345,17 +414,25 @@ def main() -> None:
              f"+ {VX_WEIGHT:g} x mean vx RMSE / {VX_TARGET_MPS:g} m/s.", "", "Fitted settings:", "", "```",
              *[f"{k} = {v!r}" for k, v in asdict(noise).items()], "```", "",
              f"Fit-set figures: vy RMSE {best['vy']:.4f} m/s, vy / best single {best['ratio']:.3f} (worst "
-             f"{best['worst_ratio']:.2f}), vx RMSE {best['vx']:.4f} m/s; vy 95 % coverage per item (interval "
-             f"settings: the most items in 0.90-0.97, then least squares of coverage - 0.95): median "
-             f"{np.median(covs):.3f}, "
-             f"range {min(covs):.3f}-{max(covs):.3f}, share in 0.90-0.97: "
-             f"{np.mean([(0.90 <= x <= 0.97) for x in covs]):.2f}.", "",
+             f"{best['worst_ratio']:.2f}), vx RMSE {best['vx']:.4f} m/s; the vy interval: below.", "",
              "Search (coordinate descent, kept when the objective falls):", "",
              "| setting | value | vy RMSE | vy / best | worst | vx RMSE | objective |", "|---|---|---|---|---|---|---|",
              *[f"| {n} | {v} | {s['vy']:.4f} | {s['ratio']:.3f} | {s['worst_ratio']:.2f} | {s['vx']:.4f} | "
-               f"{s['objective']:.4f} |" for n, v, s in log]]
+               f"{s['objective']:.4f} |" for n, v, s in log], "", *interval_section(fitted, cov, labels)]
     Path(args.out).write_text("\n".join(lines) + "\n", encoding="utf-8")
     print(args.out)
+
+
+def _rewrite(path: Path, noise: FusedNoise, section: list[str]) -> None:
+    """``--interval-only``: the settings block of ``path`` from ``noise``, its interval section replaced (appended
+    when absent), the rest of the file (the earlier steps' search) kept."""
+    text = path.read_text(encoding="utf-8")
+    head, _sep, _old = text.partition(INTERVAL_HEADING)
+    start = head.index("```\n") + 4
+    end = head.index("```", start)
+    head = head[:start] + "".join(f"{k} = {v!r}\n" for k, v in asdict(noise).items()) + head[end:]
+    head = re.sub(r"; vy 95 % coverage per item \(interval settings:[^\n]*", "; the vy interval: below.", head)
+    path.write_text(head.rstrip("\n") + "\n\n" + "\n".join(section) + "\n", encoding="utf-8")
 
 
 if __name__ == "__main__":
