@@ -211,7 +211,8 @@ def main() -> None:
               "now: the shipped settings (`interval_*`, fitted on the fit items of `tools/fit_fused_noise.py` "
               "only, their leave-one-log-out coverage in `benchmarks/results/fused_noise_fit.md`). The estimates "
               "are the same.", "",
-              "| log | store | fused-nw previous | fused-nw | fused-gpr previous | fused-gpr |", "|---|---|---|---|---|---|",
+              "| log | store | fused-nw previous | fused-nw | fused-gpr previous | fused-gpr |",
+              "|---|---|---|---|---|---|",
               *[f"| {n} | {s} | {pn:.3f} | {cn:.3f} | {pg:.3f} | {cg:.3f} |"
                 for n, s, cn, cg, pn, pg, _nn, _ng in cov]]
 

@@ -42,10 +42,11 @@ with d the RMS of kernel vy - filter vy over ``interval_tau_s``: the covariance 
 time-correlated pseudo-measurement errors as white says little about its error (on the fit logs its weight
 came out at zero when free; it is held at 1 so that a coasting or starting filter still widens), the
 disagreement and the size of vy (the model mismatch of tires and store scales with the sideslip) say more.
-A sample with a missing or non-finite channel is flagged
-``valid=False``: the filter predicts through it with the last good IMU sample and recovers. The noise settings
-(:class:`FusedNoise` defaults) were fitted once on simulator data, never on a log being estimated
-(``tools/fit_fused_noise.py``, ``benchmarks/results/fused_noise_fit.md``).
+
+A sample with a missing or non-finite channel is flagged ``valid=False``: the filter predicts through it with the
+last good IMU sample and recovers. The noise settings (:class:`FusedNoise` defaults) were fitted once on
+simulator data, never on a log being estimated (``tools/fit_fused_noise.py``,
+``benchmarks/results/fused_noise_fit.md``).
 """
 
 from __future__ import annotations

@@ -249,9 +249,9 @@ def vy_coverage(t: dict, noise: FusedNoise) -> float:
 
 def fit_interval(traces: list[dict], names: list[str], noise: FusedNoise) -> tuple[dict, dict]:
     """The vy interval settings fitted on all ``traces`` (:func:`calibrate_vy_interval`, 3 significant digits),
-    and per trace its coverage with :data:`PREVIOUS_INTERVAL` (``before``), with the settings fitted on all (``in_sample``) and with
-    those fitted leaving out every trace of its log, whatever its store or kernel (``held_out``: the figure to
-    judge them by). ``names``: the log of each trace."""
+    and per trace its coverage with :data:`PREVIOUS_INTERVAL` (``before``), with the settings fitted on all
+    (``in_sample``) and with those fitted leaving out every trace of its log, whatever its store or kernel
+    (``held_out``: the figure to judge them by). ``names``: the log of each trace."""
     logs = [_interval_log(t) for t in traces]
     fitted = {k: 0.0 if abs(v) < 1e-6 else float(f"{v:.3g}")  # a weight at the optimiser's zero edge: 0
               for k, v in calibrate_vy_interval(logs).items()}
