@@ -24,7 +24,10 @@ step) is switched off, which halves the cost.
 The helpers are inlined into ``run`` (numba ``inline="always"``): split for reading, one loop when compiled
 (calls with the two named tuples below cost a third of the speed otherwise). Floating-point errors follow numpy
 (``error_model="numpy"``: a division by zero gives inf or nan, which the non-finite stop records as a failed
-run, instead of an exception that would end the whole batch; it also drops a zero test per division).
+run, instead of an exception that would end the whole batch; it also drops a zero test per division). The loop
+allocates nothing and is compiled without numba's reference counting (``_nrt=False``): every array it touches is
+borrowed from the caller, and the atomic increments and decrements numba emits for each array taken out of a
+named tuple or sliced took 8-10 % of a sweep's CPU time (perf; the same bits either way).
 
 Arguments are grouped in two named tuples: ``MjArrays`` (views of MuJoCo's ``mjData``) and ``Batch`` (the
 vehicles' indices, parameters, state, inputs and output), with these layouts (n_veh vehicles, 4 corners FL, FR,
@@ -74,8 +77,9 @@ REF_CG, REF_SPRUNG_CG = 0.0, 1.0  # values of P_REF
 
 # --- state columns -------------------------------------------------------------------------
 (S_INT, S_DELTA, S_STOPPED, S_STOP_T, S_STOP_CODE, S_NOUT, S_SAT, S_PREV_E, S_DERIV, S_STEER, S_W0, S_W1,
- S_W2) = range(13)
-NS = 13  # S_W*: the chassis's local angular velocity at a sample, kept across mj_step2 for the accelerometer
+ S_W2, S_RECORDED) = range(14)
+NS = 14  # S_W*: the chassis's local angular velocity at a sample, kept across mj_step2 for the accelerometer;
+# S_RECORDED: 1.0 when the vehicle recorded a sample in this step (its accelerometer is read after mj_step2)
 D_FILTER_S = 0.05  # time constant of the PID's derivative filter
 
 # --- input columns -------------------------------------------------------------------------
@@ -587,17 +591,18 @@ def _record_accelerometer(mj, b, v, row):
     xm = mj.xmat
     wl0, wl1, wl2 = b.vs[v, S_W0], b.vs[v, S_W1], b.vs[v, S_W2]
     al0, al1, al2 = mj.qacc[fd + 3], mj.qacc[fd + 4], mj.qacc[fd + 5]
-    w = np.empty(3)
-    a = np.empty(3)
-    for i in range(3):
-        w[i] = xm[cb, 3 * i] * wl0 + xm[cb, 3 * i + 1] * wl1 + xm[cb, 3 * i + 2] * wl2
-        a[i] = xm[cb, 3 * i] * al0 + xm[cb, 3 * i + 1] * al1 + xm[cb, 3 * i + 2] * al2
+    w0 = xm[cb, 0] * wl0 + xm[cb, 1] * wl1 + xm[cb, 2] * wl2
+    w1 = xm[cb, 3] * wl0 + xm[cb, 4] * wl1 + xm[cb, 5] * wl2
+    w2 = xm[cb, 6] * wl0 + xm[cb, 7] * wl1 + xm[cb, 8] * wl2
+    a0 = xm[cb, 0] * al0 + xm[cb, 1] * al1 + xm[cb, 2] * al2
+    a1 = xm[cb, 3] * al0 + xm[cb, 4] * al1 + xm[cb, 5] * al2
+    a2 = xm[cb, 6] * al0 + xm[cb, 7] * al1 + xm[cb, 8] * al2
     d0 = mj.xipos[cb, 0] - mj.xpos[cb, 0]
     d1 = mj.xipos[cb, 1] - mj.xpos[cb, 1]
     d2 = mj.xipos[cb, 2] - mj.xpos[cb, 2]
-    wd0, wd1, wd2 = w[1] * d2 - w[2] * d1, w[2] * d0 - w[0] * d2, w[0] * d1 - w[1] * d0
-    apx = mj.qacc[fd] + (a[1] * d2 - a[2] * d1) + (w[1] * wd2 - w[2] * wd1)
-    apy = mj.qacc[fd + 1] + (a[2] * d0 - a[0] * d2) + (w[2] * wd0 - w[0] * wd2)
+    wd0, wd1, wd2 = w1 * d2 - w2 * d1, w2 * d0 - w0 * d2, w0 * d1 - w1 * d0
+    apx = mj.qacc[fd] + (a1 * d2 - a2 * d1) + (w1 * wd2 - w2 * wd1)
+    apy = mj.qacc[fd + 1] + (a2 * d0 - a0 * d2) + (w2 * wd0 - w0 * wd2)
     psi = math.atan2(xm[cb, 3], xm[cb, 0])
     cps, sps = math.cos(psi), math.sin(psi)
     b.out[v, row, C_AX] = cps * apx + sps * apy
@@ -652,7 +657,7 @@ def _vehicle_step(mj, b, v, step, t, dt, dt_in, record, row):
     return record
 
 
-@numba.njit(cache=True, fastmath=False, error_model="numpy")
+@numba.njit(cache=True, fastmath=False, error_model="numpy", _nrt=False)
 def run(mp, dp, step0, n_steps, k_sample, dt, dt_in, mj, b, refill):
     """Advance every vehicle from global step ``step0`` up to ``n_steps``; returns the step reached.
 
@@ -663,7 +668,6 @@ def run(mp, dp, step0, n_steps, k_sample, dt, dt_in, mj, b, refill):
     ``mjData``; ``mj``: ``MjArrays``; ``b``: ``Batch``; ``dt_in``: the input table's step (s).
     """
     n_veh = b.idx.shape[0]
-    recorded = np.zeros(n_veh, dtype=np.bool_)
     for step in range(step0, n_steps):
         alive = False
         free = False
@@ -682,10 +686,10 @@ def run(mp, dp, step0, n_steps, k_sample, dt, dt_in, mj, b, refill):
         _mj_step1(mp, dp)
         for v in range(n_veh):
             local = step - b.start[v]
-            recorded[v] = _vehicle_step(mj, b, v, local, local * dt, dt, dt_in, local % k_sample == 0,
-                                        local // k_sample)
+            rec = _vehicle_step(mj, b, v, local, local * dt, dt, dt_in, local % k_sample == 0, local // k_sample)
+            b.vs[v, S_RECORDED] = 1.0 if rec else 0.0
         _mj_step2(mp, dp)
         for v in range(n_veh):
-            if recorded[v] and b.vp[v, P_REF] == REF_SPRUNG_CG:
+            if b.vs[v, S_RECORDED] > 0.0 and b.vp[v, P_REF] == REF_SPRUNG_CG:
                 _record_accelerometer(mj, b, v, (step - b.start[v]) // k_sample)
     return n_steps
