@@ -65,7 +65,8 @@ _mj_step2 = numba.types.ExternalFunction("mj_step2", _STEP_SIG)
 I_CHASSIS, I_ROOT, I_FREE_QPOS, I_FREE_DOF = 0, 1, 2, 3
 I_CARRIER, I_WHEEL, I_SUSP_DOF, I_SUSP_QPOS, I_SPIN_DOF, I_STEER_DOF, I_STEER_QPOS = 4, 8, 12, 16, 20, 24, 28
 I_QPOS0, I_QPOS1, I_DOF0, I_DOF1 = 32, 33, 34, 35
-NI = 36
+I_SUSP_JNT, I_STEER_JNT = 36, 40  # joint ids (MuJoCo's xaxis, xanchor rows) of the slides and steer hinges
+NI = 44
 
 # --- parameter columns ---------------------------------------------------------------------
 (P_MASS, P_RE, P_SR, P_KT, P_CT, P_R0F, P_R0R, P_CAF, P_CAR, P_FZF, P_FZR, P_FZ0, P_CK, P_ARBF, P_ARBR,
@@ -126,8 +127,9 @@ class MjArrays(NamedTuple):
     qpos: np.ndarray  # (nq,)
     qvel: np.ndarray  # (nv,)
     qacc: np.ndarray  # (nv,) accelerations of the step just taken (after mj_step2)
-    xfrc: np.ndarray  # (nbody, 6) applied force and torque at each body's CoM
-    qfrc: np.ndarray  # (nv,) applied generalised forces
+    xaxis: np.ndarray  # (njnt, 3) joint axes
+    xanchor: np.ndarray  # (njnt, 3) joint anchors
+    qfrc: np.ndarray  # (nv,) applied generalised forces (the only force input: xfrc_applied stays zero)
 
 
 class Batch(NamedTuple):
@@ -207,9 +209,48 @@ def _freeze(mj, b, v):
     for d in range(idx[v, I_DOF0], idx[v, I_DOF1]):
         mj.qvel[d] = 0.0
         mj.qfrc[d] = 0.0
-    for body in range(b.body_range[v, 0], b.body_range[v, 1]):
-        for k in range(6):
-            mj.xfrc[body, k] = 0.0
+
+
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
+def _hinge_torque(mj, j, px, py, pz, fx, fy, fz):
+    """Generalised force of hinge joint ``j`` from a force (fx, fy, fz) at the world point p: its axis dotted
+    with the force's moment about its anchor, a . ((p - x_j) x F)."""
+    rx = px - mj.xanchor[j, 0]
+    ry = py - mj.xanchor[j, 1]
+    rz = pz - mj.xanchor[j, 2]
+    return (mj.xaxis[j, 0] * (ry * fz - rz * fy) + mj.xaxis[j, 1] * (rz * fx - rx * fz)
+            + mj.xaxis[j, 2] * (rx * fy - ry * fx))
+
+
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
+def _push(mj, b, v, c, px, py, pz, fx, fy, fz):
+    """J^T F: a world force (fx, fy, fz) at the world point p, acting on corner ``c``'s carrier (or on its wheel,
+    less the spin hinge, which the caller handles; ``c`` < 0: on the chassis), added to the generalised forces of
+    the joints between that body and the world: the corner's steer hinge (front) and slide, a . F, and the
+    chassis's free joint, F (world frame) and R^T ((p - x_chassis) x F) (its rotational dofs are body-local).
+
+    The same forces as MuJoCo's ``xfrc_applied`` (``mj_xfrcAccumulate``), which computes each body's Jacobian
+    in general form: 27 % of MuJoCo's time per step in a sweep (perf), here a few dozen flops."""
+    idx = b.idx
+    if c >= 0:
+        if c < 2:
+            j = idx[v, I_STEER_JNT + c]
+            mj.qfrc[idx[v, I_STEER_DOF + c]] += _hinge_torque(mj, j, px, py, pz, fx, fy, fz)
+        j = idx[v, I_SUSP_JNT + c]
+        mj.qfrc[idx[v, I_SUSP_DOF + c]] += mj.xaxis[j, 0] * fx + mj.xaxis[j, 1] * fy + mj.xaxis[j, 2] * fz
+    cb = idx[v, I_CHASSIS]
+    fd = idx[v, I_FREE_DOF]
+    rx = px - mj.xpos[cb, 0]
+    ry = py - mj.xpos[cb, 1]
+    rz = pz - mj.xpos[cb, 2]
+    t0, t1, t2 = ry * fz - rz * fy, rz * fx - rx * fz, rx * fy - ry * fx
+    xm = mj.xmat
+    mj.qfrc[fd] += fx
+    mj.qfrc[fd + 1] += fy
+    mj.qfrc[fd + 2] += fz
+    mj.qfrc[fd + 3] += xm[cb, 0] * t0 + xm[cb, 3] * t1 + xm[cb, 6] * t2
+    mj.qfrc[fd + 4] += xm[cb, 1] * t0 + xm[cb, 4] * t1 + xm[cb, 7] * t2
+    mj.qfrc[fd + 5] += xm[cb, 2] * t0 + xm[cb, 5] * t1 + xm[cb, 8] * t2
 
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
@@ -410,15 +451,8 @@ def _corner(mj, b, v, c, t, dt, dt_in, t_drive, t_brake, record, row):
     fx, fy, slope = _fiala(kappa, tan_a, fz, mu, c_k, c_a, shape)
     fwx_w = fx * fwx + fy * ltx
     fwy_w = fx * fwy + fy * lty
-    # force at the contact patch -> force and moment at the wheel body's CoM
-    qx, qy, qz = px - mj.xipos[wb, 0], py - mj.xipos[wb, 1], -mj.xipos[wb, 2]
-    xf = mj.xfrc
-    xf[wb, 0] = fwx_w
-    xf[wb, 1] = fwy_w
-    xf[wb, 2] = fz
-    xf[wb, 3] = qy * fz - qz * fwy_w
-    xf[wb, 4] = qz * fwx_w - qx * fz
-    xf[wb, 5] = qx * fwy_w - qy * fwx_w
+    # the force at the contact patch (px, py, 0) on the joints above the wheel; the spin hinge's share below
+    _push(mj, b, v, c, px, py, 0.0, fwx_w, fwy_w, fz)
     # wheel torques: drive with traction control, brake with ABS, rolling resistance
     share_d = (vp[v, P_DSPLIT] if front else 1.0 - vp[v, P_DSPLIT]) * 0.5
     share_b = (vp[v, P_BSPLIT] if front else 1.0 - vp[v, P_BSPLIT]) * 0.5
@@ -450,9 +484,11 @@ def _corner(mj, b, v, c, t, dt, dt_in, t_drive, t_brake, record, row):
     # the stiff spin mode, implicitly: backward Euler of I omega' = tau(omega) linearised with
     # damp = -d tau / d omega gives omega+ = omega + h tau / (I + h damp), i.e. the wheel's net
     # torque (drive/brake here plus the tire's moment about the spin axis) scaled by I/(I + h damp)
-    tau_tire = xf[wb, 3] * ax_ + xf[wb, 4] * ay_ + xf[wb, 5] * az_
+    qx, qy, qz = px - mj.xipos[wb, 0], py - mj.xipos[wb, 1], -mj.xipos[wb, 2]  # patch from the wheel's centre
+    tau_tire = ((qy * fz - qz * fwy_w) * ax_ + (qz * fwx_w - qx * fz) * ay_
+                + (qx * fwy_w - qy * fwx_w) * az_)
     k_imp = vp[v, P_IW] / (vp[v, P_IW] + dt * damp)
-    mj.qfrc[sd] = k_imp * tau - (1.0 - k_imp) * tau_tire
+    mj.qfrc[sd] = k_imp * (tau + tau_tire)
     if record:
         o = b.out[v, row]
         o[C_OMEGA + c] = omega
@@ -474,31 +510,22 @@ def _anti_roll_bars(mj, b, v):
         qr = mj.qpos[idx[v, I_SUSP_QPOS + 2 * axle + 1]]
         k_bar = b.vp[v, P_ARBF] if axle == 0 else b.vp[v, P_ARBR]
         f_bar = -k_bar * (ql - qr)
-        mj.qfrc[idx[v, I_SUSP_DOF + 2 * axle]] = f_bar
-        mj.qfrc[idx[v, I_SUSP_DOF + 2 * axle + 1]] = -f_bar
+        mj.qfrc[idx[v, I_SUSP_DOF + 2 * axle]] += f_bar
+        mj.qfrc[idx[v, I_SUSP_DOF + 2 * axle + 1]] -= f_bar
 
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _drag(mj, b, v, f_drag, vwx, vwy, speed):
-    """Aerodynamic drag at the CG (chassis frame origin), moved to the chassis CoM."""
+    """Aerodynamic drag at the CG (the chassis frame origin, the free joint's anchor: no moment about it)."""
     if speed <= 1e-9:
         return
-    cb = b.idx[v, I_CHASSIS]
-    fdx, fdy = -f_drag * vwx / speed, -f_drag * vwy / speed
-    ox = mj.xpos[cb, 0] - mj.xipos[cb, 0]
-    oy = mj.xpos[cb, 1] - mj.xipos[cb, 1]
-    oz = mj.xpos[cb, 2] - mj.xipos[cb, 2]
-    xf = mj.xfrc
-    xf[cb, 0] = fdx
-    xf[cb, 1] = fdy
-    xf[cb, 2] = 0.0
-    xf[cb, 3] = -oz * fdy
-    xf[cb, 4] = oz * fdx
-    xf[cb, 5] = ox * fdy - oy * fdx
+    fd = b.idx[v, I_FREE_DOF]
+    mj.qfrc[fd] += -f_drag * vwx / speed
+    mj.qfrc[fd + 1] += -f_drag * vwy / speed
 
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
-def _gravity_tilt(mj, b, v, t, dt_in, psi, speed):
+def _gravity_tilt(mj, b, v, t, dt_in, psi):
     """Road bank phi and grade theta as gravity tilted in the heading frame; returns the vehicle's in-plane tilt
     force (world x, y; N).
 
@@ -506,8 +533,8 @@ def _gravity_tilt(mj, b, v, t, dt_in, psi, speed):
     the road). Gravity in the heading frame (x forward along the road, y left, z the road's normal; Euler angles:
     grade about y, nose up > 0, then bank about x, left side up > 0):
     g_h = -g (sin theta, sin phi cos theta, cos phi cos theta). MuJoCo applies (0, 0, -g), so every body gets
-    m_i (g_h - (0, 0, -g)) at its CoM: a uniform field, exact like gravity itself (no moment about any CoM).
-    Wheels and chassis already got this step's tire and drag forces, the carriers nothing else.
+    m_i (g_h - (0, 0, -g)) at its CoM: a uniform field, exact like gravity itself (no moment about any CoM; none
+    about a wheel's spin axis, which passes through its CoM).
     """
     idx, vp = b.idx, b.vp
     phi = _interp(b.inp, v, IN_BANK, t, dt_in)
@@ -518,22 +545,15 @@ def _gravity_tilt(mj, b, v, t, dt_in, psi, speed):
     cps, sps = math.cos(psi), math.sin(psi)
     dgx = cps * gxh - sps * gyh
     dgy = sps * gxh + cps * gyh
-    xf = mj.xfrc
     cb = idx[v, I_CHASSIS]
     m = vp[v, P_M_CHASSIS]
-    if speed <= 1e-9:  # _drag wrote nothing
-        xf[cb, 0], xf[cb, 1], xf[cb, 2] = 0.0, 0.0, 0.0
-        xf[cb, 3], xf[cb, 4], xf[cb, 5] = 0.0, 0.0, 0.0
-    xf[cb, 0] += m * dgx
-    xf[cb, 1] += m * dgy
-    xf[cb, 2] += m * dgz
+    xi = mj.xipos
+    _push(mj, b, v, -1, xi[cb, 0], xi[cb, 1], xi[cb, 2], m * dgx, m * dgy, m * dgz)
     for c in range(4):
         crb, wb = idx[v, I_CARRIER + c], idx[v, I_WHEEL + c]
         mc, mw = vp[v, P_M_CARRIER], vp[v, P_M_WHEEL]
-        xf[crb, 0], xf[crb, 1], xf[crb, 2] = mc * dgx, mc * dgy, mc * dgz
-        xf[wb, 0] += mw * dgx
-        xf[wb, 1] += mw * dgy
-        xf[wb, 2] += mw * dgz
+        _push(mj, b, v, c, xi[crb, 0], xi[crb, 1], xi[crb, 2], mc * dgx, mc * dgy, mc * dgz)
+        _push(mj, b, v, c, xi[wb, 0], xi[wb, 1], xi[wb, 2], mw * dgx, mw * dgy, mw * dgz)
     m_total = m + 4.0 * (vp[v, P_M_CARRIER] + vp[v, P_M_WHEEL])
     return m_total * dgx, m_total * dgy
 
@@ -621,6 +641,8 @@ def _vehicle_step(mj, b, v, step, t, dt, dt_in, record, row):
     if code != STOP_NONE:
         _stop(mj, b, v, t, code)
         return False
+    for d in range(b.idx[v, I_DOF0], b.idx[v, I_DOF1]):  # this step's forces are summed from zero
+        mj.qfrc[d] = 0.0
     swa = _interp(b.inp, v, IN_SWA, t, dt_in)
     speed = math.sqrt(vwx * vwx + vwy * vwy)
     t_drive, t_brake, f_drag, vx_t = _speed_driver(b, v, t, dt, dt_in, step == 0, vx, speed)
@@ -645,7 +667,7 @@ def _vehicle_step(mj, b, v, step, t, dt, dt_in, record, row):
     _anti_roll_bars(mj, b, v)
     _drag(mj, b, v, f_drag, vwx, vwy, speed)
     if vp[v, P_TILT] > 0.0:
-        gx, gy = _gravity_tilt(mj, b, v, t, dt_in, psi, speed)
+        gx, gy = _gravity_tilt(mj, b, v, t, dt_in, psi)
         fx_sum += gx
         fy_sum += gy
     if vp[v, P_STOP_FZ] > 0.0 and min_fz <= 0.0 and t > 0.0:

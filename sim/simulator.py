@@ -308,6 +308,8 @@ def _run_queue(runs: Sequence[Run], dt: float, n_slots: int) -> tuple[list[SimRe
         idx[i, K.I_STEER_QPOS:K.I_STEER_QPOS + 4] = lay.steer_qpos[i]
         idx[i, K.I_QPOS0:K.I_QPOS1 + 1] = lay.qpos_range[i]
         idx[i, K.I_DOF0:K.I_DOF1 + 1] = lay.dof_range[i]
+        idx[i, K.I_SUSP_JNT:K.I_SUSP_JNT + 4] = model.dof_jntid[lay.susp_dof[i]]
+        idx[i, K.I_STEER_JNT:K.I_STEER_JNT + 2] = model.dof_jntid[lay.steer_dof[i, :2]]
     # bodies of vehicle i: from its attachment body to the next one's
     roots = [int(model.body_rootid[b]) for b in lay.chassis_body]
     body_range = np.array([[roots[i], roots[i + 1] if i + 1 < n else model.nbody] for i in range(n)],
@@ -316,7 +318,7 @@ def _run_queue(runs: Sequence[Run], dt: float, n_slots: int) -> tuple[list[SimRe
                 np.full((n, n_out, K.NCH), np.nan), data.qpos.copy(), np.zeros(n, dtype=np.int64),
                 np.zeros(n, dtype=np.int64))
     mj = K.MjArrays(data.xpos, data.xmat, data.xipos, data.cvel, data.subtree_com, data.qpos, data.qvel,
-                    data.qacc, data.xfrc_applied, data.qfrc_applied)
+                    data.qacc, data.xaxis, data.xanchor, data.qfrc_applied)
     slot_run = [-1] * n
     done: list[tuple[int, np.ndarray, np.ndarray]] = []
     lost: list[int] = []
