@@ -161,8 +161,10 @@ def _interp(inp, v, col, t, dt_in):
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 def _load_curve(fz, fz0, pky2):
-    """C_alpha(F_z) up to its scale: sin(2 atan(F_z / (PKY2 Fz0))) (Pacejka's MF load curve)."""
-    return math.sin(2.0 * math.atan(max(fz, 0.0) / (pky2 * fz0)))
+    """C_alpha(F_z) up to its scale: sin(2 atan(x)), x = F_z / (PKY2 Fz0) (Pacejka's MF load curve), written as
+    the identity 2 x / (1 + x^2): two of the step's transcendental calls per tire fewer."""
+    x = max(fz, 0.0) / (pky2 * fz0)
+    return 2.0 * x / (1.0 + x * x)
 
 
 @numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
