@@ -19,7 +19,9 @@ raised) to ``on_result`` in completion order.
 
 from __future__ import annotations
 
+import atexit
 import concurrent.futures as cf
+import gc
 import multiprocessing
 import os
 import threading
@@ -35,7 +37,10 @@ class SchedulerError(RuntimeError):
 
 
 def _end_with_parent() -> None:
-    """Worker initializer: a daemon thread that ends this process when its parent process ends."""
+    """Worker initializer: a daemon thread that ends this process when its parent process ends; and a quick
+    exit (``gc.freeze`` at exit: the interpreter's last collections then skip every object, which in a worker
+    that imported numba, MuJoCo and pandas took 0.3-0.5 s of each worker's way out, measured)."""
+    atexit.register(gc.freeze)
     parent = multiprocessing.parent_process()
     if parent is None:
         return

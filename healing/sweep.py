@@ -508,12 +508,15 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
 def _warm(compile: bool = False) -> None:
     """Worker start-up while the parent builds the grid: the simulator's modules imported, and with
     ``compile`` its step loop compiled (and cached on disk) by a tiny run."""
+    import gc
+
     from velheal.sim import simulator as S
 
     if compile:
         from velheal.sim.maneuvers import straight
 
         S.simulate(S.Run(load_vehicle("chevrolet_equinox"), straight(30.0, 0.05)))
+    gc.freeze()  # what the imports made lives as long as the worker: the collector no longer scans it
 
 
 # --- summaries -----------------------------------------------------------------------------------
