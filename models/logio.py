@@ -346,8 +346,18 @@ def parquet_bytes(frame: pd.DataFrame) -> bytes:
         buf = io.BytesIO()
         frame.to_parquet(buf, index=False)
         return buf.getvalue()
-    arrays = [pa.array(col.to_numpy() if isinstance(col.dtype, np.dtype) else col, from_pandas=True)
-              for _, col in frame.items()]
+    arrays: list[Any] = [None] * len(names)
+    by_dtype: dict[np.dtype, list[int]] = {}
+    for i, d in enumerate(dtypes):
+        if isinstance(d, np.dtype) and d.kind in "fib":
+            by_dtype.setdefault(d, []).append(i)
+        else:
+            col = frame.iloc[:, i]
+            arrays[i] = pa.array(col.to_numpy() if isinstance(col.dtype, np.dtype) else col, from_pandas=True)
+    for d, cols in by_dtype.items():  # one copy per dtype instead of a Series per column (pandas' bookkeeping)
+        block = np.asfortranarray(frame.iloc[:, cols].to_numpy(dtype=d))
+        for j, i in enumerate(cols):
+            arrays[i] = pa.array(block[:, j], from_pandas=True)
     key = (tuple(names), tuple(map(str, dtypes)), tuple(str(a.type) for a in arrays))
     schema = _SCHEMAS.get(key)
     if schema is None:
