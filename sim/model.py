@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -133,9 +134,9 @@ def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 0.0):
     Vehicles do not interact (no contacts), so they all start at the origin by default: a vehicle's numbers
     are then the same to the last bit whatever its slot in a batch (``spacing_m`` > 0 lines them up for viewing).
 
-    The model is composed with ``mjcf`` (one part per vehicle, attached under a free joint) and compiled once
-    per set of vehicles and step (cached per process); the simulator steps it with the raw ``mujoco`` API,
-    which never changes the model's fields, so the cached model is shared as it is.
+    The model is composed with ``mjcf`` (one part per vehicle, attached under a free joint; its text kept on disk,
+    ``_model_xml``) and compiled once per set of vehicles and step (cached per process); the simulator steps it
+    with the raw ``mujoco`` API, which never changes the model's fields, so the cached model is shared as it is.
     """
     import mujoco
 
@@ -145,19 +146,66 @@ def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 0.0):
     return model, data, layout
 
 
-@functools.lru_cache(maxsize=16)
-def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
-    import mujoco
+def _free_joint(i: int) -> str:
+    return f"v{i}/free/"  # the free joint of vehicle i's attachment frame, as mjcf names it
 
-    mjcf = _mjcf()
+
+def compose(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
+    """The ``mjcf`` model holding ``vehicles`` (what ``build`` compiles, through its text)."""
     world = arena(timestep_s, len(vehicles))
-    free_names = []
     for i, v in enumerate(vehicles):
         frame = world.attach(vehicle_part(v, model_name=f"v{i}"))
         frame.pos = [0.0, i * spacing_m, v.cg_height_m]
-        free_names.append(frame.add("freejoint", name="free").full_identifier)
-    physics = mjcf.Physics.from_mjcf_model(world)
-    model = physics.model.ptr
+        name = frame.add("freejoint", name="free").full_identifier
+        if name != _free_joint(i):
+            raise RuntimeError(f"mjcf named vehicle {i}'s free joint {name!r}, not {_free_joint(i)!r}")
+    if world.get_assets():
+        raise RuntimeError("the vehicle model has assets: its MJCF text alone does not compile it")
+    return world
+
+
+MODEL_CACHE = Path(__file__).parent / "__pycache__" / "velheal-models"
+
+
+def _model_xml(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float) -> str:
+    """The text of ``compose``, kept on disk beside numba's cache of the step loop (``MODEL_CACHE``), so that a new
+    process compiles its model from the text (3 ms) instead of importing dm_control and composing it (0.1-0.2 s
+    CPU for 1-8 vehicles, measured). The file's name is the SHA-256 of what the model depends on: this module's
+    source, the vehicles' fields (their repr), the step, the spacing and the mujoco version (dm-control's is left
+    out: asking for it costs 30 ms, and another mjcf writes the same composition in other words at most); a
+    folder that cannot be written is no error (the text is composed every time)."""
+    import hashlib
+
+    import mujoco
+
+    key = hashlib.sha256("\n".join(
+        [Path(__file__).read_text(encoding="utf-8"), repr(vehicles), repr(timestep_s), repr(spacing_m),
+         mujoco.__version__]).encode("utf-8")).hexdigest()
+    path = MODEL_CACHE / f"{key}.xml"
+    try:
+        return path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        pass
+    xml = compose(vehicles, timestep_s, spacing_m).to_xml_string()
+    try:
+        from velheal.atomic import write_text
+
+        MODEL_CACHE.mkdir(parents=True, exist_ok=True)
+        write_text(path, xml)
+    except OSError:
+        pass
+    return xml
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
+    import os
+
+    import mujoco
+
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    model = mujoco.MjModel.from_xml_string(_model_xml(vehicles, timestep_s, spacing_m))
+    free_names = [_free_joint(i) for i in range(len(vehicles))]
     n = len(vehicles)
 
     def body(i, name):
@@ -198,4 +246,5 @@ def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float
     return model, layout
 
 
-__all__ = ["CORNERS", "VehicleLayout", "build", "unloaded_radius_m", "vehicle_part"]
+__all__ = ["CORNERS", "MODEL_CACHE", "VehicleLayout", "build", "compose", "unloaded_radius_m",
+           "vehicle_part"]

@@ -1,0 +1,64 @@
+"""The composed model's text kept on disk: a new process compiles the same model without composing it again."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from velheal.models.logio import load_vehicle
+from velheal.sim import model as Mo
+
+
+def _binary(model) -> bytes:
+    buf = np.zeros(mujoco.mj_sizeModel(model), dtype=np.uint8)
+    mujoco.mj_saveModel(model, None, buf)
+    return buf.tobytes()
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    folder = tmp_path / "models"
+    monkeypatch.setattr(Mo, "MODEL_CACHE", folder)
+    Mo._compiled.cache_clear()
+    yield folder
+    Mo._compiled.cache_clear()
+
+
+def test_cached_text_compiles_the_composed_model(cache, monkeypatch):
+    """Two paths agree: the model compiled from the file written by the first build is, byte for byte, the one
+    dm_control's own Physics compiles from the composition; the second build never composes."""
+    from dm_control import mjcf
+
+    v = load_vehicle("chevrolet_equinox")
+    vehicles = (v, v.replace(drivetrain="rwd"))
+    reference = mjcf.Physics.from_mjcf_model(Mo.compose(vehicles, 0.0025, 0.0)).model.ptr
+    first, _ = Mo._compiled(vehicles, 0.0025, 0.0)
+    assert len(list(cache.glob("*.xml"))) == 1
+    Mo._compiled.cache_clear()
+
+    def no_composing(*args):
+        raise AssertionError("composed again although the text was on disk")
+
+    monkeypatch.setattr(Mo, "compose", no_composing)
+    second, layout = Mo._compiled(vehicles, 0.0025, 0.0)
+    assert _binary(first) == _binary(second) == _binary(reference)
+    assert layout.chassis_body.tolist() == [mujoco.mj_name2id(second, mujoco.mjtObj.mjOBJ_BODY, f"v{i}/chassis")
+                                            for i in range(2)]
+
+
+def test_another_car_or_step_is_another_file(cache):
+    v = load_vehicle("chevrolet_equinox")
+    Mo._compiled((v,), 0.0025, 0.0)
+    Mo._compiled((v.replace(cg_height_m=0.5),), 0.0025, 0.0)
+    Mo._compiled((v,), 0.00125, 0.0)
+    assert len(list(cache.glob("*.xml"))) == 3
+    heights = {m.body_pos[1][2] for m in (Mo._compiled((v,), 0.0025, 0.0)[0],
+                                          Mo._compiled((v.replace(cg_height_m=0.5),), 0.0025, 0.0)[0])}
+    assert heights == {0.6, 0.5}
+
+
+def test_a_folder_that_cannot_be_written_is_no_error(cache, tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setattr(Mo, "MODEL_CACHE", blocker / "models")
+    model, _ = Mo._compiled((load_vehicle("chevrolet_equinox"),), 0.0025, 0.0)
+    assert model.nbody == 11  # the world, the attachment frame, chassis, 4 carriers, 4 wheels
