@@ -135,10 +135,24 @@ class RunSpec:
 
 
 def limit_swa_deg(vehicle: Vehicle, speed_kph: float, mu: float) -> float:
-    """Steady-state limit steering-wheel angle (deg) at a speed (kph) and friction (casadi, Fiala bicycle)."""
-    from velheal.models.steady_state import limit_steer
+    """Steady-state limit steering-wheel angle (deg) at a speed (kph) and friction (casadi, Fiala bicycle).
 
-    return math.degrees(limit_steer(vehicle, speed_kph / 3.6, mu)) * vehicle.steering_ratio
+    Kept on disk (``models.diskcache``): the default grid's 48 limits cost 1.2 s of CPU (continuation and Newton
+    solves) at every sweep's start, in the parent while its workers start. Keyed by the sources of
+    ``models.steady_state`` and ``models.vehicle``, the casadi version, the vehicle's fields, speed and mu; the
+    value is its repr (the same float)."""
+    import casadi
+
+    from velheal.models import steady_state
+    from velheal.models import vehicle as vehicle_module
+    from velheal.models.diskcache import cached, source
+
+    def solve() -> str:
+        return repr(math.degrees(steady_state.limit_steer(vehicle, speed_kph / 3.6, mu)) * vehicle.steering_ratio)
+
+    parts = [source(steady_state.__file__), source(vehicle_module.__file__), casadi.__version__, repr(vehicle),
+             repr(float(speed_kph)), repr(float(mu))]
+    return cached("limit-swa-deg", parts, solve, float)
 
 
 def grid(spec: SweepSpec = SweepSpec()) -> list[RunSpec]:

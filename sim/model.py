@@ -21,7 +21,6 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -135,7 +134,7 @@ def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 0.0):
     are then the same to the last bit whatever its slot in a batch (``spacing_m`` > 0 lines them up for viewing).
 
     The model is composed with ``mjcf`` (one part per vehicle, attached under a free joint; its text kept on disk,
-    ``_model_xml``) and compiled once per set of vehicles and step (cached per process); the simulator steps it
+    ``_model``) and compiled once per set of vehicles and step (cached per process); the simulator steps it
     with the raw ``mujoco`` API, which never changes the model's fields, so the cached model is shared as it is.
     """
     import mujoco
@@ -164,37 +163,19 @@ def compose(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
     return world
 
 
-MODEL_CACHE = Path(__file__).parent / "__pycache__" / "velheal-models"
-
-
-def _model_xml(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float) -> str:
-    """The text of ``compose``, kept on disk beside numba's cache of the step loop (``MODEL_CACHE``), so that a new
-    process compiles its model from the text (3 ms) instead of importing dm_control and composing it (0.1-0.2 s
-    CPU for 1-8 vehicles, measured). The file's name is the SHA-256 of what the model depends on: this module's
-    source, the vehicles' fields (their repr), the step, the spacing and the mujoco version (dm-control's is left
-    out: asking for it costs 30 ms, and another mjcf writes the same composition in other words at most); a
-    folder that cannot be written is no error (the text is composed every time)."""
-    import hashlib
-
+def _model(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
+    """The compiled model, from the text of ``compose`` kept on disk (``models.diskcache``, beside numba's cache
+    of the step loop): a new process compiles it in 3 ms instead of importing dm_control and composing it
+    (0.1-0.2 s CPU for 1-8 vehicles, measured). Keyed by this module's source, the vehicles' fields (their
+    repr), the step, the spacing and the mujoco version (dm-control's is left out: asking for it costs 30 ms,
+    and another mjcf writes the same composition in other words at most)."""
     import mujoco
 
-    key = hashlib.sha256("\n".join(
-        [Path(__file__).read_text(encoding="utf-8"), repr(vehicles), repr(timestep_s), repr(spacing_m),
-         mujoco.__version__]).encode("utf-8")).hexdigest()
-    path = MODEL_CACHE / f"{key}.xml"
-    try:
-        return path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError):
-        pass
-    xml = compose(vehicles, timestep_s, spacing_m).to_xml_string()
-    try:
-        from velheal.atomic import write_text
+    from velheal.models.diskcache import cached, source
 
-        MODEL_CACHE.mkdir(parents=True, exist_ok=True)
-        write_text(path, xml)
-    except OSError:
-        pass
-    return xml
+    parts = [source(__file__), repr(vehicles), repr(timestep_s), repr(spacing_m), mujoco.__version__]
+    return cached("mjcf", parts, lambda: compose(vehicles, timestep_s, spacing_m).to_xml_string(),
+                  mujoco.MjModel.from_xml_string)
 
 
 @functools.lru_cache(maxsize=16)
@@ -204,7 +185,7 @@ def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float
     import mujoco
 
     os.environ.setdefault("MUJOCO_GL", "disable")
-    model = mujoco.MjModel.from_xml_string(_model_xml(vehicles, timestep_s, spacing_m))
+    model = _model(vehicles, timestep_s, spacing_m)
     free_names = [_free_joint(i) for i in range(len(vehicles))]
     n = len(vehicles)
 
@@ -246,5 +227,5 @@ def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float
     return model, layout
 
 
-__all__ = ["CORNERS", "MODEL_CACHE", "VehicleLayout", "build", "compose", "unloaded_radius_m",
+__all__ = ["CORNERS", "VehicleLayout", "build", "compose", "unloaded_radius_m",
            "vehicle_part"]

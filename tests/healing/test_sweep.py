@@ -259,3 +259,23 @@ def test_sweep_outputs_without_a_settings_record_are_refused(small_sweep, tmp_pa
     (copy / "sweep.json").unlink()
     with pytest.raises(SweepFolderError, match="no sweep.json"):
         run_sweep(SMALL, copy, workers=1, progress=False)
+
+
+def test_limit_angles_kept_on_disk_are_the_solved_ones(tmp_path, monkeypatch):
+    """Two paths agree to the bit: the steering limit solved, and read back from the disk cache; a later call
+    never solves; another friction is another entry."""
+    from velheal.models import diskcache, steady_state
+    from velheal.models.logio import load_vehicle
+
+    monkeypatch.setattr(diskcache, "CACHE_ROOT", tmp_path)
+    v = load_vehicle("chevrolet_equinox")
+    solved = math.degrees(steady_state.limit_steer(v, 60 / 3.6, 0.6)) * v.steering_ratio
+    assert limit_swa_deg(v, 60.0, 0.6) == solved
+    assert limit_swa_deg(v, 60.0, 0.8) != solved
+
+    def no_solving(*args, **kwargs):
+        raise AssertionError("solved again although the limit was on disk")
+
+    monkeypatch.setattr(steady_state, "limit_steer", no_solving)
+    assert limit_swa_deg(v, 60.0, 0.6) == solved
+    assert len(list((tmp_path / "limit-swa-deg").glob("*.txt"))) == 2

@@ -16,8 +16,10 @@ def _binary(model) -> bytes:
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
-    folder = tmp_path / "models"
-    monkeypatch.setattr(Mo, "MODEL_CACHE", folder)
+    from velheal.models import diskcache
+
+    monkeypatch.setattr(diskcache, "CACHE_ROOT", tmp_path)
+    folder = tmp_path / "mjcf"
     Mo._compiled.cache_clear()
     yield folder
     Mo._compiled.cache_clear()
@@ -32,7 +34,7 @@ def test_cached_text_compiles_the_composed_model(cache, monkeypatch):
     vehicles = (v, v.replace(drivetrain="rwd"))
     reference = mjcf.Physics.from_mjcf_model(Mo.compose(vehicles, 0.0025, 0.0)).model.ptr
     first, _ = Mo._compiled(vehicles, 0.0025, 0.0)
-    assert len(list(cache.glob("*.xml"))) == 1
+    assert len(list(cache.glob("*.txt"))) == 1
     Mo._compiled.cache_clear()
 
     def no_composing(*args):
@@ -50,15 +52,27 @@ def test_another_car_or_step_is_another_file(cache):
     Mo._compiled((v,), 0.0025, 0.0)
     Mo._compiled((v.replace(cg_height_m=0.5),), 0.0025, 0.0)
     Mo._compiled((v,), 0.00125, 0.0)
-    assert len(list(cache.glob("*.xml"))) == 3
+    assert len(list(cache.glob("*.txt"))) == 3
     heights = {m.body_pos[1][2] for m in (Mo._compiled((v,), 0.0025, 0.0)[0],
                                           Mo._compiled((v.replace(cg_height_m=0.5),), 0.0025, 0.0)[0])}
     assert heights == {0.6, 0.5}
 
 
 def test_a_folder_that_cannot_be_written_is_no_error(cache, tmp_path, monkeypatch):
+    from velheal.models import diskcache
+
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    monkeypatch.setattr(Mo, "MODEL_CACHE", blocker / "models")
+    monkeypatch.setattr(diskcache, "CACHE_ROOT", blocker)
     model, _ = Mo._compiled((load_vehicle("chevrolet_equinox"),), 0.0025, 0.0)
     assert model.nbody == 11  # the world, the attachment frame, chassis, 4 carriers, 4 wheels
+
+
+def test_a_damaged_file_is_composed_again(cache):
+    v = load_vehicle("chevrolet_equinox")
+    good = _binary(Mo._compiled((v,), 0.0025, 0.0)[0])
+    Mo._compiled.cache_clear()
+    (path,) = cache.glob("*.txt")
+    path.write_text("<mujoco><worldbody><body")  # cut short
+    assert _binary(Mo._compiled((v,), 0.0025, 0.0)[0]) == good
+    assert path.read_text().endswith("</mujoco>\n")
