@@ -25,6 +25,7 @@ Execution, resume and failure handling: see ``run_sweep``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import io
@@ -451,7 +452,7 @@ def write_runs_csv(out_dir: str | os.PathLike, runs: Sequence[RunSpec]) -> pd.Da
 
 def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep", workers: int = 2,
               scheduler: Any = None, progress: bool = True, runs: Sequence[RunSpec] | None = None,
-              force: bool = False, timing: dict[str, float] | None = None) -> pd.DataFrame:
+              force: bool = False, timing: dict[str, float] | None = None, executor: Any = None) -> pd.DataFrame:
     """Run the sweep into ``out_dir`` and return the runs table (also written as ``out_dir/runs.csv``).
 
     The unit of work is a queue of runs simulated through a refilling batch of ``spec.batch_size`` vehicles in
@@ -460,7 +461,8 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
     per worker of similar length (``work_units``). Each worker writes its runs' outputs atomically. Resume:
     started again with the same arguments, only the runs without output are simulated and written; a run's
     bytes do not depend on its queue, slot or neighbours, so this gives the same bytes as an uninterrupted
-    sweep. ``runs.csv`` is rebuilt from the sidecars at the end. A run that diverges is written with status
+    sweep. ``executor``: an executor of ``open_executor(workers, scheduler)`` already open (the command line
+    starts its workers before it imports this module). ``runs.csv`` is rebuilt from the sidecars at the end. A run that diverges is written with status
     'failed' and its reason; a queue whose worker died leaves its runs 'missing' (a rerun retries them); the
     sweep goes on either way. ``runs`` replaces ``grid(spec)`` (tests, partial sweeps). ``timing`` (a dict),
     if given, receives ``vehicle_s`` (simulated in this call), ``wall_s`` and ``runs_simulated``.
@@ -479,7 +481,8 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
     started = time.perf_counter()
     out = Path(out_dir)
     errors: list[str] = []
-    with open_executor(workers, scheduler) as ex:  # a scheduler is reached (or refused) first
+    opened = open_executor(workers, scheduler) if executor is None else contextlib.nullcontext(executor)
+    with opened as ex:  # a scheduler is reached (or refused) first
         from velheal.sim.simulator import kernel_cached
 
         # the workers start while the grid is built; with no compiled loop on disk, one worker compiles it

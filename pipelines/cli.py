@@ -231,8 +231,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from velheal.healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
+    import time
+
     from velheal.models.logio import TILT_LIMIT_RAD, load_vehicle
+
+    started = time.perf_counter()
 
     for flag, value in (("--bank-rad", args.bank_rad), ("--grade-rad", args.grade_rad)):
         if not (math.isfinite(value) and abs(value) <= TILT_LIMIT_RAD):
@@ -243,16 +246,23 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
     load_vehicle(args.vehicle)  # an unknown vehicle is bad input
-    spec = SweepSpec(vehicle=args.vehicle, drivetrain=None if args.drivetrain == "preset" else args.drivetrain,
-                     traction_control=args.traction_control, bank_rad=args.bank_rad, grade_rad=args.grade_rad)
-    timing: dict[str, float] = {}
-    runs = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet,
-                     force=args.force, timing=timing)
+    from velheal.healing.executor import open_executor
+
+    with open_executor(args.workers, args.scheduler, preload=("velheal.healing.sweep",)) as ex:
+        from velheal.healing.sweep import SweepSpec, run_sweep  # while the workers start
+
+        drivetrain = None if args.drivetrain == "preset" else args.drivetrain
+        spec = SweepSpec(vehicle=args.vehicle, drivetrain=drivetrain, traction_control=args.traction_control,
+                         bank_rad=args.bank_rad, grade_rad=args.grade_rad)
+        timing: dict[str, float] = {}
+        runs = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet,
+                         force=args.force, timing=timing, executor=ex)
+    from velheal.healing.sweep import envelope_share_table, lost_control_table
     print(f"{out}: {len(runs)} runs; status {runs['status'].value_counts().to_dict()}")
     print("share of runs that left the Bobier-Gerdes envelope:")
     print(envelope_share_table(runs).to_string(index=False))
     print(lost_control_table(runs).to_string(index=False))
-    wall = timing["wall_s"]
+    wall = time.perf_counter() - started  # the command's, its workers' start and runs.csv included
     print(f"simulated {timing['runs_simulated']} runs, {timing['vehicle_s']:.0f} vehicle-seconds in {wall:.1f} s "
           f"of wall time: {timing['vehicle_s'] / max(wall, 1e-9):.0f} vehicle-seconds per second")
     return 0
