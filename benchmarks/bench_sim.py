@@ -3,7 +3,8 @@ the default sweep's 320 runs through refilling batches against fixed batches of 
 path before issue 14), on the same two warm processes, alternated; where a vehicle-step's time goes (MuJoCo's
 mj_step1 + mj_step2, our compiled code, Python); and ``velheal sweep`` end to end, process start included.
 
-Run: ``.venv/bin/python -m benchmarks.bench_sim [--sweep-only]``. Figures are ratios measured in the same run
+Run: ``.venv/bin/python -m benchmarks.bench_sim [--sweep-only | --against REV]`` (``--against ae769e1``: the
+sweep and regen commands of that git revision and of this tree, alternated on the same host load, wall and CPU). Figures are ratios measured in the same run
 (the machine is noisy); targets from issue 2: >= 150x real time for one vehicle, >= 600 vehicle-seconds per
 second in all; issue 14: mixed harsh sweeps >= 900 vehicle-seconds per second, the default sweep <= 4 s.
 """
@@ -169,9 +170,73 @@ def regen_command(passes: int = 3) -> dict:
     return {"wall_s": best, "sim_s": sim_s, "x_real_time": sim_s / best}
 
 
+def _children_cpu_s() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _run_timed(argv: list[str], env: dict | None = None, cwd: str | None = None) -> tuple[float, float, str]:
+    """(wall s, CPU s of the process and all its workers, last line of its output) of one fresh command."""
+    cpu, t = _children_cpu_s(), time.perf_counter()
+    done = subprocess.run(argv, check=True, capture_output=True, text=True, env=env, cwd=cwd)
+    wall = time.perf_counter() - t
+    return wall, _children_cpu_s() - cpu, (done.stdout.strip().splitlines() or [""])[-1]
+
+
+def against_revision(rev: str, passes: int = 2) -> dict:
+    """``velheal sweep`` (default grid) and ``velheal regen`` (20 s log, 4 frictions) of git revision ``rev`` and
+    of this tree, as fresh processes, alternated (baseline, this, baseline, this, ...) so that both see the same
+    host load: best wall time and best CPU time (the process and its workers) of each, and their ratios. The
+    revision is unpacked (``git archive``) into a temporary folder that is imported as ``velheal`` through
+    ``PYTHONPATH``; a first untimed regen compiles (or loads) its step loop."""
+    from velheal.models.logio import data_root
+
+    log = str(data_root() / "logs" / "lat2_step_steer_70kph_noisy.parquet")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with tempfile.TemporaryDirectory() as tmp:
+        src = os.path.join(tmp, "pkg", "velheal")
+        os.makedirs(src)
+        archive = subprocess.run(["git", "archive", rev], cwd=root, check=True, capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", src], input=archive, check=True)
+        envs = {"baseline": {**os.environ, "PYTHONPATH": os.path.join(tmp, "pkg")}, "this": dict(os.environ)}
+        cmds = {"sweep": lambda out: [sys.executable, "-m", "velheal", "sweep", "--out", out, "--quiet"],
+                "regen": lambda out: [sys.executable, "-m", "velheal", "regen", log, "--out", out, "--quiet"]}
+        for name, env in envs.items():  # compile or load each side's step loop, untimed
+            _run_timed(cmds["regen"](os.path.join(tmp, f"warm_{name}")), env, tmp)
+        best = {(c, n): (math.inf, math.inf, "") for c in cmds for n in envs}
+        k = 0
+        for _ in range(passes):
+            for c in ("sweep", "regen", "regen"):
+                for n, env in envs.items():
+                    k += 1
+                    wall, cpu, line = _run_timed(cmds[c](os.path.join(tmp, f"out{k}")), env, tmp)
+                    w0, c0, l0 = best[(c, n)]
+                    best[(c, n)] = (min(w0, wall), min(c0, cpu), line if wall < w0 else l0)
+    return best
+
+
+def report_against(rev: str) -> None:
+    best = against_revision(rev)
+    print(f"against {rev} (fresh processes, alternated; best of 2 sweeps and 4 regens each)")
+    print(f"{'':40s} {'baseline':>10s} {'this':>10s} {'ratio':>7s}")
+    for c, what in (("sweep", "velheal sweep, 320 runs"), ("regen", "velheal regen, 20 s log x 4 mu")):
+        (wb, cb, _), (wt, ct, line) = best[(c, "baseline")], best[(c, "this")]
+        print(f"{what + ', wall s':40s} {wb:10.2f} {wt:10.2f} {wb / wt:7.2f}")
+        print(f"{what + ', CPU s (all processes)':40s} {cb:10.2f} {ct:10.2f} {cb / ct:7.2f}")
+        if c == "sweep":
+            print(f"  3558 vehicle-seconds: {3558 / wb:.0f} -> {3558 / wt:.0f} per second of wall time, "
+                  f"{3558 / cb:.0f} -> {3558 / ct:.0f} per CPU second; its last line: {line}")
+        else:
+            print(f"  80 simulated seconds: {80 / wb:.0f}x -> {80 / wt:.0f}x real time (wall), "
+                  f"{80 / cb:.0f}x -> {80 / ct:.0f}x per CPU second")
+
+
 def step_breakdown(n: int = 8, seconds: float = 20.0) -> dict:
-    """Per vehicle-step (us): the whole simulate() call, the compiled loop, and MuJoCo's two calls alone in a
-    compiled loop on the same model (no forces: MuJoCo's cost hardly depends on the state)."""
+    """Per vehicle-step (us of this thread's CPU time, steadier than wall time on a shared host): the whole
+    simulate() call, the compiled loop, and MuJoCo's two calls alone in a compiled loop on the same model (no
+    forces: MuJoCo's cost hardly depends on the state)."""
     import numba
 
     from velheal.sim import kernel as K
@@ -190,26 +255,26 @@ def step_breakdown(n: int = 8, seconds: float = 20.0) -> dict:
     real = K.run
 
     def timed(*a):
-        t = time.perf_counter()
+        t = time.thread_time()
         out = real(*a)
-        loop["t"] += time.perf_counter() - t
+        loop["t"] += time.thread_time() - t
         return out
 
     timed.signatures = real.signatures  # compiled already: no compile notice
     K.run = timed
     try:
-        t = time.perf_counter()
+        t = time.thread_time()
         res = simulate(runs)
-        total = time.perf_counter() - t
+        total = time.thread_time() - t
     finally:
         K.run = real
     steps = sum(len(r.frame) for r in res) * round(0.025 / PHYSICS_DT_S)
     model, data, _ = build([v] * n, PHYSICS_DT_S)
     k = steps // n
     mj_only(model._address, data._address, 10)
-    t = time.perf_counter()
+    t = time.thread_time()
     mj_only(model._address, data._address, k)
-    mj = time.perf_counter() - t
+    mj = time.thread_time() - t
     us = 1e6 / steps
     return {"total": total * us, "loop": loop["t"] * us, "mujoco": mj * us, "ours": (loop["t"] - mj) * us,
             "python": (total - loop["t"]) * us}
@@ -239,6 +304,14 @@ def report_sweep() -> None:
 
 def main() -> None:
     print(f"uptime: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} (load average 1, 5 min), {os.cpu_count()} cores")
+    if "--against" in sys.argv:
+        report_against(sys.argv[sys.argv.index("--against") + 1])
+        b = step_breakdown()
+        print(f"one vehicle-step in a batch of 8 (us of CPU): simulate() {b['total']:.2f} = compiled loop "
+              f"{b['loop']:.2f} (MuJoCo mj_step1+2 {b['mujoco']:.2f}, our numba code {b['ours']:.2f}) + Python "
+              f"{b['python']:.2f}")
+        print(f"uptime: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} (load average 1, 5 min)")
+        return
     report_sweep()
     if "--sweep-only" in sys.argv:
         return

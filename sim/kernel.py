@@ -11,6 +11,7 @@ lag a step). Per vehicle and step, in this order:
   ``_stop_code``        the stop conditions on that state (thesis 6.4.1; non-finite always)
   ``_speed_driver``     feed-forward + PID speed controller with anti-windup -> drive / brake torque
   ``_corner``           one tire: normal load, slips, brush forces, drive / brake / TC / ABS, implicit spin
+  ``_push``             a force on a corner's chain or the chassis as generalised forces of its joints (J^T F)
   ``_anti_roll_bars``   bar forces on the suspension travel difference
   ``_drag``             aerodynamic drag at the CG
   ``_gravity_tilt``     road bank and grade: gravity tilted in the heading frame (tilted roads only)
