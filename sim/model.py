@@ -166,14 +166,17 @@ def compose(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
 def _model(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
     """The compiled model, from the text of ``compose`` kept on disk (``models.diskcache``, beside numba's cache
     of the step loop): a new process compiles it in 3 ms instead of importing dm_control and composing it
-    (0.1-0.2 s CPU for 1-8 vehicles, measured). Keyed by this module's source, the vehicles' fields (their
-    repr), the step, the spacing and the mujoco version (dm-control's is left out: asking for it costs 30 ms,
-    and another mjcf writes the same composition in other words at most)."""
+    (0.1-0.2 s CPU for 1-8 vehicles, measured). Keyed by the sources of this module and of ``models.vehicle``
+    (whose derived quantities the parts are built from), the vehicles' fields (their repr), the step, the
+    spacing and the mujoco version (dm-control's is left out: asking for it costs 30 ms, and another mjcf writes
+    the same composition in other words at most)."""
     import mujoco
 
+    from velheal.models import vehicle as vehicle_module
     from velheal.models.diskcache import cached, source
 
-    parts = [source(__file__), repr(vehicles), repr(timestep_s), repr(spacing_m), mujoco.__version__]
+    parts = [source(__file__), source(vehicle_module.__file__), repr(vehicles), repr(timestep_s), repr(spacing_m),
+             mujoco.__version__]
     return cached("mjcf", parts, lambda: compose(vehicles, timestep_s, spacing_m).to_xml_string(),
                   mujoco.MjModel.from_xml_string)
 

@@ -76,3 +76,18 @@ def test_a_damaged_file_is_composed_again(cache):
     path.write_text("<mujoco><worldbody><body")  # cut short
     assert _binary(Mo._compiled((v,), 0.0025, 0.0)[0]) == good
     assert path.read_text().endswith("</mujoco>\n")
+
+
+def test_an_edit_of_the_vehicle_module_is_another_file(cache, monkeypatch):
+    """The parts are built from models.vehicle's derived quantities: its source is part of the key."""
+    from velheal.models import diskcache
+    from velheal.models import vehicle as vehicle_module
+
+    v = load_vehicle("chevrolet_equinox")
+    Mo._compiled((v,), 0.0025, 0.0)
+    Mo._compiled.cache_clear()
+    real = diskcache.source
+    monkeypatch.setattr(diskcache, "source",
+                        lambda p: real(p) + ("\n# edited" if str(p) == vehicle_module.__file__ else ""))
+    Mo._compiled((v,), 0.0025, 0.0)
+    assert len(list(cache.glob("*.txt"))) == 2
