@@ -25,6 +25,7 @@ Execution, resume and failure handling: see ``run_sweep``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import io
@@ -135,10 +136,24 @@ class RunSpec:
 
 
 def limit_swa_deg(vehicle: Vehicle, speed_kph: float, mu: float) -> float:
-    """Steady-state limit steering-wheel angle (deg) at a speed (kph) and friction (casadi, Fiala bicycle)."""
-    from velheal.models.steady_state import limit_steer
+    """Steady-state limit steering-wheel angle (deg) at a speed (kph) and friction (casadi, Fiala bicycle).
 
-    return math.degrees(limit_steer(vehicle, speed_kph / 3.6, mu)) * vehicle.steering_ratio
+    Kept on disk (``models.diskcache``): the default grid's 48 limits cost 1.2 s of CPU (continuation and Newton
+    solves) at every sweep's start, in the parent while its workers start. Keyed by the sources of
+    ``models.steady_state`` and ``models.vehicle``, the casadi version, the vehicle's fields, speed and mu; the
+    value is its repr (the same float)."""
+    import casadi
+
+    from velheal.models import steady_state
+    from velheal.models import vehicle as vehicle_module
+    from velheal.models.diskcache import cached, source
+
+    def solve() -> str:
+        return repr(math.degrees(steady_state.limit_steer(vehicle, speed_kph / 3.6, mu)) * vehicle.steering_ratio)
+
+    parts = [source(steady_state.__file__), source(vehicle_module.__file__), casadi.__version__, repr(vehicle),
+             repr(float(speed_kph)), repr(float(mu))]
+    return cached("limit-swa-deg", parts, solve, float)
 
 
 def grid(spec: SweepSpec = SweepSpec()) -> list[RunSpec]:
@@ -437,7 +452,7 @@ def write_runs_csv(out_dir: str | os.PathLike, runs: Sequence[RunSpec]) -> pd.Da
 
 def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep", workers: int = 2,
               scheduler: Any = None, progress: bool = True, runs: Sequence[RunSpec] | None = None,
-              force: bool = False, timing: dict[str, float] | None = None) -> pd.DataFrame:
+              force: bool = False, timing: dict[str, float] | None = None, executor: Any = None) -> pd.DataFrame:
     """Run the sweep into ``out_dir`` and return the runs table (also written as ``out_dir/runs.csv``).
 
     The unit of work is a queue of runs simulated through a refilling batch of ``spec.batch_size`` vehicles in
@@ -446,7 +461,8 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
     per worker of similar length (``work_units``). Each worker writes its runs' outputs atomically. Resume:
     started again with the same arguments, only the runs without output are simulated and written; a run's
     bytes do not depend on its queue, slot or neighbours, so this gives the same bytes as an uninterrupted
-    sweep. ``runs.csv`` is rebuilt from the sidecars at the end. A run that diverges is written with status
+    sweep. ``executor``: an executor of ``open_executor(workers, scheduler)`` already open (the command line
+    starts its workers before it imports this module). ``runs.csv`` is rebuilt from the sidecars at the end. A run that diverges is written with status
     'failed' and its reason; a queue whose worker died leaves its runs 'missing' (a rerun retries them); the
     sweep goes on either way. ``runs`` replaces ``grid(spec)`` (tests, partial sweeps). ``timing`` (a dict),
     if given, receives ``vehicle_s`` (simulated in this call), ``wall_s`` and ``runs_simulated``.
@@ -465,7 +481,8 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
     started = time.perf_counter()
     out = Path(out_dir)
     errors: list[str] = []
-    with open_executor(workers, scheduler) as ex:  # a scheduler is reached (or refused) first
+    opened = open_executor(workers, scheduler) if executor is None else contextlib.nullcontext(executor)
+    with opened as ex:  # a scheduler is reached (or refused) first
         from velheal.sim.simulator import kernel_cached
 
         # the workers start while the grid is built; with no compiled loop on disk, one worker compiles it
@@ -508,12 +525,15 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
 def _warm(compile: bool = False) -> None:
     """Worker start-up while the parent builds the grid: the simulator's modules imported, and with
     ``compile`` its step loop compiled (and cached on disk) by a tiny run."""
+    import gc
+
     from velheal.sim import simulator as S
 
     if compile:
         from velheal.sim.maneuvers import straight
 
         S.simulate(S.Run(load_vehicle("chevrolet_equinox"), straight(30.0, 0.05)))
+    gc.freeze()  # what the imports made lives as long as the worker: the collector no longer scans it
 
 
 # --- summaries -----------------------------------------------------------------------------------

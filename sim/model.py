@@ -133,9 +133,9 @@ def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 0.0):
     Vehicles do not interact (no contacts), so they all start at the origin by default: a vehicle's numbers
     are then the same to the last bit whatever its slot in a batch (``spacing_m`` > 0 lines them up for viewing).
 
-    The model is composed with ``mjcf`` (one part per vehicle, attached under a free joint) and compiled once
-    per set of vehicles and step (cached per process); the simulator steps it with the raw ``mujoco`` API,
-    which never changes the model's fields, so the cached model is shared as it is.
+    The model is composed with ``mjcf`` (one part per vehicle, attached under a free joint; its text kept on disk,
+    ``_model``) and compiled once per set of vehicles and step (cached per process); the simulator steps it
+    with the raw ``mujoco`` API, which never changes the model's fields, so the cached model is shared as it is.
     """
     import mujoco
 
@@ -145,19 +145,51 @@ def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 0.0):
     return model, data, layout
 
 
-@functools.lru_cache(maxsize=16)
-def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
-    import mujoco
+def _free_joint(i: int) -> str:
+    return f"v{i}/free/"  # the free joint of vehicle i's attachment frame, as mjcf names it
 
-    mjcf = _mjcf()
+
+def compose(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
+    """The ``mjcf`` model holding ``vehicles`` (what ``build`` compiles, through its text)."""
     world = arena(timestep_s, len(vehicles))
-    free_names = []
     for i, v in enumerate(vehicles):
         frame = world.attach(vehicle_part(v, model_name=f"v{i}"))
         frame.pos = [0.0, i * spacing_m, v.cg_height_m]
-        free_names.append(frame.add("freejoint", name="free").full_identifier)
-    physics = mjcf.Physics.from_mjcf_model(world)
-    model = physics.model.ptr
+        name = frame.add("freejoint", name="free").full_identifier
+        if name != _free_joint(i):
+            raise RuntimeError(f"mjcf named vehicle {i}'s free joint {name!r}, not {_free_joint(i)!r}")
+    if world.get_assets():
+        raise RuntimeError("the vehicle model has assets: its MJCF text alone does not compile it")
+    return world
+
+
+def _model(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
+    """The compiled model, from the text of ``compose`` kept on disk (``models.diskcache``, beside numba's cache
+    of the step loop): a new process compiles it in 3 ms instead of importing dm_control and composing it
+    (0.1-0.2 s CPU for 1-8 vehicles, measured). Keyed by the sources of this module and of ``models.vehicle``
+    (whose derived quantities the parts are built from), the vehicles' fields (their repr), the step, the
+    spacing and the mujoco version (dm-control's is left out: asking for it costs 30 ms, and another mjcf writes
+    the same composition in other words at most)."""
+    import mujoco
+
+    from velheal.models import vehicle as vehicle_module
+    from velheal.models.diskcache import cached, source
+
+    parts = [source(__file__), source(vehicle_module.__file__), repr(vehicles), repr(timestep_s), repr(spacing_m),
+             mujoco.__version__]
+    return cached("mjcf", parts, lambda: compose(vehicles, timestep_s, spacing_m).to_xml_string(),
+                  mujoco.MjModel.from_xml_string)
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
+    import os
+
+    import mujoco
+
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    model = _model(vehicles, timestep_s, spacing_m)
+    free_names = [_free_joint(i) for i in range(len(vehicles))]
     n = len(vehicles)
 
     def body(i, name):
@@ -198,4 +230,5 @@ def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float
     return model, layout
 
 
-__all__ = ["CORNERS", "VehicleLayout", "build", "unloaded_radius_m", "vehicle_part"]
+__all__ = ["CORNERS", "VehicleLayout", "build", "compose", "unloaded_radius_m",
+           "vehicle_part"]
