@@ -108,7 +108,7 @@ CANDIDATES: tuple[Candidate, ...] = (
     Candidate("roll_centre_height_rear_m", -0.1, 0.3, "linear", 0.03, LATERAL),
     Candidate("roll_steer_front", -0.15, 0.15, "linear", 0.01, LATERAL),
     Candidate("roll_steer_rear", -0.15, 0.15, "linear", 0.01, LATERAL),
-    Candidate("fiala_shape", 0.45, 1.6, "log", 0.05, LATERAL),
+    Candidate("fiala_shape", 0.5, 1.6, "log", 0.05, LATERAL),
     Candidate("friction_load_sensitivity", 0.0, 0.4, "linear", 0.03, LATERAL),
     Candidate("c_alpha_peak_load_ratio", 0.5, 2.98, "log", 0.05, LATERAL),
     Candidate("steering_ratio", 0.8, 1.25, "log", 0.01, LATERAL),
