@@ -49,15 +49,23 @@ def pearson(X: np.ndarray, y: np.ndarray) -> np.ndarray:
     return rho
 
 
-def correlation(X: np.ndarray, y: np.ndarray, variant: str = "pearson") -> np.ndarray:
-    """Unsigned correlation scores (shape (d,)) of the chosen variant, before normalisation."""
+def spearman_ranks(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ranks the ``spearman`` variants correlate: of each column of X (shape (n, d)), of y and of |y|."""
+    X = np.asarray(X, dtype=float)
+    y = np.asarray(y, dtype=float)
+    return np.apply_along_axis(rankdata, 0, X), rankdata(y), rankdata(np.abs(y))
+
+
+def correlation(X: np.ndarray, y: np.ndarray, variant: str = "pearson", *,
+                ranks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Unsigned correlation scores (shape (d,)) of the chosen variant, before normalisation. ``ranks``: the
+    :func:`spearman_ranks` of the same X and y, when the caller scores several variants (ranking costs most)."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown importance variant {variant!r}; known: {', '.join(VARIANTS)}")
     X = np.asarray(X, dtype=float)
     y = np.asarray(y, dtype=float)
     if variant.startswith("spearman"):
-        X = np.apply_along_axis(rankdata, 0, X)
-        ranks_y, ranks_abs = rankdata(y), rankdata(np.abs(y))
+        X, ranks_y, ranks_abs = spearman_ranks(X, y) if ranks is None else ranks
     else:
         ranks_y, ranks_abs = y, np.abs(y)
     score = np.abs(pearson(X, ranks_y))
@@ -66,11 +74,15 @@ def correlation(X: np.ndarray, y: np.ndarray, variant: str = "pearson") -> np.nd
     return score
 
 
-def importance(X: np.ndarray, y: np.ndarray, variant: str = "pearson") -> np.ndarray:
-    """Eq. 3.13: F_i = |rho_i| / sum_i |rho_i| (shape (d,)); uniform if every score is 0."""
-    score = correlation(X, y, variant)
+def normalised_importance(score: np.ndarray) -> np.ndarray:
+    """Eq. 3.13's normalisation of correlation scores (shape (d,)): F_i = s_i / sum_i s_i; uniform if all are 0."""
     total = score.sum()
     return score / total if total > 0 else np.full(len(score), 1.0 / len(score))
+
+
+def importance(X: np.ndarray, y: np.ndarray, variant: str = "pearson") -> np.ndarray:
+    """Eq. 3.13: F_i = |rho_i| / sum_i |rho_i| (shape (d,)); uniform if every score is 0."""
+    return normalised_importance(correlation(X, y, variant))
 
 
 __all__ = [
@@ -79,6 +91,8 @@ __all__ = [
     "importance",
     "minmax_bounds",
     "normalise",
+    "normalised_importance",
     "pearson",
     "span",
+    "spearman_ranks",
 ]

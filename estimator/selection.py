@@ -29,7 +29,9 @@ ellipsoid radius per step in 15 scaled dimensions, while the radius of the M nea
 
 from __future__ import annotations
 
+import hashlib
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -664,6 +666,28 @@ def _tree_query(tree, z, mode, k_a, k_max, guess):
     return hi[:k].copy(), hd[:k].copy(), n_ell, dcap2
 
 
+ROTATED_CACHE = 6  # trees kept per process: a compare's (store x feature set)s, a few MB to tens of MB each
+_ROTATED: OrderedDict[tuple, RotatedTree] = OrderedDict()
+
+
+def rotated_tree(Z: np.ndarray) -> RotatedTree:
+    """The :class:`RotatedTree` of the scaled points Z (shape (n, d)), from a small per-process cache keyed by
+    Z's bytes: the tree is a pure function of Z, and the estimators of one store (NW, GPR, the fused filter's
+    kernel, the vy estimator's vx speed estimator) scale it alike, so a compare builds each tree once instead of
+    once per estimator (measured in the demo: 48 s of tree builds)."""
+    Z = np.ascontiguousarray(Z, dtype=float)
+    key = (Z.shape, hashlib.blake2b(Z.view(np.uint8).reshape(-1), digest_size=20).digest())
+    tree = _ROTATED.get(key)
+    if tree is None:
+        tree = RotatedTree(Z)
+        _ROTATED[key] = tree
+        while len(_ROTATED) > ROTATED_CACHE:
+            _ROTATED.popitem(last=False)
+    else:
+        _ROTATED.move_to_end(key)
+    return tree
+
+
 class EllipsoidSelector:
     """The rotated tree over reference points X (shape (n, d), raw units, finite) in the scaled coordinates
     z = (X - min) / (span r); scipy's tree answers :meth:`count` (``exact_count``) only."""
@@ -698,9 +722,10 @@ class EllipsoidSelector:
         return np.sqrt(d2), idx, n_ell
 
     def rotated(self) -> RotatedTree:
-        """The :class:`RotatedTree` of the queries (built once, on demand)."""
+        """The :class:`RotatedTree` of the queries (built once, on demand; shared through :func:`rotated_tree`
+        by every selector of the process over the same scaled points)."""
         if self._rotated is None:
-            self._rotated = RotatedTree(self.Z)
+            self._rotated = rotated_tree(self.Z)
         return self._rotated
 
     def query(self, z: np.ndarray, mode: int, k: int, k_max: int, exact_count: bool = False,
@@ -802,6 +827,7 @@ __all__ = [
     "SelectionSettings",
     "StreamSelector",
     "auto_r0",
+    "rotated_tree",
     "radii",
     "select_brute_force",
     "sqdist",

@@ -28,7 +28,7 @@ import pandas as pd
 from velheal.atomic import OutputConflict, file_sha256, new_folder
 
 from .features import FeatureSet, VehicleConstants, compute_features, get_feature_set, store_columns
-from .importance import VARIANTS, correlation, importance
+from .importance import VARIANTS, correlation, importance, normalised_importance, spearman_ranks
 
 SCHEMA_VERSION = 1
 MANIFEST = "_manifest.json"
@@ -151,8 +151,11 @@ class ReferenceStore:
         for name, fs in self.feature_sets.items():
             X = self.X(fs)
             y = self._values[fs.target]
-            corr[name] = {v: dict(zip(fs.columns, map(float, correlation(X, y, v)))) for v in variants}
-            imp[name] = {v: dict(zip(fs.columns, map(float, importance(X, y, v)))) for v in variants}
+            # each set ranked once for every rank variant, each score computed once for both tables
+            ranks = spearman_ranks(X, y) if any(v.startswith("spearman") for v in variants) else None
+            scores = {v: correlation(X, y, v, ranks=ranks) for v in variants}
+            corr[name] = {v: dict(zip(fs.columns, map(float, s))) for v, s in scores.items()}
+            imp[name] = {v: dict(zip(fs.columns, map(float, normalised_importance(s)))) for v, s in scores.items()}
         return {
             "schema_version": SCHEMA_VERSION,
             "inputs": inputs,

@@ -57,6 +57,76 @@ def process_pool(workers: int) -> cf.ProcessPoolExecutor:
                                   initializer=_end_with_parent)
 
 
+WARM_LOG = "lat1_dlc_85kph_dry_noisy"  # a shipped log: the estimators' warm-up store and samples
+
+
+def warm_simulator(compile: bool = False) -> None:
+    """Worker start-up while the parent prepares its work: the simulator's modules imported, and with
+    ``compile`` its step loop compiled (and cached on disk) by a tiny run."""
+    from velheal.models.logio import load_vehicle
+    from velheal.sim import simulator as S
+
+    if compile:
+        from velheal.sim.maneuvers import straight
+
+        S.simulate(S.Run(load_vehicle("chevrolet_equinox"), straight(30.0, 0.05)))
+
+
+def estimators_cached() -> bool | None:
+    """Whether numba holds builds on disk of the estimators' compiled kernels (NW, GPR, their selection, the
+    fused filter) for the current source; None: another numba's cache layout (unknown)."""
+    from velheal.estimator import fused, gpr, nw, selection
+
+    try:
+        return all(bool(f._cache._cache_file._load_index()) for f in
+                   (nw.nw_tree_step, gpr.gpr_tree_neighbours, selection._tree_query, fused._predict))
+    except Exception:  # another numba's cache layout, or a damaged index: say nothing rather than guess
+        return None
+
+
+def warm_estimators() -> None:
+    """Compile (and cache on disk) every kernel a comparison runs: NW, GPR and the fused filter with either
+    kernel, for vx and vy, and the selection queries of its figures, on a small store of a shipped log. Run
+    in one worker of a pool that has other work, a later comparison's processes load them instead of each
+    compiling the same (measured in the demo: 46 s, paid by the first estimate)."""
+    from velheal.estimator import KernelEstimator, ReferenceStore
+    from velheal.estimator.fused import FusedEstimator
+    from velheal.models.logio import LOG_COLUMNS, data_root, read_log
+
+    from .constants import vehicle_constants
+
+    test = read_log(data_root() / "logs" / f"{WARM_LOG}.parquet", require=LOG_COLUMNS)
+    vehicle = vehicle_constants(test.vehicle)
+    store = ReferenceStore.build([test.frame], vehicle)
+    probe = test.frame.iloc[:8].reset_index(drop=True)
+    for target in ("vx", "vy"):
+        for method in ("nw", "gpr"):
+            est = KernelEstimator(target, method).fit(store)
+            est.predict(probe, vehicle)
+            z = est.selector_.Z[0]
+            est.selector_.select(z, est.selection.k_min, est.selection.k_max)
+            est.selector_.neighbours(z, est.gpr.n_neighbours, est.selection.k_max)
+        for kernel in ("nw", "gpr"):
+            FusedEstimator(kernel).fit(store).predict(probe, vehicle, target=target,
+                                                      axle_stiffness_n_per_rad=test.vehicle.axle_cornering_stiffness)
+
+
+def start_workers(ex: cf.Executor, workers: int, *, estimators: bool = False) -> tuple[list[cf.Future], list[cf.Future]]:
+    """Start-up work for a fresh local pool of ``workers`` processes while the parent prepares the batches:
+    with a compiled step loop on disk every worker imports the simulator; without, one worker compiles it (and
+    says so, once) and the others wait to load it rather than compile the same. ``estimators``: with no
+    compiled estimator kernels on disk, another worker compiles those meanwhile (:func:`warm_estimators`).
+    Returns the futures to wait for before submitting simulations, and those that may finish later."""
+    from velheal.sim.simulator import kernel_cached
+
+    if kernel_cached() is not False:
+        first = [ex.submit(warm_simulator) for _ in range(max(1, workers))]
+    else:
+        first = [ex.submit(warm_simulator, True)]
+    later = [ex.submit(warm_estimators)] if estimators and workers > 1 and estimators_cached() is False else []
+    return first, later
+
+
 def connect(scheduler: str, timeout_s: float = CONNECT_TIMEOUT_S):
     """A ``distributed.Client`` of the scheduler at ``scheduler``, or :class:`SchedulerError` within about
     ``timeout_s`` seconds (Dask's own default waits 30 s, then raises from deep inside its event loop)."""
@@ -101,4 +171,5 @@ def run_all(executor: cf.Executor, fn: Callable, payloads: Sequence[tuple],
             on_result(i, result, None)
 
 
-__all__ = ["SchedulerError", "connect", "open_executor", "process_pool", "run_all"]
+__all__ = ["SchedulerError", "connect", "estimators_cached", "open_executor", "process_pool", "run_all",
+           "start_workers", "warm_estimators", "warm_simulator"]

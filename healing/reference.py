@@ -12,6 +12,7 @@ published rule, and ``reduce_again`` is the thesis's second reduction of an alre
 from __future__ import annotations
 
 import hashlib
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -28,7 +29,7 @@ from velheal.sim.simulator import Run, simulate
 
 from .admission import AdmissionSettings, admit
 from .constants import vehicle_constants
-from .executor import process_pool
+from .executor import process_pool, start_workers
 from .library import LibrarySpec, library_runs
 from .reduction import ReductionSettings, reduce
 
@@ -73,7 +74,11 @@ def _units(runs: Sequence[Run]) -> list[list[Run]]:
     return units
 
 
-def _map_batches(fn: Callable, batches: list, workers: int, progress: bool, label: str) -> list:
+def _map_batches(fn: Callable, batches: list, workers: int, progress: bool, label: str,
+                 warm_estimators: bool = False) -> list:
+    """``fn`` of every batch, in order; on ``workers`` processes started by :func:`executor.start_workers` (one
+    compiles the step loop when none is cached; ``warm_estimators``: another compiles the estimators' kernels
+    meanwhile)."""
     from tqdm import tqdm
 
     bar = tqdm(total=len(batches), desc=label, unit="batch", disable=not progress)
@@ -84,9 +89,18 @@ def _map_batches(fn: Callable, batches: list, workers: int, progress: bool, labe
             bar.update()
     else:
         with process_pool(workers) as pool:
+            first, later = start_workers(pool, workers, estimators=warm_estimators)
+            for f in first:
+                f.result()
             for r in pool.map(fn, batches):
                 results.append(r)
                 bar.update()
+            for f in later:
+                try:
+                    f.result()
+                except Exception as exc:  # only speed is lost: the kernels compile when first used
+                    warnings.warn(f"warming the estimators failed ({type(exc).__name__}: {exc}); they compile "
+                                  "when first used", stacklevel=2)
     bar.close()
     return results
 
@@ -120,14 +134,18 @@ class BuildReport:
 
 
 def build_reference(out: Path, spec: LibrarySpec = LibrarySpec(), reduction: ReductionSettings = ReductionSettings(),
-                    workers: int = 2, progress: bool = True, figure: Path | None = None) -> BuildReport:
+                    workers: int = 2, progress: bool = True, figure: Path | None = None,
+                    warm_estimators: bool = False) -> BuildReport:
     """Simulate the base library, reduce it, and write the base store at ``out`` (deterministic).
 
-    ``figure``: also draw the reduction (original vs reduced vy over road-wheel angle, thesis Figure 3.1)."""
+    ``figure``: also draw the reduction (original vs reduced vy over road-wheel angle, thesis Figure 3.1).
+    ``warm_estimators``: with no compiled estimator kernels on disk, one worker compiles them while the other
+    starts simulating (a pipeline that estimates next, such as the demo, then loads them)."""
     runs = library_runs(spec)
     batches = _units(runs)
     fn = partial(_simulate_rows, noise=spec.sensor_noise, seed=spec.seed)
-    parts = [p for chunk in _map_batches(fn, batches, workers, progress, "base library") for p in chunk]
+    parts = [p for chunk in _map_batches(fn, batches, workers, progress, "base library", warm_estimators)
+             for p in chunk]
     rows = pd.concat(parts, ignore_index=True)
     reduced = reduce_rows(rows, reduction)
     if figure is not None:

@@ -460,21 +460,20 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
 
     from tqdm.auto import tqdm
 
-    from .executor import open_executor, run_all
+    from .executor import open_executor, run_all, start_workers, warm_simulator
 
     started = time.perf_counter()
     out = Path(out_dir)
     errors: list[str] = []
     with open_executor(workers, scheduler) as ex:  # a scheduler is reached (or refused) first
-        from velheal.sim.simulator import kernel_cached
-
         # the workers start while the grid is built; with no compiled loop on disk, one worker compiles it
         # (and says so, once) before the others load it from the cache
-        compiled = kernel_cached() is not False
-        if compiled:
-            warm = [ex.submit(_warm) for _ in range(max(1, workers))] if scheduler is None else []
+        if scheduler is None:
+            warm, _ = start_workers(ex, workers)
         else:
-            warm = [ex.submit(_warm, True)]
+            from velheal.sim.simulator import kernel_cached
+
+            warm = [ex.submit(warm_simulator, True)] if kernel_cached() is False else []
         runs = list(grid(spec) if runs is None else runs)
         settings = sweep_settings(spec, runs)
         vehicle, driver = spec.resolved_vehicle(), spec.driver()
@@ -503,17 +502,6 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
     if errors:
         warnings.warn("sweep: queues without output (rerun to retry): " + "; ".join(errors), stacklevel=2)
     return table
-
-
-def _warm(compile: bool = False) -> None:
-    """Worker start-up while the parent builds the grid: the simulator's modules imported, and with
-    ``compile`` its step loop compiled (and cached on disk) by a tiny run."""
-    from velheal.sim import simulator as S
-
-    if compile:
-        from velheal.sim.maneuvers import straight
-
-        S.simulate(S.Run(load_vehicle("chevrolet_equinox"), straight(30.0, 0.05)))
 
 
 # --- summaries -----------------------------------------------------------------------------------

@@ -6,6 +6,8 @@ Every row of ``metrics.csv`` comes from the estimate file written beside it (``e
 
 from __future__ import annotations
 
+import concurrent.futures as cf
+import contextlib
 import html
 import json
 import math
@@ -20,6 +22,7 @@ import pandas as pd
 
 from velheal.atomic import write_text
 from velheal.estimator import ReferenceStore
+from velheal.estimator.store import MANIFEST_HASH, StoreError
 from velheal.estimator.figures import estimation_panels, methods_overlay, worst_point_distribution
 from velheal.healing.constants import vehicle_constants
 from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
@@ -64,13 +67,8 @@ def _beta_rmse_deg(test: LoggedTest, estimate: np.ndarray, valid: np.ndarray) ->
     return float(np.degrees(np.sqrt(np.mean((beta_est[keep] - beta[keep]) ** 2))))
 
 
-def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Path, config: str = "default",
-            progress: bool = True, kernels: Sequence[str] = ("nw",)) -> pd.DataFrame:
-    """Run every (log, method, reference); write estimates, metrics.csv/json, figures and report.html.
-
-    ``kernels``: the kernel(s) inside ``fused`` (one fused row per kernel, its name in the ``kernel`` column)."""
-    from tqdm import tqdm
-
+def _jobs(inputs: CompareInputs, methods: Sequence[str], kernels: Sequence[str]) -> list[tuple]:
+    """``(method, kernel, reference name, store)`` per estimator of the comparison, in the table's order."""
     jobs = []
     for m in methods:
         if m == "kf":
@@ -79,62 +77,141 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
             jobs.extend((m, k, name, store) for k in kernels for name, store in inputs.stores)
         else:
             jobs.extend((m, "", name, store) for name, store in inputs.stores)
-    rows = []
-    invalid: list[str] = []
-    figures: list[tuple[str, str]] = []
-    curves: dict[str, list[tuple[str, pd.DataFrame]]] = {t.name: [] for t in inputs.tests}
+    return jobs
+
+
+STORE_CACHE = 2  # stores a compare worker keeps loaded (jobs are handed out store by store)
+_STORES: dict[tuple[str, str], ReferenceStore] = {}
+
+
+def _worker_store(path: str, digest: str) -> ReferenceStore:
+    """The store at ``path`` in a worker process (loaded and verified once, kept for the next jobs); a store
+    whose manifest no longer hashes to ``digest`` (changed on disk since the parent loaded it) is refused."""
+    key = (path, digest)
+    store = _STORES.pop(key, None)
+    if store is None:
+        store = ReferenceStore.load(path)
+        if store.manifest.get(MANIFEST_HASH) != digest:
+            raise StoreError(path, "changed on disk while the comparison ran")
+    _STORES[key] = store
+    while len(_STORES) > STORE_CACHE:
+        _STORES.pop(next(iter(_STORES)))
+    return store
+
+
+def _store_ref(store: ReferenceStore | None):
+    """What a worker is sent for a store: its folder and manifest hash when it was loaded from disk (a worker
+    loads it once), else the store itself."""
+    if store is None:
+        return None
+    digest = store.manifest.get(MANIFEST_HASH)
+    if digest and Path(store.name).is_dir():
+        return (store.name, digest)
+    return store
+
+
+def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, config: str) -> dict:
+    """One estimator (``job`` from :func:`_jobs`, its store given or as a :func:`_store_ref`) on every test:
+    estimate files, figures; returns the metric rows, figures, estimate frames and invalid-sample lines."""
+    method, kernel, ref_name, store = job
+    if isinstance(store, tuple):
+        store = _worker_store(*store)
+    started = time.perf_counter()
+    est = fitted_estimator(store, target, method, config, kernel=kernel or "nw") if store is not None else None
+    if tests:  # what a user pays once per (method, store): fit, tree build, compilation, first calls
+        first = tests[0]
+        run_estimation(replace(first, frame=first.frame.iloc[:WARM_UP_SAMPLES].reset_index(drop=True)),
+                       target, method, est)
+    setup_s = time.perf_counter() - started
+    label = f"{method}-{kernel}" if kernel else method
+    rows, figures, invalid, frames = [], [], [], []
+    for test in tests:
+        res = run_estimation(test, target, method, est)
+        tag = f"{test.name}__{label}__{ref_name if store is not None else 'none'}"
+        path = write_estimate(out / "estimates" / f"{tag}.parquet", res)
+        res.frame = pd.read_parquet(path)  # the metrics are those of the file a user gets
+        m = metrics_of(test, res)
+        failures = failure_summary(res.frame)
+        if failures:
+            invalid.append(f"{tag}: {failures}")
+        beta = (_beta_rmse_deg(test, res.frame["estimate"].to_numpy(float), res.frame["valid"].to_numpy(bool))
+                if target == "vy" else math.nan)
+        rows.append({"log": test.name, "method": method, "reference": ref_name, "target": target,
+                     "n_points": m["n_points"], "total_s": res.total_s, "per_point_ms": res.per_point_ms,
+                     "rmse": m["rmse"], "r2": m["r2"], "max_abs_err": m["max_abs_err"],
+                     "coverage": m["coverage"], "beta_rmse_deg": beta, "kernel": kernel,
+                     "setup_s": setup_s})
+        frames.append((test.name, f"{label} / {ref_name}", res.frame))
+        fig = estimation_panels(test, res, out / "figures" / f"{tag}.png",
+                                title=f"{test.name}: {label.upper()} on {ref_name}, {target}")
+        figures.append((f"{test.name} — {label} — {ref_name}", str(fig.relative_to(out))))
+        if store is not None and method != "fused":
+            worst = worst_point_distribution(test, res, est, store, vehicle_constants(test.vehicle),
+                                             out / "figures" / f"{tag}__worst.png")
+            if worst is not None:
+                figures.append((f"{test.name} — {method} — {ref_name}: reference points at the worst estimate",
+                                str(worst.relative_to(out))))
+    return {"rows": rows, "figures": figures, "invalid": invalid, "frames": frames}
+
+
+def _overlay(test: LoggedTest, curves: list[tuple[str, pd.DataFrame]], target: str, out: Path) -> str:
+    fig = methods_overlay(test, curves, target, out / "figures" / f"{test.name}__all.png",
+                          title=f"{test.name}: every method and reference, {target}")
+    return str(fig.relative_to(out))
+
+
+def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Path, config: str = "default",
+            progress: bool = True, kernels: Sequence[str] = ("nw",), *, workers: int = 1,
+            executor: cf.Executor | None = None) -> pd.DataFrame:
+    """Run every (log, method, reference); write estimates, metrics.csv/json, figures and report.html.
+
+    ``kernels``: the kernel(s) inside ``fused`` (one fused row per kernel, its name in the ``kernel`` column).
+    ``workers`` > 1 (or an ``executor``, e.g. a :func:`~velheal.healing.executor.process_pool` kept open over
+    several comparisons): the estimators run in parallel processes, one (method, store) each, handed out store
+    by store; every file and table is the same as one process writes (a job's numbers do not depend on where
+    it runs), except the measured times."""
+    from tqdm import tqdm
+
+    jobs = _jobs(inputs, methods, kernels)
     bar = tqdm(total=len(jobs) * len(inputs.tests), desc="compare", unit="estimate", disable=not progress)
-    for method, kernel, ref_name, store in jobs:
-        started = time.perf_counter()
-        est = fitted_estimator(store, target, method, config, kernel=kernel or "nw") if store is not None else None
-        if inputs.tests:  # what a user pays once per (method, store): fit, tree build, compilation, first calls
-            first = inputs.tests[0]
-            run_estimation(replace(first, frame=first.frame.iloc[:WARM_UP_SAMPLES].reset_index(drop=True)),
-                           target, method, est)
-        setup_s = time.perf_counter() - started
-        label = f"{method}-{kernel}" if kernel else method
-        for test in inputs.tests:
-            res = run_estimation(test, target, method, est)
-            tag = f"{test.name}__{label}__{ref_name if store is not None else 'none'}"
-            path = write_estimate(out / "estimates" / f"{tag}.parquet", res)
-            res.frame = pd.read_parquet(path)  # the metrics are those of the file a user gets
-            m = metrics_of(test, res)
-            failures = failure_summary(res.frame)
-            if failures:
-                invalid.append(f"{tag}: {failures}")
-            beta = (_beta_rmse_deg(test, res.frame["estimate"].to_numpy(float), res.frame["valid"].to_numpy(bool))
-                    if target == "vy" else math.nan)
-            rows.append({"log": test.name, "method": method, "reference": ref_name, "target": target,
-                         "n_points": m["n_points"], "total_s": res.total_s, "per_point_ms": res.per_point_ms,
-                         "rmse": m["rmse"], "r2": m["r2"], "max_abs_err": m["max_abs_err"],
-                         "coverage": m["coverage"], "beta_rmse_deg": beta, "kernel": kernel,
-                         "setup_s": setup_s})
-            curves[test.name].append((f"{label} / {ref_name}", res.frame))
-            fig = estimation_panels(test, res, out / "figures" / f"{tag}.png",
-                                    title=f"{test.name}: {label.upper()} on {ref_name}, {target}")
-            figures.append((f"{test.name} — {label} — {ref_name}", str(fig.relative_to(out))))
-            if store is not None and method != "fused":
-                worst = worst_point_distribution(test, res, est, store, vehicle_constants(test.vehicle),
-                                                 out / "figures" / f"{tag}__worst.png")
-                if worst is not None:
-                    figures.append((f"{test.name} — {method} — {ref_name}: reference points at the worst estimate",
-                                    str(worst.relative_to(out))))
-            bar.update()
+    results: list[dict | None] = [None] * len(jobs)
+    if executor is None and workers <= 1:
+        for i, job in enumerate(jobs):
+            results[i] = _run_job(job, inputs.tests, target, out, config)
+            bar.update(len(inputs.tests))
+        overlays = [_overlay(test, [(lab, fr) for r in results for name, lab, fr in r["frames"]
+                                    if name == test.name], target, out) for test in inputs.tests]
+    else:
+        from velheal.healing.executor import process_pool
+
+        with contextlib.ExitStack() as stack:
+            ex = executor if executor is not None else stack.enter_context(process_pool(workers))
+            # store by store (a worker loads each store once), the store-less jobs last
+            order = sorted(range(len(jobs)), key=lambda i: (jobs[i][3] is None, _store_rank(inputs, jobs[i][3]), i))
+            futures = {ex.submit(_run_job, (*jobs[i][:3], _store_ref(jobs[i][3])), inputs.tests, target, out,
+                                 config): i for i in order}
+            for fut in cf.as_completed(futures):
+                results[futures[fut]] = fut.result()
+                bar.update(len(inputs.tests))
+            drawn = [ex.submit(_overlay, test, [(lab, fr) for r in results for name, lab, fr in r["frames"]
+                                                if name == test.name], target, out) for test in inputs.tests]
+            overlays = [f.result() for f in drawn]
     bar.close()
-    for line in invalid:  # the end-of-run summary of every estimate with invalid samples
+    rows = [row for r in results for row in r["rows"]]
+    for line in (line for r in results for line in r["invalid"]):  # the end-of-run summary of invalid samples
         print(line, file=sys.stderr)
-    overlays = []
-    for test in inputs.tests:
-        fig = methods_overlay(test, curves[test.name], target, out / "figures" / f"{test.name}__all.png",
-                              title=f"{test.name}: every method and reference, {target}")
-        overlays.append((f"{test.name} — every method", str(fig.relative_to(out))))
-    figures = overlays + figures
+    figures = [(f"{test.name} — every method", src) for test, src in zip(inputs.tests, overlays)]
+    figures += [f for r in results for f in r["figures"]]
     table = pd.DataFrame(rows, columns=list(METRIC_COLUMNS))
     write_text(out / "metrics.csv", table.to_csv(index=False))
     write_text(out / "metrics.json", json.dumps(_json_rows(table), indent=1))
     stores = {name: store.manifest.get("inputs", []) for name, store in inputs.stores}
     write_text(out / "report.html", report_html(table, figures, target, stores))
     return table
+
+
+def _store_rank(inputs: CompareInputs, store: ReferenceStore | None) -> int:
+    return next((i for i, (_, s) in enumerate(inputs.stores) if s is store), len(inputs.stores))
 
 
 def _json_rows(table: pd.DataFrame) -> list[dict]:

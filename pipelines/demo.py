@@ -18,6 +18,7 @@ and fewer logs (about a third of the time).
 
 from __future__ import annotations
 
+import contextlib
 import html
 import shutil
 import time
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from velheal.healing.executor import process_pool
 from velheal.healing.figures import regen_overlay
 from velheal.atomic import OutputConflict, write_text
 from velheal.healing.reference import build_reference, heal
@@ -112,7 +114,8 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
 
     t0 = _step(1, n, "base reference store from the base maneuver library (six Table 6.1 vehicles)")
     figures = out / "figures"
-    rep = build_reference(stores / "base", workers=workers, figure=figures / "reduction_base.png")
+    rep = build_reference(stores / "base", workers=workers, figure=figures / "reduction_base.png",
+                          warm_estimators=True)
     importance_figures(stores / "base", figures)
     print(f"      {rep.runs} runs, {rep.rows_before} rows -> {rep.rows_after} after K-means reduction")
     _done(t0)
@@ -166,30 +169,34 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     stanford = stanford_eval_log(eval_dir)
     _done(t0)
 
-    t0 = _step(6, n, "compare: lateral velocity, NW / GPR / kf, base and healed stores")
-    lateral = [logs / f"{name}_noisy.parquet" for name in (LATERAL[2:] if quick else LATERAL)]
-    refs = [stores / s for s in ("base", "healed_regen", "healed_regen_thesis", "healed_manifold")]
-    vy = compare(load_inputs(lateral, refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy", out / "compare_vy",
-                 kernels=("nw", "gpr"))
-    print(format_table(vy))
-    real = compare(load_inputs([stanford], [stores / "base", stores / "healed_stanford"], "vy"),
-                   ("nw", "gpr", "kf", "fused"), "vy", out / "compare_stanford", kernels=("nw", "gpr"))
-    print(format_table(real))
-    _done(t0)
+    # the comparisons' estimators in parallel processes, one pool for all four (each worker loads a store once)
+    with (process_pool(workers) if workers > 1 else contextlib.nullcontext()) as pool:
+        t0 = _step(6, n, "compare: lateral velocity, NW / GPR / kf, base and healed stores")
+        lateral = [logs / f"{name}_noisy.parquet" for name in (LATERAL[2:] if quick else LATERAL)]
+        refs = [stores / s for s in ("base", "healed_regen", "healed_regen_thesis", "healed_manifold")]
+        vy = compare(load_inputs(lateral, refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy", out / "compare_vy",
+                     kernels=("nw", "gpr"), executor=pool)
+        print(format_table(vy))
+        real = compare(load_inputs([stanford], [stores / "base", stores / "healed_stanford"], "vy"),
+                       ("nw", "gpr", "kf", "fused"), "vy", out / "compare_stanford", kernels=("nw", "gpr"),
+                       executor=pool)
+        print(format_table(real))
+        _done(t0)
 
-    t0 = _step(7, n, "compare: the calibrated car's manifold against the Equinox's, held-back logs")
-    held = [logs / "lat6_flick_80kph_noisy.parquet", held_back, logs / "lat1_dlc_85kph_dry_noisy.parquet"]
-    cal_refs = [stores / s for s in ("base", "healed_manifold", "healed_calibrated")]
-    calibrated = compare(load_inputs(held, cal_refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy",
-                         out / "compare_calibrated", kernels=("nw",))
-    print(format_table(calibrated))
-    _done(t0)
+        t0 = _step(7, n, "compare: the calibrated car's manifold against the Equinox's, held-back logs")
+        held = [logs / "lat6_flick_80kph_noisy.parquet", held_back, logs / "lat1_dlc_85kph_dry_noisy.parquet"]
+        cal_refs = [stores / s for s in ("base", "healed_manifold", "healed_calibrated")]
+        calibrated = compare(load_inputs(held, cal_refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy",
+                             out / "compare_calibrated", kernels=("nw",), executor=pool)
+        print(format_table(calibrated))
+        _done(t0)
 
-    t0 = _step(8, n, "compare: longitudinal velocity, NW / GPR / wheel speeds, base store")
-    lon = [logs / f"{name}_noisy.parquet" for name in (LONGITUDINAL[:1] if quick else LONGITUDINAL)]
-    vx = compare(load_inputs(lon, [stores / "base"], "vx"), ("nw", "gpr", "kf", "fused"), "vx", out / "compare_vx")
-    print(format_table(vx))
-    _done(t0)
+        t0 = _step(8, n, "compare: longitudinal velocity, NW / GPR / wheel speeds, base store")
+        lon = [logs / f"{name}_noisy.parquet" for name in (LONGITUDINAL[:1] if quick else LONGITUDINAL)]
+        vx = compare(load_inputs(lon, [stores / "base"], "vx"), ("nw", "gpr", "kf", "fused"), "vx",
+                     out / "compare_vx", executor=pool)
+        print(format_table(vx))
+        _done(t0)
 
     write_index(out, {"lateral velocity": vy, "Stanford run (real data), last 90 s": real,
                       "healing with the calibrated test car": calibrated, "longitudinal velocity": vx})

@@ -195,3 +195,36 @@ def test_estimate_and_compare_summarise_invalid_samples(world, tmp_path, monkeyp
                  "--target", "vy", "--out", str(tmp_path / "cmp"), "--quiet"]) == 0
     err = capsys.readouterr().err
     assert "__nw__" in err and "samples invalid: ZeroDivisionError: planted" in err and "__kf__" not in err
+
+
+TIMED = ["total_s", "per_point_ms", "setup_s"]
+
+
+def test_compare_in_parallel_processes_writes_what_one_process_writes(world, tmp_path, tree_digest):
+    """The estimators spread over two worker processes (store by store, each loaded once per worker): every
+    estimate and metric the same numbers and every figure the same bytes as one process gives; only the
+    measured times differ."""
+    import shutil
+
+    from velheal.pipelines.compare import compare, load_inputs
+
+    _, store, logs = world
+    other = tmp_path / "other"
+    shutil.copytree(store, other)
+    inputs = load_inputs(logs[:1], [store, other], "vy")
+    tables = {}
+    for workers in (1, 2):
+        tables[workers] = compare(inputs, ("nw", "gpr", "kf", "fused"), "vy", tmp_path / f"w{workers}",
+                                  progress=False, workers=workers)
+    assert len(tables[1]) == 2 + 2 + 1 + 2
+    pd.testing.assert_frame_equal(tables[1].drop(columns=TIMED), tables[2].drop(columns=TIMED))
+    one, two = tree_digest(tmp_path / "w1"), tree_digest(tmp_path / "w2")
+    assert set(one) == set(two) and len(one) > 15
+    figures = [k for k in one if k.endswith(".png")]
+    assert len(figures) > 10 and all(one[k] == two[k] for k in figures)
+    for k in (k for k in one if k.endswith(".parquet")):  # the file's metadata holds its measured elapsed_s
+        a, b = (pd.read_parquet(tmp_path / f"w{w}" / k) for w in (1, 2))
+        pd.testing.assert_frame_equal(a, b)
+        assert a.attrs.get("failures") == b.attrs.get("failures")
+    read = {w: pd.read_csv(tmp_path / f"w{w}" / "metrics.csv") for w in (1, 2)}
+    pd.testing.assert_frame_equal(read[1].drop(columns=TIMED), read[2].drop(columns=TIMED))
