@@ -666,6 +666,20 @@ def _tree_query(tree, z, mode, k_a, k_max, guess):
     return hi[:k].copy(), hd[:k].copy(), n_ell, dcap2
 
 
+def kth_nearest_sqdist(tree: RotatedTree, Z: np.ndarray, k: int) -> np.ndarray:
+    """Squared distance (shape (m,)) from each point of Z (shape (m, d), the tree's coordinates) to its k-th
+    nearest point of ``tree`` (the tree's last point when it holds fewer): the same floats as cKDTree's k
+    nearest (:func:`sqdist`), found by the best-first search, which stays fast for queries far from every point
+    (healing admission: 0.75 s for 81 000 manifold rows against cKDTree's 12 s)."""
+    Z = np.ascontiguousarray(Z, dtype=float)
+    out = np.empty(len(Z))
+    arrays = tree.arrays
+    k = int(k)
+    for j in range(len(Z)):
+        out[j] = _tree_query(arrays, Z[j], MODE_NEIGHBOURS, k, k - 1, math.inf)[1][-1]
+    return out
+
+
 ROTATED_CACHE = 6  # trees kept per process: a compare's (store x feature set)s, a few MB to tens of MB each
 _ROTATED: OrderedDict[tuple, RotatedTree] = OrderedDict()
 
@@ -827,6 +841,7 @@ __all__ = [
     "SelectionSettings",
     "StreamSelector",
     "auto_r0",
+    "kth_nearest_sqdist",
     "rotated_tree",
     "radii",
     "select_brute_force",

@@ -24,10 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from scipy.spatial import cKDTree
-
 from velheal.estimator import KernelEstimator, ReferenceStore
 from velheal.estimator.features import split_lag
+from velheal.estimator.selection import RotatedTree, kth_nearest_sqdist, rotated_tree
 
 ADMISSION_RULES = ("sparse", "all")
 
@@ -85,14 +84,15 @@ def measured_axes(estimator: KernelEstimator) -> np.ndarray:
                     dtype=np.int64)
 
 
-def kth_distance(tree: cKDTree, Z: np.ndarray, k: int, *, exclude_self: bool) -> np.ndarray:
+def kth_distance(tree: RotatedTree, Z: np.ndarray, k: int, *, exclude_self: bool) -> np.ndarray:
     """Distance (shape (n,)) from each point of Z (shape (n, d)) to its k-th nearest point of ``tree``;
-    ``exclude_self``: Z are points of the tree themselves, whose zero distance to themselves is skipped."""
-    k_eff = min(k + int(exclude_self), tree.n)
+    ``exclude_self``: Z are points of the tree themselves, whose zero distance to themselves is skipped.
+    The estimator's own k-d tree (:func:`~velheal.estimator.selection.kth_nearest_sqdist`): cKDTree's distances
+    to the last bit, and 16x faster for generated rows far from the base (best first, not depth first)."""
+    k_eff = min(k + int(exclude_self), len(tree.arrays[1]))
     if len(Z) == 0:
         return np.empty(0)
-    d, _ = tree.query(np.ascontiguousarray(Z), k_eff, workers=-1)  # every core (half of a heal): same distances
-    return np.asarray(d, dtype=float).reshape(len(Z), -1)[:, -1]
+    return np.sqrt(kth_nearest_sqdist(tree, Z, k_eff))
 
 
 @dataclass(frozen=True)
@@ -103,7 +103,7 @@ class DensitySpace:
     estimator: KernelEstimator
     axes: np.ndarray
     Z: np.ndarray
-    tree: cKDTree
+    tree: RotatedTree
 
     @classmethod
     def of(cls, base: ReferenceStore, target: str) -> DensitySpace:
@@ -111,7 +111,7 @@ class DensitySpace:
         est = KernelEstimator(target, "nw", "default", speed="log").fit(base)
         axes = measured_axes(est)
         Z = np.ascontiguousarray(est.selector_.Z[:, axes])
-        return cls(est, axes, Z, cKDTree(Z, leafsize=32))
+        return cls(est, axes, Z, rotated_tree(Z))
 
     def scaled(self, rows: pd.DataFrame) -> np.ndarray:
         X = rows[list(self.estimator.feature_set.columns)].to_numpy(dtype=float)

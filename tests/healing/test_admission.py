@@ -5,6 +5,7 @@ import pandas as pd
 import pytest
 
 from velheal.estimator import KernelEstimator, ReferenceStore
+from velheal.estimator.selection import rotated_tree
 from velheal.healing.admission import AdmissionSettings, DensitySpace, admit, kth_distance
 from velheal.healing.reference import heal, rows_of_frame
 from velheal.models.logio import data_root, read_log, write_log
@@ -97,6 +98,31 @@ def test_kth_distance_of_base_rows_skips_the_row_itself(base_store):
     d_incl = kth_distance(space.tree, z, 1, exclude_self=False)
     np.testing.assert_array_equal(d_incl, 0.0)
     assert np.all(d_self > 0.0)
+
+
+def test_kth_distance_is_cKDTrees_to_the_last_bit(base_store):
+    """The density distances come from the estimator's best-first tree (fast for rows far from the base); they
+    are the floats scipy's cKDTree gives, for base rows themselves (self skipped), near and far queries, and a
+    k larger than the store."""
+    from scipy.spatial import cKDTree
+
+    space = DensitySpace.of(ReferenceStore.load(base_store), "vy")
+    ref = cKDTree(space.Z, leafsize=32)
+    rng = np.random.default_rng(3)
+    probe = space.Z[rng.choice(len(space.Z), size=200, replace=False)]
+    ice = _log("lat4_harsh_steer_ice_lt20kph")
+    far = space.scaled(rows_of_frame(ice.frame, ice.vehicle, "ice", "regen", 0.1))
+    near = probe + rng.normal(scale=0.05, size=probe.shape)
+    for Z, k, self_ in ((probe, 20, True), (probe, 1, True), (near, 20, False), (far, 20, False)):
+        d, _ = ref.query(Z, min(k + self_, len(space.Z)))
+        expected = np.asarray(d).reshape(len(Z), -1)[:, -1]
+        np.testing.assert_array_equal(kth_distance(space.tree, Z, k, exclude_self=self_), expected)
+    assert np.median(kth_distance(space.tree, far, 20, exclude_self=False)) > 1.0  # far: beyond the ellipsoid
+    small = np.ascontiguousarray(space.Z[:5])
+    np.testing.assert_array_equal(kth_distance(DensitySpace(space.estimator, space.axes, small,
+                                                            rotated_tree(small)).tree, far[:10], 20,
+                                               exclude_self=False),
+                                  cKDTree(small).query(far[:10], 5)[0][:, -1])
 
 
 def test_healing_leaves_the_dense_region_unchanged_and_fills_the_sparse_one(base_store, additions, tmp_path):
