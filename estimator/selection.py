@@ -680,7 +680,7 @@ def kth_nearest_sqdist(tree: RotatedTree, Z: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
-ROTATED_CACHE = 6  # trees kept per process: a compare's (store x feature set)s, a few MB to tens of MB each
+ROTATED_CACHE = 4  # trees kept per process: one store's feature sets (vx, vy, the density space), ~15 MB each
 _ROTATED: OrderedDict[tuple, RotatedTree] = OrderedDict()
 
 

@@ -80,7 +80,7 @@ def _jobs(inputs: CompareInputs, methods: Sequence[str], kernels: Sequence[str])
     return jobs
 
 
-STORE_CACHE = 2  # stores a compare worker keeps loaded (jobs are handed out store by store)
+STORE_CACHE = 1  # stores a compare worker keeps loaded (jobs are handed out store by store; memory: issue 14 item 6)
 _STORES: dict[tuple[str, str], ReferenceStore] = {}
 
 

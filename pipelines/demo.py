@@ -72,13 +72,29 @@ def prepare_out(out: Path) -> None:
     write_text(out / MARKER, "velheal demo output: `velheal demo --out` may replace this folder\n")
 
 
-def _step(i: int, n: int, text: str) -> float:
+def cpu_s() -> float:
+    """CPU seconds (user + system) of this process and of its children, the finished and the running ones."""
+    import psutil
+
+    me = psutil.Process()
+    t = me.cpu_times()
+    total = t.user + t.system + t.children_user + t.children_system
+    for child in me.children(recursive=True):
+        try:
+            c = child.cpu_times()
+        except psutil.Error:  # ended meanwhile: counted with its parent's children once reaped
+            continue
+        total += c.user + c.system + c.children_user + c.children_system
+    return total
+
+
+def _step(i: int, n: int, text: str) -> tuple[float, float]:
     print(f"\n[{i}/{n}] {text}", flush=True)
-    return time.perf_counter()
+    return time.perf_counter(), cpu_s()
 
 
-def _done(t0: float) -> None:
-    print(f"      done in {time.perf_counter() - t0:.1f} s", flush=True)
+def _done(t0: tuple[float, float]) -> None:
+    print(f"      done in {time.perf_counter() - t0[0]:.1f} s (CPU {cpu_s() - t0[1]:.1f} s)", flush=True)
 
 
 def stanford_eval_log(out: Path) -> Path:
@@ -106,7 +122,7 @@ def split_log(path: Path, out: Path, t_split_s: float) -> tuple[Path, Path]:
 def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     from velheal.healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
 
-    t_all = time.perf_counter()
+    t_all = time.perf_counter(), cpu_s()
     prepare_out(out)
     logs = data_root() / "logs"
     stores = out / "stores"
@@ -156,8 +172,8 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
                        ait_slopes_mps2=(1.0, 2.0)) if quick else SweepSpec(vehicle=str(car)))
     cruns = run_sweep(cspec, out / "sweep_calibrated", workers=workers, progress=True)
     print(f"      {len(cruns)} runs of the calibrated car; status: {cruns['status'].value_counts().to_dict()}")
-    healed_cal = heal(stores / "base", [out / "sweep_calibrated"], stores / "healed_calibrated")
-    for line in healed_cal.admission.lines():
+    admission = heal(stores / "base", [out / "sweep_calibrated"], stores / "healed_calibrated").admission
+    for line in admission.lines():
         print("      " + line)
     _done(t0)
 
@@ -200,7 +216,8 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
 
     write_index(out, {"lateral velocity": vy, "Stanford run (real data), last 90 s": real,
                       "healing with the calibrated test car": calibrated, "longitudinal velocity": vx})
-    print(f"\nreport: {out / 'index.html'}  (total {time.perf_counter() - t_all:.0f} s)", flush=True)
+    print(f"\nreport: {out / 'index.html'}  (total {time.perf_counter() - t_all[0]:.0f} s, "
+          f"CPU {cpu_s() - t_all[1]:.0f} s)", flush=True)
 
 
 def importance_figures(store_path: Path, figures: Path) -> None:
