@@ -219,7 +219,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
             raise
         raise UsageError(str(exc)) from None
     kernels = list(dict.fromkeys(args.kernel or ["nw"]))
-    table = compare(inputs, methods, args.target, out, config=args.config, progress=not args.quiet, kernels=kernels)
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    table = compare(inputs, methods, args.target, out, config=args.config, progress=not args.quiet, kernels=kernels,
+                    workers=args.workers)
     print(format_table(table))
     print(f"wrote {out / 'metrics.csv'}, {out / 'metrics.json'}, {out / 'report.html'}")
     return 0
@@ -407,6 +410,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--config", choices=("default", "thesis"), default="default")
     c.add_argument("--out", required=True, help="output folder: metrics.csv/json, figures/, report.html")
     c.add_argument("--quiet", action="store_true")
+    c.add_argument("--workers", type=int, default=1,
+                   help="processes for the estimators (default 1; the same files but the measured times)")
     c.add_argument("--trust-log", action="store_true",
                    help="accept logs whose channels disagree (vx vs wheel speeds, ay vs vx*r) with a warning")
 
