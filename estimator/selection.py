@@ -702,6 +702,11 @@ def rotated_tree(Z: np.ndarray) -> RotatedTree:
     return tree
 
 
+def clear_tree_cache() -> None:
+    """Forget the trees :func:`rotated_tree` keeps (a process that moves on to another store)."""
+    _ROTATED.clear()
+
+
 class EllipsoidSelector:
     """The rotated tree over reference points X (shape (n, d), raw units, finite) in the scaled coordinates
     z = (X - min) / (span r); scipy's tree answers :meth:`count` (``exact_count``) only."""
@@ -841,6 +846,7 @@ __all__ = [
     "SelectionSettings",
     "StreamSelector",
     "auto_r0",
+    "clear_tree_cache",
     "kth_nearest_sqdist",
     "rotated_tree",
     "radii",

@@ -22,6 +22,7 @@ import pandas as pd
 
 from velheal.atomic import write_text
 from velheal.estimator import ReferenceStore
+from velheal.estimator.selection import clear_tree_cache
 from velheal.estimator.store import MANIFEST_HASH, StoreError
 from velheal.estimator.figures import estimation_panels, methods_overlay, worst_point_distribution
 from velheal.healing.constants import vehicle_constants
@@ -90,6 +91,10 @@ def _worker_store(path: str, digest: str) -> ReferenceStore:
     key = (path, digest)
     store = _STORES.pop(key, None)
     if store is None:
+        while len(_STORES) >= STORE_CACHE:  # the old store goes before the new one is read: one at a time
+            _STORES.pop(next(iter(_STORES)))
+        clear_tree_cache()  # the old store's trees
+        release_memory()
         store = ReferenceStore.load(path)
         if store.manifest.get(MANIFEST_HASH) != digest:
             raise StoreError(path, "changed on disk while the comparison ran")
@@ -97,6 +102,20 @@ def _worker_store(path: str, digest: str) -> ReferenceStore:
     while len(_STORES) > STORE_CACHE:
         _STORES.pop(next(iter(_STORES)))
     return store
+
+
+def release_memory() -> None:
+    """Collect garbage and hand the freed heap back to the system (glibc ``malloc_trim``; elsewhere a no-op
+    beyond the collection): a store's many small objects otherwise keep the process's resident size after the
+    store is gone (issue 14 item 6: the demo's process tree stays under 2 GB)."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _store_ref(store: ReferenceStore | None):

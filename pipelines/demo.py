@@ -32,7 +32,7 @@ from velheal.atomic import OutputConflict, write_text
 from velheal.healing.reference import build_reference, heal
 from velheal.models.logio import data_root, read_log, write_log
 
-from .compare import compare, format_table, load_inputs
+from .compare import compare, format_table, load_inputs, release_memory
 from .regen import regenerate
 
 LATERAL = ("lat1_dlc_85kph_dry", "lat2_step_steer_70kph", "lat3_low_speed_step_steer_wet",
@@ -186,6 +186,7 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     _done(t0)
 
     # the comparisons' estimators in parallel processes, one pool for all four (each worker loads a store once)
+    release_memory()  # what the steps above freed, before the workers start
     with (process_pool(workers) if workers > 1 else contextlib.nullcontext()) as pool:
         t0 = _step(6, n, "compare: lateral velocity, NW / GPR / kf, base and healed stores")
         lateral = [logs / f"{name}_noisy.parquet" for name in (LATERAL[2:] if quick else LATERAL)]
