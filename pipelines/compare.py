@@ -170,6 +170,8 @@ def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, co
             if worst is not None:
                 figures.append((f"{test.name} — {method} — {ref_name}: reference points at the worst estimate",
                                 str(worst.relative_to(out))))
+    del est
+    release_memory()  # a job's estimator, trees aside, and its figures' heap
     return {"rows": rows, "figures": figures, "invalid": invalid, "frames": frames}
 
 
