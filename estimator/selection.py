@@ -29,7 +29,9 @@ ellipsoid radius per step in 15 scaled dimensions, while the radius of the M nea
 
 from __future__ import annotations
 
+import hashlib
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -664,6 +666,47 @@ def _tree_query(tree, z, mode, k_a, k_max, guess):
     return hi[:k].copy(), hd[:k].copy(), n_ell, dcap2
 
 
+def kth_nearest_sqdist(tree: RotatedTree, Z: np.ndarray, k: int) -> np.ndarray:
+    """Squared distance (shape (m,)) from each point of Z (shape (m, d), the tree's coordinates) to its k-th
+    nearest point of ``tree`` (the tree's last point when it holds fewer): the same floats as cKDTree's k
+    nearest (:func:`sqdist`), found by the best-first search, which stays fast for queries far from every point
+    (healing admission: 0.75 s for 81 000 manifold rows against cKDTree's 12 s)."""
+    Z = np.ascontiguousarray(Z, dtype=float)
+    out = np.empty(len(Z))
+    arrays = tree.arrays
+    k = int(k)
+    for j in range(len(Z)):
+        out[j] = _tree_query(arrays, Z[j], MODE_NEIGHBOURS, k, k - 1, math.inf)[1][-1]
+    return out
+
+
+ROTATED_CACHE = 4  # trees kept per process: one store's feature sets (vx, vy, the density space), ~15 MB each
+_ROTATED: OrderedDict[tuple, RotatedTree] = OrderedDict()
+
+
+def rotated_tree(Z: np.ndarray) -> RotatedTree:
+    """The :class:`RotatedTree` of the scaled points Z (shape (n, d)), from a small per-process cache keyed by
+    Z's bytes: the tree is a pure function of Z, and the estimators of one store (NW, GPR, the fused filter's
+    kernel, the vy estimator's vx speed estimator) scale it alike, so a compare builds each tree once instead of
+    once per estimator (measured in the demo: 48 s of tree builds)."""
+    Z = np.ascontiguousarray(Z, dtype=float)
+    key = (Z.shape, hashlib.blake2b(Z.view(np.uint8).reshape(-1), digest_size=20).digest())
+    tree = _ROTATED.get(key)
+    if tree is None:
+        tree = RotatedTree(Z)
+        _ROTATED[key] = tree
+        while len(_ROTATED) > ROTATED_CACHE:
+            _ROTATED.popitem(last=False)
+    else:
+        _ROTATED.move_to_end(key)
+    return tree
+
+
+def clear_tree_cache() -> None:
+    """Forget the trees :func:`rotated_tree` keeps (a process that moves on to another store)."""
+    _ROTATED.clear()
+
+
 class EllipsoidSelector:
     """The rotated tree over reference points X (shape (n, d), raw units, finite) in the scaled coordinates
     z = (X - min) / (span r); scipy's tree answers :meth:`count` (``exact_count``) only."""
@@ -698,9 +741,10 @@ class EllipsoidSelector:
         return np.sqrt(d2), idx, n_ell
 
     def rotated(self) -> RotatedTree:
-        """The :class:`RotatedTree` of the queries (built once, on demand)."""
+        """The :class:`RotatedTree` of the queries (built once, on demand; shared through :func:`rotated_tree`
+        by every selector of the process over the same scaled points)."""
         if self._rotated is None:
-            self._rotated = RotatedTree(self.Z)
+            self._rotated = rotated_tree(self.Z)
         return self._rotated
 
     def query(self, z: np.ndarray, mode: int, k: int, k_max: int, exact_count: bool = False,
@@ -802,6 +846,9 @@ __all__ = [
     "SelectionSettings",
     "StreamSelector",
     "auto_r0",
+    "clear_tree_cache",
+    "kth_nearest_sqdist",
+    "rotated_tree",
     "radii",
     "select_brute_force",
     "sqdist",

@@ -18,6 +18,7 @@ and fewer logs (about a third of the time).
 
 from __future__ import annotations
 
+import contextlib
 import html
 import shutil
 import time
@@ -25,12 +26,13 @@ from pathlib import Path
 
 import pandas as pd
 
+from velheal.healing.executor import process_pool
 from velheal.healing.figures import regen_overlay
 from velheal.atomic import OutputConflict, write_text
 from velheal.healing.reference import build_reference, heal
 from velheal.models.logio import data_root, read_log, write_log
 
-from .compare import compare, format_table, load_inputs
+from .compare import compare, format_table, load_inputs, release_memory
 from .regen import regenerate
 
 LATERAL = ("lat1_dlc_85kph_dry", "lat2_step_steer_70kph", "lat3_low_speed_step_steer_wet",
@@ -70,13 +72,29 @@ def prepare_out(out: Path) -> None:
     write_text(out / MARKER, "velheal demo output: `velheal demo --out` may replace this folder\n")
 
 
-def _step(i: int, n: int, text: str) -> float:
+def cpu_s() -> float:
+    """CPU seconds (user + system) of this process and of its children, the finished and the running ones."""
+    import psutil
+
+    me = psutil.Process()
+    t = me.cpu_times()
+    total = t.user + t.system + t.children_user + t.children_system
+    for child in me.children(recursive=True):
+        try:
+            c = child.cpu_times()
+        except psutil.Error:  # ended meanwhile: counted with its parent's children once reaped
+            continue
+        total += c.user + c.system + c.children_user + c.children_system
+    return total
+
+
+def _step(i: int, n: int, text: str) -> tuple[float, float]:
     print(f"\n[{i}/{n}] {text}", flush=True)
-    return time.perf_counter()
+    return time.perf_counter(), cpu_s()
 
 
-def _done(t0: float) -> None:
-    print(f"      done in {time.perf_counter() - t0:.1f} s", flush=True)
+def _done(t0: tuple[float, float]) -> None:
+    print(f"      done in {time.perf_counter() - t0[0]:.1f} s (CPU {cpu_s() - t0[1]:.1f} s)", flush=True)
 
 
 def stanford_eval_log(out: Path) -> Path:
@@ -104,7 +122,7 @@ def split_log(path: Path, out: Path, t_split_s: float) -> tuple[Path, Path]:
 def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     from velheal.healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
 
-    t_all = time.perf_counter()
+    t_all = time.perf_counter(), cpu_s()
     prepare_out(out)
     logs = data_root() / "logs"
     stores = out / "stores"
@@ -112,7 +130,8 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
 
     t0 = _step(1, n, "base reference store from the base maneuver library (six Table 6.1 vehicles)")
     figures = out / "figures"
-    rep = build_reference(stores / "base", workers=workers, figure=figures / "reduction_base.png")
+    rep = build_reference(stores / "base", workers=workers, figure=figures / "reduction_base.png",
+                          warm_estimators=True)
     importance_figures(stores / "base", figures)
     print(f"      {rep.runs} runs, {rep.rows_before} rows -> {rep.rows_after} after K-means reduction")
     _done(t0)
@@ -153,8 +172,8 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
                        ait_slopes_mps2=(1.0, 2.0)) if quick else SweepSpec(vehicle=str(car)))
     cruns = run_sweep(cspec, out / "sweep_calibrated", workers=workers, progress=True)
     print(f"      {len(cruns)} runs of the calibrated car; status: {cruns['status'].value_counts().to_dict()}")
-    healed_cal = heal(stores / "base", [out / "sweep_calibrated"], stores / "healed_calibrated")
-    for line in healed_cal.admission.lines():
+    admission = heal(stores / "base", [out / "sweep_calibrated"], stores / "healed_calibrated").admission
+    for line in admission.lines():
         print("      " + line)
     _done(t0)
 
@@ -166,34 +185,40 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     stanford = stanford_eval_log(eval_dir)
     _done(t0)
 
-    t0 = _step(6, n, "compare: lateral velocity, NW / GPR / kf, base and healed stores")
-    lateral = [logs / f"{name}_noisy.parquet" for name in (LATERAL[2:] if quick else LATERAL)]
-    refs = [stores / s for s in ("base", "healed_regen", "healed_regen_thesis", "healed_manifold")]
-    vy = compare(load_inputs(lateral, refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy", out / "compare_vy",
-                 kernels=("nw", "gpr"))
-    print(format_table(vy))
-    real = compare(load_inputs([stanford], [stores / "base", stores / "healed_stanford"], "vy"),
-                   ("nw", "gpr", "kf", "fused"), "vy", out / "compare_stanford", kernels=("nw", "gpr"))
-    print(format_table(real))
-    _done(t0)
+    # the comparisons' estimators in parallel processes, one pool for all four (each worker loads a store once)
+    release_memory()  # what the steps above freed, before the workers start
+    with (process_pool(workers) if workers > 1 else contextlib.nullcontext()) as pool:
+        t0 = _step(6, n, "compare: lateral velocity, NW / GPR / kf, base and healed stores")
+        lateral = [logs / f"{name}_noisy.parquet" for name in (LATERAL[2:] if quick else LATERAL)]
+        refs = [stores / s for s in ("base", "healed_regen", "healed_regen_thesis", "healed_manifold")]
+        vy = compare(load_inputs(lateral, refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy", out / "compare_vy",
+                     kernels=("nw", "gpr"), executor=pool)
+        print(format_table(vy))
+        real = compare(load_inputs([stanford], [stores / "base", stores / "healed_stanford"], "vy"),
+                       ("nw", "gpr", "kf", "fused"), "vy", out / "compare_stanford", kernels=("nw", "gpr"),
+                       executor=pool)
+        print(format_table(real))
+        _done(t0)
 
-    t0 = _step(7, n, "compare: the calibrated car's manifold against the Equinox's, held-back logs")
-    held = [logs / "lat6_flick_80kph_noisy.parquet", held_back, logs / "lat1_dlc_85kph_dry_noisy.parquet"]
-    cal_refs = [stores / s for s in ("base", "healed_manifold", "healed_calibrated")]
-    calibrated = compare(load_inputs(held, cal_refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy",
-                         out / "compare_calibrated", kernels=("nw",))
-    print(format_table(calibrated))
-    _done(t0)
+        t0 = _step(7, n, "compare: the calibrated car's manifold against the Equinox's, held-back logs")
+        held = [logs / "lat6_flick_80kph_noisy.parquet", held_back, logs / "lat1_dlc_85kph_dry_noisy.parquet"]
+        cal_refs = [stores / s for s in ("base", "healed_manifold", "healed_calibrated")]
+        calibrated = compare(load_inputs(held, cal_refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy",
+                             out / "compare_calibrated", kernels=("nw",), executor=pool)
+        print(format_table(calibrated))
+        _done(t0)
 
-    t0 = _step(8, n, "compare: longitudinal velocity, NW / GPR / wheel speeds, base store")
-    lon = [logs / f"{name}_noisy.parquet" for name in (LONGITUDINAL[:1] if quick else LONGITUDINAL)]
-    vx = compare(load_inputs(lon, [stores / "base"], "vx"), ("nw", "gpr", "kf", "fused"), "vx", out / "compare_vx")
-    print(format_table(vx))
-    _done(t0)
+        t0 = _step(8, n, "compare: longitudinal velocity, NW / GPR / wheel speeds, base store")
+        lon = [logs / f"{name}_noisy.parquet" for name in (LONGITUDINAL[:1] if quick else LONGITUDINAL)]
+        vx = compare(load_inputs(lon, [stores / "base"], "vx"), ("nw", "gpr", "kf", "fused"), "vx",
+                     out / "compare_vx", executor=pool)
+        print(format_table(vx))
+        _done(t0)
 
     write_index(out, {"lateral velocity": vy, "Stanford run (real data), last 90 s": real,
                       "healing with the calibrated test car": calibrated, "longitudinal velocity": vx})
-    print(f"\nreport: {out / 'index.html'}  (total {time.perf_counter() - t_all:.0f} s)", flush=True)
+    print(f"\nreport: {out / 'index.html'}  (total {time.perf_counter() - t_all[0]:.0f} s, "
+          f"CPU {cpu_s() - t_all[1]:.0f} s)", flush=True)
 
 
 def importance_figures(store_path: Path, figures: Path) -> None:
