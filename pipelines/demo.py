@@ -1,8 +1,9 @@
 """``velheal demo``: the main job end to end on the shipped data.
 
 1. build the base reference store from the base maneuver library (``velheal build-reference``);
-2. regenerate the shipped lateral tests 3 and 4 (noisy logs: what a user has) at mu 0.3, 0.5, 0.7, 0.9 and heal
-   (default mode, and the thesis's merged reduction for comparison);
+2. regenerate the shipped lateral tests 3 and 4 (noisy logs: what a user has) from the friction each log proves
+   upward (``regen --mu-from-log``) and heal with sparse admission; and at the thesis's mu 0.3, 0.5, 0.7, 0.9
+   healed by the thesis's merged reduction, for comparison;
 3. sweep the harsh-maneuver manifolds (flick, acceleration in turn) on the Chevrolet Equinox and heal;
 4. calibrate the BMW 320i (the car of tests 2 and 6) on the first 10 s of its noisy step steer (measured channels
    only), sweep the flick and acceleration-in-turn manifolds of that calibrated car and heal with sparse
@@ -31,9 +32,10 @@ from velheal.healing.figures import regen_overlay
 from velheal.atomic import OutputConflict, write_text
 from velheal.healing.reference import build_reference, heal
 from velheal.models.logio import data_root, read_log, write_log
+from velheal.sim.calibrate import friction_lower_bound
 
 from .compare import compare, format_table, load_inputs, release_memory
-from .regen import regenerate
+from .regen import DEFAULT_MUS, regen_frictions, regenerate
 
 LATERAL = ("lat1_dlc_85kph_dry", "lat2_step_steer_70kph", "lat3_low_speed_step_steer_wet",
            "lat4_harsh_steer_ice_lt20kph", "lat5_low_speed_harsh_steer_wet", "lat6_flick_80kph")
@@ -136,14 +138,20 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     print(f"      {rep.runs} runs, {rep.rows_before} rows -> {rep.rows_after} after K-means reduction")
     _done(t0)
 
-    t0 = _step(2, n, "regenerate lateral tests 3 and 4 at mu 0.3 0.5 0.7 0.9, heal")
+    t0 = _step(2, n, "regenerate lateral tests 3 and 4 from the friction each log proves and at the thesis's "
+                     "mu 0.3 0.5 0.7 0.9, heal")
     for name in REGEN_TESTS:
-        paths = regenerate(logs / f"{name}_noisy.parquet", (0.3, 0.5, 0.7, 0.9), out / "regen", progress=True)
-        regen_overlay(read_log(logs / f"{name}_noisy.parquet").frame,
+        log = logs / f"{name}_noisy.parquet"
+        proven_mus, why = regen_frictions(None, proven_mu=friction_lower_bound(read_log(log).frame))
+        print(f"      {name}: mu {', '.join(f'{m:g}' for m in proven_mus)}, {why}")
+        regenerate(log, proven_mus, out / "regen", progress=True)
+        paths = regenerate(log, DEFAULT_MUS, out / "regen_thesis", progress=True)
+        regen_overlay(read_log(log).frame,
                       {p.name.rsplit("_", 1)[-1].removesuffix(".parquet"): read_log(p).frame for p in paths},
                       figures / f"regen_{name}.png", f"{name}: logged (noisy) and regenerated (Figure 6.10)")
     heal(stores / "base", [out / "regen"], stores / "healed_regen")
-    heal(stores / "base", [out / "regen"], stores / "healed_regen_thesis", mode="thesis")  # the published merge
+    # the published protocol: the thesis's frictions, its merged reduction
+    heal(stores / "base", [out / "regen_thesis"], stores / "healed_regen_thesis", mode="thesis")
     _done(t0)
 
     t0 = _step(3, n, "harsh-maneuver manifolds (flick, acceleration in turn) on the Chevrolet Equinox, heal")

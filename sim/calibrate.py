@@ -140,6 +140,8 @@ COARSE_TIRE_FORMS = ((1.5, 5.9),)
 # stiffness does, so only transients separate them; freed on logs without them it trades against the
 # stiffnesses and friction (a mu 0.2 harsh steer lost its identified friction).
 HELD_BY_DEFAULT = ("yaw_inertia_kgm2", "roll_steer_front", "roll_steer_rear")
+HELD_WHY = {"yaw_inertia_kgm2": "measured", "roll_steer_front": "only transients separate it from the stiffness",
+            "roll_steer_rear": "only transients separate it from the stiffness"}
 
 
 class CalibrationError(ValueError):
@@ -706,7 +708,8 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
         value = mu_prior if c.key == FRICTION else float(getattr(vehicle, c.key))
         results.append(ParameterResult(c.key, value, value, False, None,
                                        lower_bound if c.key == FRICTION else None,
-                                       "held at the prior car's value (measured); free it to fit it"))
+                                       f"held at the prior car's value ({HELD_WHY.get(c.key, 'asked')}); free it "
+                                       "to fit it"))
     order = [c.key for c in candidates]
     results.sort(key=lambda r: order.index(r.key))
     if not kept:  # nothing fitted: the prior car, with what the logs prove (friction, drive and brake limits)
