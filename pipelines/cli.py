@@ -227,7 +227,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     _not_an_input(written, [Path(p) for p in args.logs] + [Path(r) for r in args.reference or []])
     try:
         inputs = load_inputs([Path(p) for p in args.logs], [Path(r) for r in args.reference or []], args.target,
-                             trust_log=args.trust_log)
+                             trust_log=args.trust_log, keep_stores=args.workers <= 1)
     except ValueError as exc:
         if isinstance(exc, _bad_input_types()):
             raise

@@ -38,18 +38,36 @@ WARM_UP_SAMPLES = 8  # estimated once, untimed, before a job's first log: compil
 @dataclass
 class CompareInputs:
     tests: list[LoggedTest]
-    stores: list[tuple[str, ReferenceStore]]
+    stores: list[tuple[str, ReferenceStore | StoreHandle]]
+
+
+@dataclass(frozen=True)
+class StoreHandle:
+    """A store checked on disk and let go: its folder (``name``) and manifest, what a parallel comparison's
+    parent needs (its workers load the store itself, verified against the manifest's hash)."""
+
+    name: str
+    manifest: dict
 
 
 def load_inputs(logs: Sequence[Path], references: Sequence[Path], target: str, *,
-                trust_log: bool = False) -> CompareInputs:
-    """Read and validate every log and store before any work (bad input: exit 2, nothing written)."""
+                trust_log: bool = False, keep_stores: bool = True) -> CompareInputs:
+    """Read and validate every log and store before any work (bad input: exit 2, nothing written).
+
+    ``keep_stores=False`` (a comparison whose estimators run in worker processes): each store is loaded and
+    verified, then kept only as a :class:`StoreHandle`, so that the parent never holds the stores' tables."""
     need = list(ESTIMATION_COLUMNS) + [target]
     tests = [read_log(Path(p), require=need, trust_log=trust_log) for p in logs]
     names = [t.name for t in tests]
     if len(set(names)) != len(names):
         raise ValueError(f"two logs share a name: {names}")
-    stores = [(Path(r).name, ReferenceStore.load(r)) for r in references]
+    stores = []
+    for r in references:
+        store = ReferenceStore.load(r)
+        if not keep_stores:
+            store = StoreHandle(str(store.name), dict(store.manifest))
+            release_memory()
+        stores.append((Path(r).name, store))
     if len({n for n, _ in stores}) != len(stores):
         raise ValueError("two reference stores share a folder name; give them distinct names")
     return CompareInputs(tests, stores)
@@ -118,7 +136,7 @@ def release_memory() -> None:
         pass
 
 
-def _store_ref(store: ReferenceStore | None):
+def _store_ref(store: ReferenceStore | StoreHandle | None):
     """What a worker is sent for a store: its folder and manifest hash when it was loaded from disk (a worker
     loads it once), else the store itself."""
     if store is None:
@@ -126,6 +144,8 @@ def _store_ref(store: ReferenceStore | None):
     digest = store.manifest.get(MANIFEST_HASH)
     if digest and Path(store.name).is_dir():
         return (store.name, digest)
+    if isinstance(store, StoreHandle):
+        raise StoreError(store.name, "has no manifest hash: a worker cannot verify it")
     return store
 
 
@@ -197,6 +217,8 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
     bar = tqdm(total=len(jobs) * len(inputs.tests), desc="compare", unit="estimate", disable=not progress)
     results: list[dict | None] = [None] * len(jobs)
     if executor is None and workers <= 1:
+        if any(isinstance(s, StoreHandle) for _, s in inputs.stores):
+            raise ValueError("a comparison in one process needs the stores loaded (load_inputs keep_stores=True)")
         for i, job in enumerate(jobs):
             results[i] = _run_job(job, inputs.tests, target, out, config)
             bar.update(len(inputs.tests))

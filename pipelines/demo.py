@@ -199,10 +199,12 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
         t0 = _step(6, n, "compare: lateral velocity, NW / GPR / kf, base and healed stores")
         lateral = [logs / f"{name}_noisy.parquet" for name in (LATERAL[2:] if quick else LATERAL)]
         refs = [stores / s for s in ("base", "healed_regen", "healed_regen_thesis", "healed_manifold")]
-        vy = compare(load_inputs(lateral, refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy", out / "compare_vy",
-                     kernels=("nw", "gpr"), executor=pool)
+        keep = pool is None  # with workers the parent keeps only handles of the stores (memory)
+        vy = compare(load_inputs(lateral, refs, "vy", keep_stores=keep), ("nw", "gpr", "kf", "fused"), "vy",
+                     out / "compare_vy", kernels=("nw", "gpr"), executor=pool)
         print(format_table(vy))
-        real = compare(load_inputs([stanford], [stores / "base", stores / "healed_stanford"], "vy"),
+        real = compare(load_inputs([stanford], [stores / "base", stores / "healed_stanford"], "vy",
+                                   keep_stores=keep),
                        ("nw", "gpr", "kf", "fused"), "vy", out / "compare_stanford", kernels=("nw", "gpr"),
                        executor=pool)
         print(format_table(real))
@@ -211,15 +213,15 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
         t0 = _step(7, n, "compare: the calibrated car's manifold against the Equinox's, held-back logs")
         held = [logs / "lat6_flick_80kph_noisy.parquet", held_back, logs / "lat1_dlc_85kph_dry_noisy.parquet"]
         cal_refs = [stores / s for s in ("base", "healed_manifold", "healed_calibrated")]
-        calibrated = compare(load_inputs(held, cal_refs, "vy"), ("nw", "gpr", "kf", "fused"), "vy",
-                             out / "compare_calibrated", kernels=("nw",), executor=pool)
+        calibrated = compare(load_inputs(held, cal_refs, "vy", keep_stores=keep), ("nw", "gpr", "kf", "fused"),
+                             "vy", out / "compare_calibrated", kernels=("nw",), executor=pool)
         print(format_table(calibrated))
         _done(t0)
 
         t0 = _step(8, n, "compare: longitudinal velocity, NW / GPR / wheel speeds, base store")
         lon = [logs / f"{name}_noisy.parquet" for name in (LONGITUDINAL[:1] if quick else LONGITUDINAL)]
-        vx = compare(load_inputs(lon, [stores / "base"], "vx"), ("nw", "gpr", "kf", "fused"), "vx",
-                     out / "compare_vx", executor=pool)
+        vx = compare(load_inputs(lon, [stores / "base"], "vx", keep_stores=keep), ("nw", "gpr", "kf", "fused"),
+                     "vx", out / "compare_vx", executor=pool)
         print(format_table(vx))
         _done(t0)
 

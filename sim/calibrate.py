@@ -664,8 +664,9 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
         if kept:  # a fit must never leave the car worse than its prior (a long log can end a refit off its basin)
             cost_fit = cost(theta)
             if not cost_fit < cost_prior:
-                notes.append(f"the fit ended with a scaled cost of {cost_fit:.4g} against {cost_prior:.4g} at the prior: "
-                             f"the prior is kept ({', '.join(keys[k] for k in kept)} not identifiable from these logs)")
+                notes.append(f"the fit ended with a scaled cost of {cost_fit:.4g} against {cost_prior:.4g} at the "
+                             f"prior: the prior is kept ({', '.join(keys[k] for k in kept)} not identifiable from "
+                             "these logs)")
                 for k in kept:
                     reasons[k] = "the fit did not improve on the prior"
                 kept, theta = [], theta_base.copy()

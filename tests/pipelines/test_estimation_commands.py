@@ -206,16 +206,19 @@ def test_compare_in_parallel_processes_writes_what_one_process_writes(world, tmp
     measured times differ."""
     import shutil
 
-    from velheal.pipelines.compare import compare, load_inputs
+    from velheal.pipelines.compare import StoreHandle, compare, load_inputs
 
     _, store, logs = world
     other = tmp_path / "other"
     shutil.copytree(store, other)
-    inputs = load_inputs(logs[:1], [store, other], "vy")
     tables = {}
-    for workers in (1, 2):
+    for workers in (1, 2):  # the parallel parent keeps only handles of the stores (their tables stay on disk)
+        inputs = load_inputs(logs[:1], [store, other], "vy", keep_stores=workers == 1)
+        assert all(isinstance(s, StoreHandle) != (workers == 1) for _, s in inputs.stores)
         tables[workers] = compare(inputs, ("nw", "gpr", "kf", "fused"), "vy", tmp_path / f"w{workers}",
                                   progress=False, workers=workers)
+    with pytest.raises(ValueError, match="needs the stores loaded"):
+        compare(inputs, ("nw",), "vy", tmp_path / "w0", progress=False, workers=1)
     assert len(tables[1]) == 2 + 2 + 1 + 2
     pd.testing.assert_frame_equal(tables[1].drop(columns=TIMED), tables[2].drop(columns=TIMED))
     one, two = tree_digest(tmp_path / "w1"), tree_digest(tmp_path / "w2")
