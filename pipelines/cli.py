@@ -225,6 +225,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError("--method nw/gpr/fused needs at least one --reference STORE")
     written = [out / "estimates", out / "figures", out / "metrics.csv", out / "metrics.json", out / "report.html"]
     _not_an_input(written, [Path(p) for p in args.logs] + [Path(r) for r in args.reference or []])
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
     try:
         inputs = load_inputs([Path(p) for p in args.logs], [Path(r) for r in args.reference or []], args.target,
                              trust_log=args.trust_log, keep_stores=args.workers <= 1)
@@ -233,8 +235,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
             raise
         raise UsageError(str(exc)) from None
     kernels = list(dict.fromkeys(args.kernel or ["nw"]))
-    if args.workers < 1:
-        raise UsageError(f"--workers must be >= 1, got {args.workers}")
     table = compare(inputs, methods, args.target, out, config=args.config, progress=not args.quiet, kernels=kernels,
                     workers=args.workers)
     print(format_table(table))

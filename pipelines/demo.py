@@ -142,11 +142,12 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
                      "mu 0.3 0.5 0.7 0.9, heal")
     for name in REGEN_TESTS:
         log = logs / f"{name}_noisy.parquet"
-        proven_mus, why = regen_frictions(None, proven_mu=friction_lower_bound(read_log(log).frame))
+        logged = read_log(log).frame
+        proven_mus, why = regen_frictions(None, proven_mu=friction_lower_bound(logged))
         print(f"      {name}: mu {', '.join(f'{m:g}' for m in proven_mus)}, {why}")
         regenerate(log, proven_mus, out / "regen", progress=True)
         paths = regenerate(log, DEFAULT_MUS, out / "regen_thesis", progress=True)
-        regen_overlay(read_log(log).frame,
+        regen_overlay(logged,
                       {p.name.rsplit("_", 1)[-1].removesuffix(".parquet"): read_log(p).frame for p in paths},
                       figures / f"regen_{name}.png", f"{name}: logged (noisy) and regenerated (Figure 6.10)")
     heal(stores / "base", [out / "regen"], stores / "healed_regen")

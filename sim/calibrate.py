@@ -585,14 +585,15 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
                  for th, r in zip(grid, prob.replays(grid))]
         of_form = lambda th: None if i_n is None or i_pk is None else (th[i_n], th[i_pk])
         starts = []
-        for form in dict.fromkeys(of_form(th) for th in grid):
-            members = [k for k, th in enumerate(grid) if of_form(th) == form]
-            best = min(members, key=lambda k: costs[k])
+        for form in dict.fromkeys(of_form(th) for th in grid):  # the prior's form first
+            best = min((k for k, th in enumerate(grid) if of_form(th) == form), key=lambda k: costs[k])
             base = theta_base.copy()
             if form is not None:
                 base[i_n], base[i_pk] = form  # a tire form is a choice of model: unfitted, its keys rest there
-            if costs[best] < COARSE_GAIN * cost(base) or (form == of_form(theta_base) and not starts):
-                starts.append((grid[best] if costs[best] < COARSE_GAIN * cost(base) else base, base))
+            if costs[best] < COARSE_GAIN * cost(base):
+                starts.append((grid[best], base))
+            elif not starts:  # the prior's form is always fitted, from the prior if no grid point beats it
+                starts.append((base, base))
         prob.say(f"  coarse start: {len(grid)} replays, cost {cost_prior:.4g} at the prior, "
                  f"{min(costs):.4g} at the best grid point; {len(starts)} start(s) fitted")
 
@@ -625,7 +626,8 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
         return out
 
     def identify_and_fit(theta0: np.ndarray, theta_base: np.ndarray, notes: list[str]):
-        """Steps 2-4 from ``theta0``; unfitted parameters rest at ``theta_base``."""
+        """Steps 2-4 from ``theta0``; unfitted parameters rest at ``theta_base``. Returns the fitted theta, the
+        fitted indices, their sigmas and the reasons for the others."""
         # 2. identifiability at the coarse start, channel variances from the sensor noise
         _, jac0 = prob.jacobian(theta0, list(range(n)))
         kept, _, reasons = _selection(jac0, list(range(n)), res_tol, None, keys)
@@ -670,7 +672,7 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
                 for k in kept:
                     reasons[k] = "the fit did not improve on the prior"
                 kept, theta = [], theta_base.copy()
-        return theta, kept, sigmas, reasons, theta_base
+        return theta, kept, sigmas, reasons
 
     fits = []
     for start, base in starts:
@@ -678,7 +680,7 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
         out = identify_and_fit(start, base, trial_notes)
         fits.append((cost(out[0]), out, trial_notes, base))
     best = min(range(len(fits)), key=lambda k: fits[k][0])
-    _, (theta, kept, sigmas, reasons, theta_base), trial_notes, _ = fits[best]
+    _, (theta, kept, sigmas, reasons), trial_notes, theta_base = fits[best]
     notes.extend(trial_notes)
     if len(fits) > 1:
         def form_name(base: np.ndarray) -> str:
