@@ -276,8 +276,10 @@ def test_a_string_in_the_simulator_table_names_the_field(tmp_path):
 def _pandas_bytes(frame):
     import io
 
+    from velheal.models.logio import dictionary_columns
+
     buf = io.BytesIO()
-    frame.reset_index(drop=True).to_parquet(buf, index=False)
+    frame.reset_index(drop=True).to_parquet(buf, index=False, use_dictionary=dictionary_columns(frame))
     return buf.getvalue()
 
 
@@ -305,3 +307,22 @@ def test_parquet_bytes_are_the_bytes_pandas_writes():
     cat = a.assign(stop_reason=a.stop_reason.astype("category"))  # an extension dtype: pandas' own path
     assert parquet_bytes(cat) == _pandas_bytes(cat)
     assert pd.read_parquet(__import__("io").BytesIO(parquet_bytes(a))).equals(a)
+    assert pd.read_parquet(__import__("io").BytesIO(parquet_bytes(cat))).equals(cat)
+
+
+def test_a_logs_channels_are_written_plain_and_its_text_as_a_dictionary():
+    """Float channels have as many distinct values as rows: a dictionary only costs time and size there."""
+    import io
+
+    import pyarrow.parquet as pq
+
+    from velheal.models.logio import parquet_bytes
+
+    n = 400
+    frame = pd.DataFrame({"t": np.arange(n) * 0.025, "vy": np.sin(np.arange(n) * 0.1),
+                          "stop_reason": ["vy_max"] * n, "envelope_inside": np.arange(n) % 2 == 0})
+    meta = pq.ParquetFile(io.BytesIO(parquet_bytes(frame))).metadata.row_group(0)
+    encodings = {meta.column(i).path_in_schema: meta.column(i).encodings for i in range(meta.num_columns)}
+    assert not any("DICTIONARY" in e or "PLAIN_DICTIONARY" in e or "RLE_DICTIONARY" in e
+                   for c in ("t", "vy") for e in encodings[c])
+    assert any("DICTIONARY" in e for e in encodings["stop_reason"])
