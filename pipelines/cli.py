@@ -297,6 +297,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     if args.max_evaluations < 1:
         raise UsageError(f"--max-evaluations must be >= 1, got {args.max_evaluations}")
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
     out = Path(args.out)
     vehicle_file = [Path(args.vehicle)] if Path(args.vehicle).suffix == ".toml" else []
     _not_an_input([out], [Path(p) for p in args.logs] + vehicle_file)
@@ -312,7 +314,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise UsageError(f"--hold and --free both name {', '.join(both)}")
     hold = tuple(k for k in known if (k in HELD_BY_DEFAULT or k in args.hold) and k not in args.free)
     cal = run_calibration([Path(p) for p in args.logs], args.vehicle, out, mu=args.mu, hold=hold,
-                          max_nfev=args.max_evaluations, progress=not args.quiet)
+                          max_nfev=args.max_evaluations, progress=not args.quiet, threads=args.workers)
     print(cal.table())
     if cal.failed_replays:
         print(f"{cal.failed_replays} of {cal.n_replays} replays diverged during the fit (counted as penalties)")
@@ -457,6 +459,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fit a candidate held by default: yaw_inertia_kgm2 (a sidecar's measured value), "
                         "roll_steer_front, roll_steer_rear (separated from the stiffnesses only by transients) "
                         "(repeat)")
+    k.add_argument("--workers", type=int, default=2,
+                   help="threads that advance the replays (default 2; the same file whatever the number)")
     k.add_argument("--quiet", action="store_true", help="no progress output")
 
     v = sub.add_parser("vehicles", help="list the vehicle presets")

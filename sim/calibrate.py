@@ -287,6 +287,7 @@ class _Problem:
     sigma: list[dict[str, float]]
     driver: DriverSettings
     progress: Callable[[str], None] | None
+    threads: int = 1
     n_replays: int = 0
     failed: int = 0
     penalty: float = PENALTY
@@ -324,7 +325,7 @@ class _Problem:
                                  name=f"calibration replay of {self.names[i]}")
                     runs.append(Run(vehicle, man, logged_road(f, float(mu)), StopConditions.none(), self.driver,
                                     name=self.names[i]))
-            results = simulate(runs) if runs else []
+            results = simulate(runs, threads=self.threads) if runs else []
             self.n_replays += len(runs)
             it = iter(results)
             for k in todo:
@@ -469,12 +470,13 @@ def _selection(jac: np.ndarray, which: list[int], resolution: np.ndarray, weight
 def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None = None,
               candidates: Sequence[Candidate] = CANDIDATES, hold: Sequence[str] = HELD_BY_DEFAULT,
               driver: DriverSettings | None = None, max_nfev: int = 20,
-              progress: Callable[[str], None] | None = None) -> Calibration:
+              progress: Callable[[str], None] | None = None, threads: int = 1) -> Calibration:
     """Identify ``vehicle``'s simulator parameters from ``tests`` (logged tests of that car).
 
     ``mu``: the road friction prior when the logs do not state one (``[test] mu``); all logs must share one
     friction prior, since one road friction is fitted. ``hold``: candidate keys kept at the prior car's value
-    (reported as held, not fitted). Returns a ``Calibration``; never raises on a diverging
+    (reported as held, not fitted). ``threads``: the replays of a batch advance in this many threads (the same
+    numbers, sooner on as many cores). Returns a ``Calibration``; never raises on a diverging
     replay (it is a penalty).
     """
     t_start = time.perf_counter()
@@ -502,7 +504,7 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
             raise CalibrationError(f"prior {c.key} = {p} lies outside its calibration bounds "
                                    f"[{c.lower}, {c.upper}]", c.key)
     prob = _Problem(vehicle, frames, names, mu_prior, cands, priors, [channel_noise(f) for f in frames],
-                    driver or DriverSettings(), progress)
+                    driver or DriverSettings(), progress, threads)
     n = len(cands)
     lower_bound = max(friction_lower_bound(f) for f in frames)
     peak_use = max(friction_peak_use(f) for f in frames)

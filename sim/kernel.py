@@ -688,7 +688,7 @@ def _vehicle_step(mj, b, v, step, t, dt, dt_in, record, row):
     return record
 
 
-@numba.njit(cache=True, fastmath=False, error_model="numpy", _nrt=False)
+@numba.njit(cache=True, fastmath=False, error_model="numpy", _nrt=False, nogil=True)
 def run(mp, dp, step0, n_steps, k_sample, dt, dt_in, mj, b, refill):
     """Advance every vehicle from global step ``step0`` up to ``n_steps``; returns the step reached.
 
@@ -696,7 +696,8 @@ def run(mp, dp, step0, n_steps, k_sample, dt, dt_in, mj, b, refill):
     every ``k_sample`` local steps, and its run ends after ``b.n_steps`` local steps (as alone). Returns at
     the top of a step where a slot's run is over if ``refill`` (the caller puts the next run there and calls
     again from that step), or when every run is over. ``mp``, ``dp``: addresses of ``mjModel`` and
-    ``mjData``; ``mj``: ``MjArrays``; ``b``: ``Batch``; ``dt_in``: the input table's step (s).
+    ``mjData``; ``mj``: ``MjArrays``; ``b``: ``Batch``; ``dt_in``: the input table's step (s). It releases the
+    GIL (it touches no Python object): the queues of other models advance in other threads meanwhile.
     """
     n_veh = b.idx.shape[0]
     for step in range(step0, n_steps):

@@ -12,6 +12,7 @@ angles and ratios, per-wheel F_z, F_x, F_y, mu, and the stop reason; on a tilted
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -25,6 +26,7 @@ from velheal.models.vehicle import Vehicle
 from . import kernel as K
 
 _NOTICE = {"given": False}
+_BUILD_LOCK = threading.Lock()
 
 
 def kernel_cached() -> bool | None:
@@ -288,7 +290,8 @@ def _run_queue(runs: Sequence[Run], dt: float, n_slots: int) -> tuple[list[SimRe
     n = min(n_slots, len(runs))
     if n < len(runs) and any(r.vehicle != runs[0].vehicle for r in runs):
         raise ValueError("a refilling batch simulates one vehicle: group the runs by vehicle")
-    model, data, lay = build([r.vehicle for r in runs[:n]], dt)
+    with _BUILD_LOCK:  # mjcf and MuJoCo's XML compiler, one model at a time
+        model, data, lay = build([r.vehicle for r in runs[:n]], dt)
     k_sample = int(round(SAMPLE_DT_S / dt))
     if abs(k_sample * dt - SAMPLE_DT_S) > 1e-12:
         raise ValueError(f"physics step {dt} s does not divide the 25 ms sample period")
@@ -422,14 +425,16 @@ def _failed(run: Run, reason: str) -> SimResult:
     return SimResult(run, frame, reason, 0.0, "failed")
 
 
-def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S, *, slots: int | None = None
-             ) -> list[SimResult] | SimResult:
+def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S, *, slots: int | None = None,
+             threads: int = 1) -> list[SimResult] | SimResult:
     """Simulate one run or many in one compiled model.
 
     ``slots``: vehicles advanced together (default: every run at once, whatever its vehicle); with fewer slots
     than runs, the runs of each vehicle go through their own model of ``slots`` copies of it, in which a slot
     whose run is over takes the next run at once (``_run_queue``), so it keeps ``slots`` vehicles running until
-    the queue is empty. Results are the same bytes whatever ``slots`` and the
+    the queue is empty. ``threads``: each such queue is dealt into this many queues (longest run first), each
+    with a model of its own, advanced in as many threads at once (the compiled step loop releases the GIL; the
+    models are built one at a time). Results are the same bytes whatever ``slots``, ``threads`` and the
     order of the runs. A run with non-finite inputs is not simulated (status 'failed', reason given); the runs
     that were in a model when MuJoCo itself had to reset it (any of its instability warnings) are re-run alone.
     """
@@ -439,6 +444,8 @@ def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S, *, slots: int 
         return []
     if slots is not None and slots < 1:
         raise ValueError(f"slots must be >= 1, got {slots}")
+    if not (isinstance(threads, int) and threads >= 1):
+        raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
     invalid = [_invalid_inputs(r) for r in batch]
     results: list[SimResult | None] = [_failed(r, why) if why else None for r, why in zip(batch, invalid)]
     valid = [k for k in range(len(batch)) if not invalid[k]]
@@ -448,12 +455,25 @@ def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S, *, slots: int 
     else:  # a refilling batch takes runs of its own vehicle only
         for k in valid:
             groups.setdefault(batch[k].vehicle, []).append(k)
+    queues = []
     for ks in groups.values():
         if not ks:
             continue
-        if slots is not None and slots < len(ks):  # longest first: the slots empty on short runs at the end
-            ks.sort(key=lambda k: -batch[k].maneuver.duration_s)
-        res, lost = _run_queue([batch[k] for k in ks], dt, slots or len(ks))
+        if threads > 1 or (slots is not None and slots < len(ks)):  # longest first: the slots empty on short
+            ks.sort(key=lambda k: -batch[k].maneuver.duration_s)   # runs at the end; threads share the work
+        queues += [q for q in (ks[i::threads] for i in range(threads)) if q]
+
+    def advance(ks: list[int]) -> tuple[list[int], list[SimResult | None], list[int]]:
+        return (ks, *_run_queue([batch[k] for k in ks], dt, slots or len(ks)))
+
+    if threads > 1 and len(queues) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(threads, len(queues)), thread_name_prefix="velheal-sim") as pool:
+            done = list(pool.map(advance, queues))
+    else:
+        done = [advance(ks) for ks in queues]
+    for ks, res, lost in done:
         for k, r in zip(ks, res):
             results[k] = r
         for j in lost:

@@ -83,7 +83,7 @@ def test_a_fitted_one_of_the_eight_numbers_is_written_in_its_top_level_place():
     assert car.yaw_inertia_kgm2 == pytest.approx(fitted) and car.mu == 0.62
 
 
-def test_changing_vy_leaves_the_output_byte_identical(planted, tmp_path):
+def test_changing_vy_or_the_workers_leaves_the_output_byte_identical(planted, tmp_path):
     log, _ = planted
     frame = pd.read_parquet(log)
     other = tmp_path / "slc70.parquet"
@@ -92,8 +92,8 @@ def test_changing_vy_leaves_the_output_byte_identical(planted, tmp_path):
     write_log(other, changed, vehicle, test={"mu": 0.9})
     assert not np.allclose(pd.read_parquet(other)["vy"], frame["vy"])
     a, b = tmp_path / "a.vehicle.toml", tmp_path / "b.vehicle.toml"
-    assert _calibrate(log, a) == 0
-    assert _calibrate(other, b) == 0
+    assert _calibrate(log, a, "--workers", "1") == 0
+    assert _calibrate(other, b, "--workers", "2") == 0  # the replays in two threads: the same file
     assert a.read_bytes() == b.read_bytes()
 
 
@@ -130,6 +130,7 @@ def test_bad_input_is_refused_with_exit_2_and_nothing_written(planted, tmp_path,
     assert main(["calibrate", str(tmp_path / "missing.parquet"), "--vehicle", "d_class", "--out", str(out)]) == 2
     assert main(["calibrate", str(log), "--vehicle", "no_such_car", "--out", str(out)]) == 2
     assert main(["calibrate", str(log), "--vehicle", "d_class", "--out", str(tmp_path)]) == 2
+    assert main(["calibrate", str(log), "--vehicle", "d_class", "--out", str(out), "--workers", "0"]) == 2
     frame = pd.read_parquet(log).drop(columns=["omega_fl"])
     broken = tmp_path / "broken.parquet"
     write_log(broken, frame, read_sidecar(log.with_name("slc70.vehicle.toml"))[0], test={"mu": 0.9})

@@ -203,7 +203,7 @@ def test_a_diverging_replay_is_a_penalty_not_a_crash(prior, monkeypatch):
     log = _logged(prior, M.sine_steer(70, 40.0, 0.8, cycles=2), 0.9, 0.9)
     real = C.simulate
 
-    def failing(runs):
+    def failing(runs, **options):
         results = real(runs)
         for r in results:  # every stiffer front axle "diverges" half-way
             if r.run.vehicle.c_alpha_front_n_per_rad > 1.001 * prior.c_alpha_front_n_per_rad:

@@ -115,3 +115,33 @@ def test_runs_of_several_cars_share_one_model_at_once_and_refill_per_car(queue, 
         for a, b in zip(alone, simulate(mixed, slots=slots)):
             _same(a, b)
         assert builds == models
+
+
+@pytest.mark.parametrize("slots", [None, 3], ids=["all_at_once", "refilling"])
+def test_queues_advanced_in_threads_give_every_run_its_bytes_alone(queue, monkeypatch, slots):
+    """The runs dealt into two queues (one model each, longest run first), advanced in two threads at once:
+    the same bytes as alone, the diverging run still a recorded failure, one model built per queue."""
+    alone = [simulate(r) for r in queue]
+    builds, threads = [], set()
+    real = S.build
+
+    def build(vehicles, dt):
+        import threading
+
+        threads.add(threading.current_thread().name)
+        builds.append(len(vehicles))
+        return real(vehicles, dt)
+
+    monkeypatch.setattr(S, "build", build)
+    for a, b in zip(alone, simulate(queue, slots=slots, threads=2)):
+        assert a.run.name == b.run.name
+        _same(a, b)
+    half = (len(queue) + 1) // 2
+    assert sorted(builds) == ([len(queue) - half, half] if slots is None else [3, 3])
+    assert len(threads) == 2 and all(t.startswith("velheal-sim") for t in threads)
+
+
+def test_threads_must_be_a_positive_integer(queue):
+    for bad in (0, 1.5):
+        with pytest.raises(ValueError, match="threads"):
+            simulate(queue, threads=bad)
