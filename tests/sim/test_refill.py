@@ -1,7 +1,6 @@
 """Batches that stay full: a slot whose run is over takes the next run, and every run keeps its own bytes."""
 
 import numpy as np
-import pandas as pd
 import pytest
 
 from velheal.models.logio import load_vehicle
