@@ -1,8 +1,8 @@
 """Speed of ``velheal calibrate``: one 20 s log (issue 10 item 2: at most 60 s of wall time on 2 cores).
 
-Run: ``.venv/bin/python benchmarks/bench_calibrate.py``. The figure that travels between machines is the ratio
+Run: ``.venv/bin/python -m benchmarks.bench_calibrate``. The figure that travels between machines is the ratio
 to one replay of the same log measured in the same run (the machine is shared and noisy); the wall time is
-reported beside it. The log is the shipped 20 s step steer with sensor noise (BMW 320i, CommonRoad model).
+reported beside it, and the speed-up of the replays advanced in two threads against one. The log is the shipped 20 s step steer with sensor noise (BMW 320i, CommonRoad model).
 """
 
 from __future__ import annotations
@@ -26,9 +26,15 @@ t0 = time.perf_counter()
 for _ in range(3):
     regenerate(test, [1.0], StopConditions.none())
 replay_s = (time.perf_counter() - t0) / 3
-t0 = time.perf_counter()
-cal = calibrate([test], test.vehicle)
-wall = time.perf_counter() - t0
+walls: dict[int, list[float]] = {1: [], 2: []}
+results = {}
+for threads in (1, 2, 1, 2):  # alternated: both see the same phases of a shared host
+    t0 = time.perf_counter()
+    results[threads] = calibrate([test], test.vehicle, threads=threads)
+    walls[threads].append(time.perf_counter() - t0)
+cal = results[1]
+same = results[1].vehicle == results[2].vehicle and results[1].residuals_after == results[2].residuals_after
+wall = min(walls[1])
 lines = [
     "# Calibration speed (`benchmarks/bench_calibrate.py`)",
     "",
@@ -39,6 +45,8 @@ lines = [
     f"calibration: {wall:.1f} s wall, {cal.n_replays} replays ({wall / replay_s:.0f} replay-times; "
     f"{wall / cal.n_replays / replay_s:.2f} replay-times per replay, batching included)",
     f"target: <= {TARGET_WALL_S:.0f} s wall on 2 cores -> {'met' if wall <= TARGET_WALL_S else 'NOT met'}",
+    f"replays in 2 threads (`--workers 2`, the default): {min(walls[2]):.1f} s wall against {wall:.1f} s in one "
+    f"(best of 2 each, alternated): {wall / min(walls[2]):.2f}x; the same calibrated car: {same}",
     "",
 ]
 print("\n".join(lines))

@@ -70,6 +70,7 @@ from .store import ReferenceStore
 KERNELS = ("nw", "gpr")
 FUSED_COLUMNS = ("vx_est", "vx_lower", "vx_upper", "vy_est", "vy_lower", "vy_upper", "kernel_vy")
 AX_BAND_MPS2 = 0.5  # |a_x| below this counts as free rolling
+BICYCLE_FORMS = ("both", "rear", "axles")
 STIFFNESS_RANGE = (0.3, 3.0)  # the cornering-stiffness factor k_c is kept inside this
 
 
@@ -97,6 +98,9 @@ class FusedNoise:
     gate_reset_ay_mps2: float = 1.0  # the bicycle's reset only below this |a_y| (where the linear tires hold)
     bicycle_ay_mps2: float = 0.015  # linear-tire a_y error at small a_y
     bicycle_ay_growth: float = 0.2  # + this x |a_y| (share of the measured a_y the linear tires get wrong)
+    yaw_accel_radps2: float = 0.1  # noise of the yaw acceleration differenced from the gyro ("rear", "axles")
+    bicycle_form: str = "both"  # "both": a_y of both axles' linear tires; "rear": the rear axle's force (from a_y
+    # and the yaw acceleration) against its linear tire; "axles": front and rear so, each gated on its own
     u_min_mps: float = 3.0  # below it the bicycle model is replaced by vy = b r
     kinematic_vy_mps: float = 0.1  # error of vy = b r at low speed
     kernel_floor_mps: float = 0.06
@@ -126,8 +130,13 @@ class FusedNoise:
                 raise ValueError(f"FusedNoise: {name} must be an integer >= 1, got {v!r}")
         if not isinstance(self.kernel_feed_filter, bool):
             raise ValueError(f"FusedNoise: kernel_feed_filter must be true or false, got {self.kernel_feed_filter!r}")
+        if self.bicycle_form not in BICYCLE_FORMS:
+            raise ValueError(f"FusedNoise: bicycle_form must be one of {', '.join(BICYCLE_FORMS)}, "
+                             f"got {self.bicycle_form!r}")
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.name == "bicycle_form":
+                continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"FusedNoise: {f.name} must be a finite number >= 0, got {v!r}")
         for name in ("q_v_mps", "p0_v_mps", "p0_bias_a_mps2", "p0_bias_r_radps", "wheel_mps", "gate_sigmas",
@@ -137,7 +146,7 @@ class FusedNoise:
                 raise ValueError(f"FusedNoise: {name} must be positive")
 
     def describe(self) -> str:
-        return ", ".join(f"{k}={str(v).lower() if isinstance(v, bool) else format(v, 'g')}"
+        return ", ".join(f"{k}={str(v).lower() if isinstance(v, bool) else v if isinstance(v, str) else format(v, 'g')}"
                          for k, v in asdict(self).items())
 
 
@@ -242,7 +251,8 @@ class FusedFilter:
         self._imu = (0.0, 0.0, 0.0)
         self._wheels: list[float] | None = None
         self.rejected = 0  # wheel and bicycle corrections refused by the gates (counted, shown by the caller)
-        self._refused = {"wheels": 0, "bicycle": 0}  # refusals in a row
+        self._refused = {"wheels": 0, "bicycle": 0, "front": 0}  # refusals in a row
+        self._r_last: float | None = None  # the previous sample's gyro reading (the yaw acceleration)
 
     # --- prediction ---------------------------------------------------------------------------------------
 
@@ -260,6 +270,7 @@ class FusedFilter:
     def coast(self) -> None:
         """Predict one step with the last good IMU sample (a missing sample)."""
         self.predict(*self._imu)
+        self._r_last = None
 
     # --- corrections --------------------------------------------------------------------------------------
 
@@ -312,10 +323,11 @@ class FusedFilter:
         return self.update(self._h_vx, z - vx, sigma * sigma, n.gate_sigmas, "wheels")
 
     def update_bicycle(self, delta: float, ay_m: float, r_m: float) -> bool:
-        """The linear tires' lateral acceleration against the measured one (u >= u_min), else vy = b r."""
+        """The linear tires against the measured motion (u >= u_min, ``bicycle_form``), else vy = b r."""
         n, v = self.noise, self.vehicle
         vx, vy, br = float(self.x[0]), float(self.x[1]), float(self.x[4])
         r = r_m - br
+        r_last, self._r_last = self._r_last, r_m
         if vx < n.u_min_mps:
             return self.update(self._h_kin, v.cg_to_rear_m * r - vy, n.kinematic_vy_mps ** 2)
         if self.stiffness is None:
@@ -323,15 +335,48 @@ class FusedFilter:
         kc = float(self.x[5])
         c_f, c_r = kc * self.stiffness[0], kc * self.stiffness[1]
         a, b, m = v.cg_to_front_m, v.cg_to_rear_m, v.mass_kg
-        pred = (c_f * (delta - (vy + a * r) / vx) + c_r * (b * r - vy) / vx) / m
+        learn = n.stiffness_ay_min_mps2 <= abs(ay_m) <= n.stiffness_ay_max_mps2
+        may_reset = abs(ay_m) < n.gate_reset_ay_mps2
         h = self._h_bike
-        h[0] = (c_f * (vy + a * r) - c_r * (b * r - vy)) / (m * vx * vx)
-        h[1] = -(c_f + c_r) / (m * vx)
-        h[4] = (c_f * a - c_r * b) / (m * vx)
-        h[5] = pred / kc if n.stiffness_ay_min_mps2 <= abs(ay_m) <= n.stiffness_ay_max_mps2 else 0.0
-        sigma = n.bicycle_ay_mps2 + n.bicycle_ay_growth * abs(ay_m)
-        ok = self.update(h, ay_m - pred, sigma * sigma, n.gate_sigmas, "bicycle",
-                         may_reset=abs(ay_m) < n.gate_reset_ay_mps2)
+        if n.bicycle_form == "both":  # m a_y = F_yf + F_yr (eq. 4.3-4.4)
+            pred = (c_f * (delta - (vy + a * r) / vx) + c_r * (b * r - vy) / vx) / m
+            h[0] = (c_f * (vy + a * r) - c_r * (b * r - vy)) / (m * vx * vx)
+            h[1] = -(c_f + c_r) / (m * vx)
+            h[4] = (c_f * a - c_r * b) / (m * vx)
+            h[5] = pred / kc if learn else 0.0
+            sigma = n.bicycle_ay_mps2 + n.bicycle_ay_growth * abs(ay_m)
+            ok = self.update(h, ay_m - pred, sigma * sigma, n.gate_sigmas, "bicycle", may_reset=may_reset)
+        elif r_last is None:  # no yaw acceleration yet (the first sample, or after a gap)
+            return False
+        else:
+            # each axle's force from the measured motion (eq. 4.2), F_yf = (b m a_y + I_z r') / L and
+            # F_yr = (a m a_y - I_z r') / L, as the acceleration of its share of the mass (m b / L, m a / L),
+            # against its linear tire; the yaw acceleration r' differenced from the gyro (its noise in the floor)
+            L, iz = a + b, v.yaw_inertia_kgm2
+            r_dot = (r_m - r_last) / DT_S
+            ok = True
+            if n.bicycle_form == "axles":
+                z = ay_m + iz * r_dot / (m * b)
+                g = L / (m * b)
+                pred = g * c_f * (delta - (vy + a * r) / vx)
+                h[0] = g * c_f * (vy + a * r) / (vx * vx)
+                h[1] = -g * c_f / vx
+                h[4] = g * c_f * a / vx
+                h[5] = pred / kc if learn else 0.0
+                sigma = math.hypot(n.bicycle_ay_mps2 + n.bicycle_ay_growth * abs(z), n.yaw_accel_radps2 * iz / (m * b))
+                ok = self.update(h, z - pred, sigma * sigma, n.gate_sigmas, "front", may_reset=may_reset)
+                vx, vy, r = float(self.x[0]), float(self.x[1]), r_m - float(self.x[4])
+                kc = float(self.x[5])
+                c_r = kc * self.stiffness[1]
+            z = ay_m - iz * r_dot / (m * a)
+            g = L / (m * a)
+            pred = g * c_r * (b * r - vy) / vx
+            h[0] = -pred / vx
+            h[1] = -g * c_r / vx
+            h[4] = -g * c_r * b / vx
+            h[5] = pred / kc if learn else 0.0
+            sigma = math.hypot(n.bicycle_ay_mps2 + n.bicycle_ay_growth * abs(z), n.yaw_accel_radps2 * iz / (m * a))
+            ok = self.update(h, z - pred, sigma * sigma, n.gate_sigmas, "bicycle", may_reset=may_reset) and ok
         self.x[5] = min(max(float(self.x[5]), STIFFNESS_RANGE[0]), STIFFNESS_RANGE[1])
         return ok
 

@@ -112,6 +112,38 @@ def test_bicycle_correction_is_the_linear_single_track_model():
         filt.P = P0
 
 
+@pytest.mark.parametrize("form", ["rear", "axles"])
+def test_axle_corrections_are_the_linear_tires_against_the_newton_euler_forces(form):
+    """The per-axle forms: a_y and the yaw acceleration made from the linear tires' forces by m a_y = F_yf + F_yr
+    and I_z r' = a F_yf - b F_yr (eq. 4.2, independently coded) give zero innovations: the state stays put; and
+    a rear force larger than the tire gives moves vy the way the rear slip says (vy = b r - vx F_yr / C_r)."""
+    from velheal.healing.reference import vehicle_constants
+    from velheal.models.logio import load_vehicle
+
+    car = load_vehicle("d_class")
+    vc = vehicle_constants(car)
+    c_f, c_r = car.axle_cornering_stiffness
+    a, b, m, iz = car.cg_to_front_m, car.cg_to_rear_m, car.mass_kg, car.yaw_inertia_kgm2
+    noise = FusedNoise(gate_sigmas=1e9, bicycle_form=form)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        filt = FusedFilter(vc, noise, axle_stiffness_n_per_rad=(c_f, c_r))
+        u, vy, r, delta = rng.uniform(5, 35), rng.uniform(-1, 1), rng.uniform(-0.5, 0.5), rng.uniform(-0.05, 0.05)
+        f_yf, f_yr = c_f * (delta - (vy + a * r) / u), c_r * (b * r - vy) / u
+        ay, r_dot = (f_yf + f_yr) / m, (a * f_yf - b * f_yr) / iz
+        filt.x[:] = [u, vy, 0.0, 0.0, 0.0, 1.0]
+        assert not filt.update_bicycle(delta, ay, r - r_dot * DT_S)  # no yaw acceleration from one sample
+        np.testing.assert_array_equal(filt.x, [u, vy, 0.0, 0.0, 0.0, 1.0])
+        assert filt.update_bicycle(delta, ay, r)
+        np.testing.assert_allclose(filt.x, [u, vy, 0.0, 0.0, 0.0, 1.0], atol=1e-12)
+        filt = FusedFilter(vc, noise, axle_stiffness_n_per_rad=(c_f, c_r))
+        filt.x[:] = [u, vy, 0.0, 0.0, 0.0, 1.0]
+        filt.update_bicycle(delta, ay, r - r_dot * DT_S)
+        filt.P = np.diag([1e-12, 1.0, 1e-12, 1e-12, 1e-12, 1e-12])  # vy uncertain, the rest known
+        filt.update_bicycle(delta, ay + 0.5, r)  # more rear force than the tire gives at this vy: its slip,
+        assert filt.x[1] < vy  # and so vy, must fall
+
+
 def test_wheel_rejected_while_it_spins_up():
     """A wheel whose acceleration disagrees with a_x is not used: vx follows the IMU, not the spinning wheel."""
     filt = FusedFilter(VEHICLE, FusedNoise())
