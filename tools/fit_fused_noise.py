@@ -19,6 +19,8 @@ quantile (``estimator.fused.calibrate_vy_interval``), on NW and GPR inside, judg
         --out benchmarks/results/fused_noise_fit.md
     .venv/bin/python -m tools.fit_fused_noise --store-dir /work/stores/fused_fit \
         --out benchmarks/results/fused_noise_fit.md --interval-only      # step 4 alone, shipped defaults
+    .venv/bin/python -m tools.fit_fused_noise --store-dir /work/stores/fused_fit --out /tmp/search.md \
+        --search-only bicycle_ay_growth=0.1,0.2,0.4 [--start NAME=V ...]  # step 2 over a few settings only
 """
 
 from __future__ import annotations
@@ -315,6 +317,10 @@ def main() -> None:
     p.add_argument("--store-dir", required=True, help="where the leave-vehicles-out store is (built if absent)")
     p.add_argument("--out", required=True, help="markdown file with the fitted settings and the search")
     p.add_argument("--passes", type=int, default=1)
+    p.add_argument("--search-only", nargs="+", metavar="NAME=V1,V2",
+                   help="step 2 alone from the shipped FusedNoise defaults over these settings only (coordinate "
+                        "descent, the same objective); writes its table to --out, the shipped fit untouched")
+    p.add_argument("--start", nargs="+", metavar="NAME=V", help="--search-only: start from these settings")
     p.add_argument("--interval-only", action="store_true",
                    help="only step 4 with the shipped FusedNoise defaults; rewrites the settings block and the "
                         "interval section of --out")
@@ -336,6 +342,10 @@ def main() -> None:
     print(f"{len(cr)} CommonRoad fit logs, {len(runs)} simulator runs in {time.perf_counter() - t0:.0f} s",
           flush=True)
     cr_names = {n for n, _f, _v in cr}
+    if args.search_only:
+        start = {k: v[0] for k, v in _parse_search(args.start).items()} if args.start else None
+        search_only(stores, items, _parse_search(args.search_only), Path(args.out), len(cr), len(runs), start)
+        return
     if args.interval_only:
         noise = FusedNoise()
         traces, labels = interval_traces(stores, items, cr_names, noise)
@@ -421,6 +431,59 @@ def main() -> None:
                f"{s['objective']:.4f} |" for n, v, s in log], "", *interval_section(fitted, cov, labels)]
     Path(args.out).write_text("\n".join(lines) + "\n", encoding="utf-8")
     print(args.out)
+
+
+def _parse_search(specs: list[str]) -> dict:
+    """``NAME=V1,V2`` -> {NAME: (V1, V2)}, each value of the setting's type (``inf`` allowed where it is)."""
+    base, out = FusedNoise(), {}
+    for spec in specs:
+        name, _sep, values = spec.partition("=")
+        if not hasattr(base, name) or not values:
+            raise SystemExit(f"--search-only: {spec!r} is not NAME=V1,V2 with NAME a FusedNoise setting")
+        kind = type(getattr(base, name))
+        out[name] = tuple((v == "true") if kind is bool else kind(float(v)) for v in values.split(","))
+    return out
+
+
+def search_only(stores: dict, items, search: dict, out: Path, n_cr: int, n_runs: int, start: dict | None = None
+                ) -> FusedNoise:
+    """Coordinate descent over ``search`` from the shipped defaults (with ``start`` applied) with the step-2
+    objective; a markdown table."""
+    noise = replace(FusedNoise(), **(start or {}))
+    ests = {s: FusedEstimator("nw", noise=noise).fit(st) for s, st in stores.items()}
+    best_of = best_single(items, {s: e.kernel_ for s, e in ests.items()})
+
+    def evaluate(n: FusedNoise) -> dict:
+        for e in ests.values():
+            e.noise = n
+        return score(ests, items, best_of)
+
+    best = evaluate(noise)
+    log = [("shipped defaults" + (f" with {start}" if start else ""), "", best)]
+    print("start", best, flush=True)
+    for name, values in search.items():
+        for value in values:
+            if value == getattr(noise, name):
+                continue
+            cand = replace(noise, **{name: value})
+            sc = evaluate(cand)
+            log.append((name, value, sc))
+            print(f"  {name}={value}: {sc}", flush=True)
+            if sc["objective"] < best["objective"]:
+                noise, best = cand, sc
+    changed = {k: getattr(noise, k) for k in search if getattr(noise, k) != getattr(FusedNoise(), k)}
+    lines = ["# Fused noise: a restricted search from the shipped defaults (tools/fit_fused_noise.py --search-only)",
+             "", f"Fit items as in `fused_noise_fit.md`: {n_cr} CommonRoad fit logs on both stores and {n_runs} "
+             "simulator runs on the healed store; the same objective (mean fused vy RMSE / best of kf and NW, "
+             f"+ {VX_WEIGHT:g} x mean vx RMSE / {VX_TARGET_MPS:g} m/s). Searched: "
+             + ", ".join(f"{k} in {v}" for k, v in search.items()) + ".", "",
+             f"Chosen: {changed or 'the shipped defaults'}; objective {best['objective']:.4f}.", "",
+             "| setting | value | vy RMSE | vy / best | worst | vx RMSE | objective |", "|---|---|---|---|---|---|---|",
+             *[f"| {n} | {v} | {sc['vy']:.4f} | {sc['ratio']:.3f} | {sc['worst_ratio']:.2f} | {sc['vx']:.4f} | "
+               f"{sc['objective']:.4f} |" for n, v, sc in log]]
+    out.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print(out)
+    return noise
 
 
 def _rewrite(path: Path, noise: FusedNoise, section: list[str]) -> None:
