@@ -441,7 +441,8 @@ def _parse_search(specs: list[str]) -> dict:
         if not hasattr(base, name) or not values:
             raise SystemExit(f"--search-only: {spec!r} is not NAME=V1,V2 with NAME a FusedNoise setting")
         kind = type(getattr(base, name))
-        out[name] = tuple((v == "true") if kind is bool else kind(float(v)) for v in values.split(","))
+        out[name] = tuple((v == "true") if kind is bool else v if kind is str else kind(float(v))
+                          for v in values.split(","))
     return out
 
 
