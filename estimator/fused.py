@@ -54,7 +54,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import NamedTuple
 
 import numba
@@ -70,7 +70,8 @@ from .store import ReferenceStore
 KERNELS = ("nw", "gpr")
 FUSED_COLUMNS = ("vx_est", "vx_lower", "vx_upper", "vy_est", "vy_lower", "vy_upper", "kernel_vy")
 AX_BAND_MPS2 = 0.5  # |a_x| below this counts as free rolling
-BICYCLE_FORMS = ("both", "rear", "axles")
+BICYCLE_FORMS = ("auto", "both", "rear", "axles")
+BOTH_INTERVAL = ("interval_disagreement", "interval_floor_mps", "interval_relative", "interval_z")
 STIFFNESS_RANGE = (0.3, 3.0)  # the cornering-stiffness factor k_c is kept inside this
 
 
@@ -98,9 +99,13 @@ class FusedNoise:
     gate_reset_ay_mps2: float = 1.0  # the bicycle's reset only below this |a_y| (where the linear tires hold)
     bicycle_ay_mps2: float = 0.015  # linear-tire a_y error at small a_y
     bicycle_ay_growth: float = 0.2  # + this x |a_y| (share of the measured a_y the linear tires get wrong)
+    bicycle_form: str = "auto"  # "both": a_y of both axles' linear tires; "rear": the rear axle's force (from a_y
+    # and the yaw acceleration) against its linear tire; "axles": front and rear so, each gated on its own;
+    # "auto": "rear" for a car that understeers (K_us > 0 with the filter's stiffnesses: its front axle saturates
+    # first, the rear's linear relation holds longest and needs no steering angle), "both" otherwise
+    axle_ay_mps2: float = 0.8  # "rear" and "axles": the axle relation's error at small a_y (sensor noise included)
+    axle_ay_growth: float = 0.4  # + this x the axle's |a_y|
     yaw_accel_radps2: float = 0.1  # noise of the yaw acceleration differenced from the gyro ("rear", "axles")
-    bicycle_form: str = "both"  # "both": a_y of both axles' linear tires; "rear": the rear axle's force (from a_y
-    # and the yaw acceleration) against its linear tire; "axles": front and rear so, each gated on its own
     u_min_mps: float = 3.0  # below it the bicycle model is replaced by vy = b r
     kinematic_vy_mps: float = 0.1  # error of vy = b r at low speed
     kernel_floor_mps: float = 0.06
@@ -117,11 +122,17 @@ class FusedNoise:
     # vy: 95 % half-width = interval_z sqrt((interval_covariance sigma_vy)^2 + (interval_disagreement d)^2
     #     + interval_floor_mps^2 + (interval_relative vy)^2), d the RMS of kernel vy - filter vy over interval_tau_s
     interval_covariance: float = 1.0
-    interval_disagreement: float = 0.627
+    interval_disagreement: float = 0.0495
     interval_floor_mps: float = 0.0
-    interval_relative: float = 0.0901
-    interval_z: float = 2.0
+    interval_relative: float = 0.0
+    interval_z: float = 1.22
     interval_tau_s: float = 1.0
+    # the same model of a filter with the both-axle bicycle correction (bicycle_form "both", or "auto" on a car
+    # that does not understeer), whose errors differ: its own weights (interval_covariance shared)
+    both_interval_disagreement: float = 0.627
+    both_interval_floor_mps: float = 0.0
+    both_interval_relative: float = 0.0901
+    both_interval_z: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("gate_reset_steps", "kernel_neighbours", "kernel_confidence_every"):
@@ -141,9 +152,15 @@ class FusedNoise:
                 raise ValueError(f"FusedNoise: {f.name} must be a finite number >= 0, got {v!r}")
         for name in ("q_v_mps", "p0_v_mps", "p0_bias_a_mps2", "p0_bias_r_radps", "wheel_mps", "gate_sigmas",
                      "bicycle_ay_mps2", "u_min_mps", "kinematic_vy_mps", "kernel_floor_mps", "interval_scale",
-                     "interval_z", "interval_tau_s"):
+                     "interval_z", "interval_tau_s", "both_interval_z"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FusedNoise: {name} must be positive")
+
+    def for_form(self, form: str) -> FusedNoise:
+        """These settings with the vy interval model of a filter whose bicycle correction has ``form``."""
+        if form != "both":
+            return self
+        return replace(self, **{k: getattr(self, f"both_{k}") for k in BOTH_INTERVAL})
 
     def describe(self) -> str:
         return ", ".join(f"{k}={str(v).lower() if isinstance(v, bool) else v if isinstance(v, str) else format(v, 'g')}"
@@ -229,6 +246,10 @@ class FusedFilter:
                  axle_stiffness_n_per_rad: tuple[float, float] | None = None) -> None:
         self.vehicle, self.noise = vehicle, noise
         self.stiffness = None if axle_stiffness_n_per_rad is None else tuple(map(float, axle_stiffness_n_per_rad))
+        self.bicycle_form = noise.bicycle_form
+        if self.bicycle_form == "auto":
+            self.bicycle_form = "rear" if self.stiffness is not None and understeer_gradient(
+                vehicle, self.stiffness) > 0.0 else "both"
         half = 0.5 * vehicle.track_m
         self._y = (half, -half, half, -half)  # FL, FR, RL, RR
         n = noise
@@ -338,7 +359,7 @@ class FusedFilter:
         learn = n.stiffness_ay_min_mps2 <= abs(ay_m) <= n.stiffness_ay_max_mps2
         may_reset = abs(ay_m) < n.gate_reset_ay_mps2
         h = self._h_bike
-        if n.bicycle_form == "both":  # m a_y = F_yf + F_yr (eq. 4.3-4.4)
+        if self.bicycle_form == "both":  # m a_y = F_yf + F_yr (eq. 4.3-4.4)
             pred = (c_f * (delta - (vy + a * r) / vx) + c_r * (b * r - vy) / vx) / m
             h[0] = (c_f * (vy + a * r) - c_r * (b * r - vy)) / (m * vx * vx)
             h[1] = -(c_f + c_r) / (m * vx)
@@ -355,7 +376,7 @@ class FusedFilter:
             L, iz = a + b, v.yaw_inertia_kgm2
             r_dot = (r_m - r_last) / DT_S
             ok = True
-            if n.bicycle_form == "axles":
+            if self.bicycle_form == "axles":
                 z = ay_m + iz * r_dot / (m * b)
                 g = L / (m * b)
                 pred = g * c_f * (delta - (vy + a * r) / vx)
@@ -363,7 +384,7 @@ class FusedFilter:
                 h[1] = -g * c_f / vx
                 h[4] = g * c_f * a / vx
                 h[5] = pred / kc if learn else 0.0
-                sigma = math.hypot(n.bicycle_ay_mps2 + n.bicycle_ay_growth * abs(z), n.yaw_accel_radps2 * iz / (m * b))
+                sigma = math.hypot(n.axle_ay_mps2 + n.axle_ay_growth * abs(z), n.yaw_accel_radps2 * iz / (m * b))
                 ok = self.update(h, z - pred, sigma * sigma, n.gate_sigmas, "front", may_reset=may_reset)
                 vx, vy, r = float(self.x[0]), float(self.x[1]), r_m - float(self.x[4])
                 kc = float(self.x[5])
@@ -375,7 +396,7 @@ class FusedFilter:
             h[1] = -g * c_r / vx
             h[4] = -g * c_r * b / vx
             h[5] = pred / kc if learn else 0.0
-            sigma = math.hypot(n.bicycle_ay_mps2 + n.bicycle_ay_growth * abs(z), n.yaw_accel_radps2 * iz / (m * a))
+            sigma = math.hypot(n.axle_ay_mps2 + n.axle_ay_growth * abs(z), n.yaw_accel_radps2 * iz / (m * a))
             ok = self.update(h, z - pred, sigma * sigma, n.gate_sigmas, "bicycle", may_reset=may_reset) and ok
         self.x[5] = min(max(float(self.x[5]), STIFFNESS_RANGE[0]), STIFFNESS_RANGE[1])
         return ok
@@ -394,6 +415,13 @@ class FusedFilter:
         half = z * math.sqrt(var)
         v = float(self.x[i])
         return v - half, v + half
+
+
+def understeer_gradient(vehicle: VehicleConstants, axle_stiffness_n_per_rad: tuple[float, float]) -> float:
+    """The understeer gradient K_us = m / L (b / C_f - a / C_r), rad per m/s^2: > 0, the car understeers."""
+    c_f, c_r = axle_stiffness_n_per_rad
+    a, b = vehicle.cg_to_front_m, vehicle.cg_to_rear_m
+    return vehicle.mass_kg / (a + b) * (b / c_f - a / c_r)
 
 
 def vy_interval_extra(noise: FusedNoise, disagreement2, vy):
@@ -615,7 +643,7 @@ class FusedStream:
             nan = math.nan
             return FusedResult(t, nan, nan, nan, nan, nan, nan, nan, 0, 0, False, False)
         vx_lo, vx_hi = f.interval(0)
-        n = self.est.noise
+        n = self.est.noise.for_form(f.bicycle_form)
         vy_lo, vy_hi = f.interval(1, vy_interval_extra(n, self.disagreement2, float(f.x[1])),
                                   scale=n.interval_covariance, z=n.interval_z)
         return FusedResult(t, float(f.x[0]), vx_lo, vx_hi, float(f.x[1]), vy_lo, vy_hi, kernel_vy, int(n_ell),

@@ -312,6 +312,26 @@ def interval_traces(stores: dict, items, cr_names: set, noise: FusedNoise) -> tu
     return traces, labels
 
 
+INTERVAL_FORMS = {"rear": "", "both": "both_"}  # the bicycle forms "auto" gives (every fit vehicle understeers:
+# "rear"; a car that does not: "both"), and the prefix of their interval settings in FusedNoise
+
+
+def fit_intervals(stores: dict, items, cr_names: set, noise: FusedNoise) -> tuple[dict, list[str]]:
+    """Step 4 once per bicycle form: the fit items traced with that form, its interval model fitted
+    (:func:`fit_interval`); returns the FusedNoise settings of both models and the markdown section."""
+    updates, section = {}, []
+    for form, prefix in INTERVAL_FORMS.items():
+        n_form = replace(noise, bicycle_form=form)
+        traces, labels = interval_traces(stores, items, cr_names, n_form)
+        fitted, cov = fit_interval(traces, [n for n, _s, _k in labels], n_form.for_form(form))
+        print("interval", form, fitted, flush=True)
+        updates.update({prefix + k: v for k, v in fitted.items() if not (prefix and k == "interval_covariance")})
+        lines = interval_section(fitted, cov, labels)
+        lines[0] = f"{lines[0]}, bicycle form `{form}` (settings {prefix or 'interval_'}*)"
+        section += lines + [""]
+    return updates, section
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--store-dir", required=True, help="where the leave-vehicles-out store is (built if absent)")
@@ -347,12 +367,9 @@ def main() -> None:
         search_only(stores, items, _parse_search(args.search_only), Path(args.out), len(cr), len(runs), start)
         return
     if args.interval_only:
-        noise = FusedNoise()
-        traces, labels = interval_traces(stores, items, cr_names, noise)
-        fitted, cov = fit_interval(traces, [n for n, _s, _k in labels], noise)
-        noise = replace(noise, **fitted)
-        print("interval", fitted, flush=True)
-        _rewrite(Path(args.out), noise, interval_section(fitted, cov, labels))
+        updates, section = fit_intervals(stores, items, cr_names, FusedNoise())
+        noise = replace(FusedNoise(), **updates)
+        _rewrite(Path(args.out), noise, section)
         print(args.out)
         return
     noise = replace(FusedNoise(), kernel_feed_filter=False)
@@ -404,9 +421,8 @@ def main() -> None:
             best_gpr = (value, s)
     noise = replace(noise, kernel_gpr_gain=best_gpr[0])
     log += gpr_log
-    traces, labels = interval_traces(stores, items, cr_names, noise)
-    fitted, cov = fit_interval(traces, [n for n, _s, _k in labels], noise)
-    noise = replace(noise, **fitted)
+    updates, interval_lines = fit_intervals(stores, items, cr_names, noise)
+    noise = replace(noise, **updates)
     best = evaluate(noise)
     print("final", noise.describe(), best, flush=True)
     lines = ["# Fused estimator noise settings, fitted on simulator data (tools/fit_fused_noise.py)", "",
@@ -428,7 +444,7 @@ def main() -> None:
              "Search (coordinate descent, kept when the objective falls):", "",
              "| setting | value | vy RMSE | vy / best | worst | vx RMSE | objective |", "|---|---|---|---|---|---|---|",
              *[f"| {n} | {v} | {s['vy']:.4f} | {s['ratio']:.3f} | {s['worst_ratio']:.2f} | {s['vx']:.4f} | "
-               f"{s['objective']:.4f} |" for n, v, s in log], "", *interval_section(fitted, cov, labels)]
+               f"{s['objective']:.4f} |" for n, v, s in log], "", *interval_lines]
     Path(args.out).write_text("\n".join(lines) + "\n", encoding="utf-8")
     print(args.out)
 

@@ -96,7 +96,8 @@ def test_bicycle_correction_is_the_linear_single_track_model():
     from velheal.models.logio import load_vehicle
 
     car = load_vehicle("d_class")
-    filt = FusedFilter(vehicle_constants(car), FusedNoise(), axle_stiffness_n_per_rad=car.axle_cornering_stiffness)
+    filt = FusedFilter(vehicle_constants(car), FusedNoise(bicycle_form="both"),
+                       axle_stiffness_n_per_rad=car.axle_cornering_stiffness)
     rng = np.random.default_rng(3)
     for _ in range(20):
         u, vy, r, delta = rng.uniform(5, 35), rng.uniform(-1, 1), rng.uniform(-0.5, 0.5), rng.uniform(-0.05, 0.05)
@@ -104,7 +105,7 @@ def test_bicycle_correction_is_the_linear_single_track_model():
         A, B = state_matrices(car, u)
         expected = float(A[0] @ np.array([vy, r]) + B[0, 0] * delta + u * r)
         P0 = filt.P.copy()
-        filt.noise = FusedNoise(gate_sigmas=1e9)
+        filt.noise = FusedNoise(gate_sigmas=1e9, bicycle_form="both")
         # zero innovation leaves the state where it is: feed the model's own a_y
         before = filt.x.copy()
         assert filt.update_bicycle(delta, expected, r)
@@ -142,6 +143,22 @@ def test_axle_corrections_are_the_linear_tires_against_the_newton_euler_forces(f
         filt.P = np.diag([1e-12, 1.0, 1e-12, 1e-12, 1e-12, 1e-12])  # vy uncertain, the rest known
         filt.update_bicycle(delta, ay + 0.5, r)  # more rear force than the tire gives at this vy: its slip,
         assert filt.x[1] < vy  # and so vy, must fall
+
+
+def test_auto_form_takes_the_rear_axle_on_an_understeering_car_and_both_axles_otherwise():
+    """K_us > 0 (the front saturates first): the rear axle's relation; neutral or oversteering: both axles."""
+    from velheal.estimator.fused import understeer_gradient
+
+    v = VEHICLE
+    a, b, m = v.cg_to_front_m, v.cg_to_rear_m, v.mass_kg
+    neutral = (1e5, 1e5 * a / b)  # b / C_f = a / C_r
+    assert understeer_gradient(v, neutral) == pytest.approx(0.0, abs=1e-12)
+    for c_r_factor, form in ((1.2, "rear"), (1.0, "both"), (0.8, "both")):
+        stiffness = (neutral[0], neutral[1] * c_r_factor)
+        k_us = understeer_gradient(v, stiffness)
+        assert k_us == pytest.approx(m / (a + b) * (b / stiffness[0] - a / stiffness[1]))
+        assert FusedFilter(v, FusedNoise(), axle_stiffness_n_per_rad=stiffness).bicycle_form == form
+    assert FusedFilter(v, FusedNoise(bicycle_form="axles"), axle_stiffness_n_per_rad=neutral).bicycle_form == "axles"
 
 
 def test_wheel_rejected_while_it_spins_up():

@@ -59,7 +59,9 @@ def test_bias_states_converge_to_the_planted_offsets_plus_the_banks_gravity(bank
     assert b_ay == pytest.approx(B_AY + G_MPS2 * math.sin(BANK_RAD), abs=0.05)  # 0.393 m/s^2: offset + bank
     assert b_ax == pytest.approx(B_AX, abs=0.02)
     assert b_r == pytest.approx(B_R, abs=math.radians(0.1))
-    assert np.sqrt(np.mean((x[late, 0] - f["vx"].to_numpy()[late]) ** 2)) < 0.03
+    # vx well inside the 0.083 m/s (0.022 with the both-axle bicycle correction, 0.036 with the rear
+    # axle's that an understeering car like this one gets: the rear slip's 1/vx couples vx)
+    assert np.sqrt(np.mean((x[late, 0] - f["vx"].to_numpy()[late]) ** 2)) < 0.045
     # vy as good as on the level road without offsets (where the bicycle model's own mismatch is all there is)
     rms_bank, rms_level = _vy_rms(x, f), _vy_rms(run_filter(wheels_and_bicycle, vehicle, level), level)
     assert rms_bank < 0.045
