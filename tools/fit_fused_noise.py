@@ -300,6 +300,22 @@ def interval_section(fitted: dict, cov: dict, labels: list[tuple[str, str, str]]
     return lines
 
 
+def coordinate_descent(noise: FusedNoise, best: dict, search: dict, evaluate, log: list) -> tuple[FusedNoise, dict]:
+    """One pass over ``search`` (setting -> values): each value tried from the best so far, kept when the objective
+    falls; every try appended to ``log`` as (setting, value, score). Returns the best settings and score."""
+    for name, values in search.items():
+        for value in values:
+            if value == getattr(noise, name):
+                continue
+            cand = replace(noise, **{name: value})
+            sc = evaluate(cand)
+            log.append((name, value, sc))
+            print(f"  {name}={value}: {sc}", flush=True)
+            if sc["objective"] < best["objective"]:
+                noise, best = cand, sc
+    return noise, best
+
+
 def interval_traces(stores: dict, items, cr_names: set, noise: FusedNoise) -> tuple[list, list]:
     """Traces for the interval fit, NW inside on every item and GPR inside on the CommonRoad ones, with labels."""
     traces, labels = [], []
@@ -394,16 +410,7 @@ def main() -> None:
     log.append(("start", "", best))
     print("start", best, flush=True)
     for _ in range(args.passes):
-        for name, values in search.items():
-            for value in values:
-                if value == getattr(noise, name):
-                    continue
-                cand = replace(noise, **{name: value})
-                s = evaluate(cand)
-                log.append((name, value, s))
-                print(f"  {name}={value}: {s}", flush=True)
-                if s["objective"] < best["objective"]:
-                    noise, best = cand, s
+        noise, best = coordinate_descent(noise, best, search, evaluate, log)
     # GPR inside: the weight of its own predictive standard deviation, on the CommonRoad items (GPR is slow)
     cr_items = [(i, it) for i, it in enumerate(items) if it[0] in {n for n, _f, _v in cr}]
     gpr = {s: FusedEstimator("gpr", noise=noise).fit(st) for s, st in stores.items()}
@@ -478,16 +485,7 @@ def search_only(stores: dict, items, search: dict, out: Path, n_cr: int, n_runs:
     best = evaluate(noise)
     log = [("shipped defaults" + (f" with {start}" if start else ""), "", best)]
     print("start", best, flush=True)
-    for name, values in search.items():
-        for value in values:
-            if value == getattr(noise, name):
-                continue
-            cand = replace(noise, **{name: value})
-            sc = evaluate(cand)
-            log.append((name, value, sc))
-            print(f"  {name}={value}: {sc}", flush=True)
-            if sc["objective"] < best["objective"]:
-                noise, best = cand, sc
+    noise, best = coordinate_descent(noise, best, search, evaluate, log)
     changed = {k: getattr(noise, k) for k in search if getattr(noise, k) != getattr(FusedNoise(), k)}
     lines = ["# Fused noise: a restricted search from the shipped defaults (tools/fit_fused_noise.py --search-only)",
              "", f"Fit items as in `fused_noise_fit.md`: {n_cr} CommonRoad fit logs on both stores and {n_runs} "
