@@ -2,7 +2,8 @@
 
 Run: ``.venv/bin/python -m benchmarks.bench_calibrate``. The figure that travels between machines is the ratio
 to one replay of the same log measured in the same run (the machine is shared and noisy); the wall time is
-reported beside it, and the speed-up of the replays advanced in two threads against one. The log is the shipped 20 s step steer with sensor noise (BMW 320i, CommonRoad model).
+reported beside it, and the speed-up of the replays advanced in two threads against one. The log is the shipped
+20 s step steer with sensor noise (BMW 320i, CommonRoad model).
 """
 
 from __future__ import annotations

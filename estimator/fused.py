@@ -18,10 +18,14 @@ Scalar corrections, each a pseudo-measurement with its own variance (extended Ka
   (> +band): the smallest, otherwise their mean. Rejected while it slips: its acceleration disagrees with a_x,m by
   more than ``wheel_accel_margin_mps2`` or its innovation leaves the ``gate_sigmas`` gate. Its variance grows with
   the longitudinal slip a driven or braked wheel needs, proportional to |a_x| vx.
-* bicycle (u >= ``u_min_mps``): the lateral acceleration the linear tires give,
-  a_y = k_c [C_f (delta - (vy + a r)/vx) + C_r (b r - vy)/vx] / m (eq. 4.3-4.4), against the measured a_y, with a
-  standard deviation that grows with |a_y| (the tires leave their linear range), gated like the wheels; below
-  ``u_min_mps`` vy = b r (zero rear slip). A gate that has refused ``gate_reset_steps`` corrections in a row lets
+* bicycle (u >= ``u_min_mps``), by ``bicycle_form``: "both", the lateral acceleration the linear tires give,
+  a_y = k_c [C_f (delta - (vy + a r)/vx) + C_r (b r - vy)/vx] / m (eq. 4.3-4.4), against the measured a_y;
+  "rear", the rear axle's force from the measured motion, F_yr = (a m a_y - I_z r') / L (eq. 4.2, r' differenced
+  from the gyro), against k_c C_r (b r - vy)/vx, both as the acceleration of the axle's mass share: no steering
+  angle and no front tire, which leave their linear range first on a car that understeers; "axles", each axle
+  so, gated on its own; "auto" (default), "rear" when K_us = m/L (b/C_f - a/C_r) > 0 with the filter's
+  stiffnesses, else "both". The standard deviation grows with |a_y| (the tires leave their linear range), gated
+  like the wheels; below ``u_min_mps`` vy = b r (zero rear slip). A gate that has refused ``gate_reset_steps`` corrections in a row lets
   the next one through with the velocities' variance raised (for the bicycle only below
   ``gate_reset_ay_mps2``, where the linear tires hold on any road): a wrong state cannot lock out its own cure.
 * kernel: the NW or GPR vy on the reference store, fed the filter's own vx (as its speed u) and previous vy
@@ -38,7 +42,8 @@ variance model of the fused vy error fitted on simulator data (:func:`calibrate_
     s^2 = (``interval_covariance`` sigma_vy)^2 + (``interval_disagreement`` d)^2 + ``interval_floor_mps``^2
           + (``interval_relative`` vy)^2,      half-width = ``interval_z`` s
 
-with d the RMS of kernel vy - filter vy over ``interval_tau_s``: the covariance of a filter that takes
+with d the RMS of kernel vy - filter vy over ``interval_tau_s``, and weights of its own for each bicycle form
+(``both_interval_*`` for the both-axle correction, :meth:`FusedNoise.for_form`): the covariance of a filter that takes
 time-correlated pseudo-measurement errors as white says little about its error (on the fit logs its weight
 came out at zero when free; it is held at 1 so that a coasting or starting filter still widens), the
 disagreement and the size of vy (the model mismatch of tires and store scales with the sideslip) say more.
