@@ -44,9 +44,10 @@ variance model of the fused vy error fitted on simulator data (:func:`calibrate_
 
 with d the RMS of kernel vy - filter vy over ``interval_tau_s``, and weights of its own for each bicycle form
 (``both_interval_*`` for the both-axle correction, :meth:`FusedNoise.for_form`): the covariance of a filter that takes
-time-correlated pseudo-measurement errors as white says little about its error (on the fit logs its weight
-came out at zero when free; it is held at 1 so that a coasting or starting filter still widens), the
-disagreement and the size of vy (the model mismatch of tires and store scales with the sideslip) say more.
+time-correlated pseudo-measurement errors as white says little about its error (on the fit logs the most logs
+are covered within 90-97 % with its weight at the smallest tried, 0.05; the variance a coasting filter
+adds over missing samples enters at full weight), the disagreement and the size of vy (the model mismatch of tires and
+store scales with the sideslip) say more.
 
 A sample with a missing or non-finite channel is flagged ``valid=False``: the filter predicts through it with the
 last good IMU sample and recovers. The noise settings (:class:`FusedNoise` defaults) were fitted once on
@@ -76,7 +77,8 @@ KERNELS = ("nw", "gpr")
 FUSED_COLUMNS = ("vx_est", "vx_lower", "vx_upper", "vy_est", "vy_lower", "vy_upper", "kernel_vy")
 AX_BAND_MPS2 = 0.5  # |a_x| below this counts as free rolling
 BICYCLE_FORMS = ("auto", "both", "rear", "axles")
-BOTH_INTERVAL = ("interval_disagreement", "interval_floor_mps", "interval_relative", "interval_z")
+BOTH_INTERVAL = ("interval_covariance", "interval_disagreement", "interval_floor_mps", "interval_relative",
+                 "interval_z")
 STIFFNESS_RANGE = (0.3, 3.0)  # the cornering-stiffness factor k_c is kept inside this
 
 
@@ -126,18 +128,19 @@ class FusedNoise:
     interval_scale: float = 1.0  # vx: 95 % half-width = 1.96 x this x its sigma (the gain is unchanged)
     # vy: 95 % half-width = interval_z sqrt((interval_covariance sigma_vy)^2 + (interval_disagreement d)^2
     #     + interval_floor_mps^2 + (interval_relative vy)^2), d the RMS of kernel vy - filter vy over interval_tau_s
-    interval_covariance: float = 1.0
-    interval_disagreement: float = 0.0495
+    interval_covariance: float = 0.05
+    interval_disagreement: float = 0.468
     interval_floor_mps: float = 0.0
-    interval_relative: float = 0.0
-    interval_z: float = 1.22
+    interval_relative: float = 0.268
+    interval_z: float = 2.05
     interval_tau_s: float = 1.0
     # the same model of a filter with the both-axle bicycle correction (bicycle_form "both", or "auto" on a car
-    # that does not understeer), whose errors differ: its own weights (interval_covariance shared)
-    both_interval_disagreement: float = 0.627
+    # that does not understeer), whose errors differ: its own weights
+    both_interval_covariance: float = 0.25
+    both_interval_disagreement: float = 0.672
     both_interval_floor_mps: float = 0.0
-    both_interval_relative: float = 0.0901
-    both_interval_z: float = 2.0
+    both_interval_relative: float = 0.227
+    both_interval_z: float = 2.12
 
     def __post_init__(self) -> None:
         for name in ("gate_reset_steps", "kernel_neighbours", "kernel_confidence_every"):
@@ -565,6 +568,7 @@ class FusedStream:
         self.disagreement2 = 0.0  # running mean square (m/s)^2 of kernel vy - filter vy over interval_tau_s
         self._smooth = min(DT_S / n.interval_tau_s, 1.0)
         self.failures = 0  # numerical failures caught in step (counted, shown by the caller)
+        self._p_corrected = 0.0  # the vy variance after the last corrected sample (coasting adds to it)
 
     def kernel_sigma(self, k) -> float:
         """Standard deviation (m/s) given to the kernel's vy ``k`` (a :class:`~estimator.core.StepResult`).
@@ -649,7 +653,11 @@ class FusedStream:
             return FusedResult(t, nan, nan, nan, nan, nan, nan, nan, 0, 0, False, False)
         vx_lo, vx_hi = f.interval(0)
         n = self.est.noise.for_form(f.bicycle_form)
-        vy_lo, vy_hi = f.interval(1, vy_interval_extra(n, self.disagreement2, float(f.x[1])),
+        p_vy = float(f.P[1, 1])
+        if valid:
+            self._p_corrected = p_vy
+        coasting = max(p_vy - self._p_corrected, 0.0)  # what the missing samples added, at full weight
+        vy_lo, vy_hi = f.interval(1, vy_interval_extra(n, self.disagreement2, float(f.x[1])) + coasting,
                                   scale=n.interval_covariance, z=n.interval_z)
         return FusedResult(t, float(f.x[0]), vx_lo, vx_hi, float(f.x[1]), vy_lo, vy_hi, kernel_vy, int(n_ell),
                            int(n_used), valid, extrap)

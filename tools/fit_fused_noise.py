@@ -249,20 +249,21 @@ def vy_coverage(t: dict, noise: FusedNoise) -> float:
     return float(np.mean(np.abs(e) <= half))
 
 
-def fit_interval(traces: list[dict], names: list[str], noise: FusedNoise) -> tuple[dict, dict]:
+def fit_interval(traces: list[dict], names: list[str], noise: FusedNoise, covariance: float = 1.0
+                 ) -> tuple[dict, dict]:
     """The vy interval settings fitted on all ``traces`` (:func:`calibrate_vy_interval`, 3 significant digits),
     and per trace its coverage with :data:`PREVIOUS_INTERVAL` (``before``), with the settings fitted on all
     (``in_sample``) and with those fitted leaving out every trace of its log, whatever its store or kernel
     (``held_out``: the figure to judge them by). ``names``: the log of each trace."""
     logs = [_interval_log(t) for t in traces]
     fitted = {k: 0.0 if abs(v) < 1e-6 else float(f"{v:.3g}")  # a weight at the optimiser's zero edge: 0
-              for k, v in calibrate_vy_interval(logs).items()}
+              for k, v in calibrate_vy_interval(logs, covariance=covariance).items()}
     cov = {"before": [vy_coverage(t, replace(noise, **PREVIOUS_INTERVAL)) for t in traces],
            "in_sample": [vy_coverage(t, replace(noise, **fitted)) for t in traces],
            "held_out": [math.nan] * len(traces)}
     for name in dict.fromkeys(names):
         rest = [lg for lg, n in zip(logs, names) if n != name]
-        other = replace(noise, **calibrate_vy_interval(rest))
+        other = replace(noise, **calibrate_vy_interval(rest, covariance=covariance))
         for i, n in enumerate(names):
             if n == name:
                 cov["held_out"][i] = vy_coverage(traces[i], other)
@@ -285,7 +286,8 @@ def interval_section(fitted: dict, cov: dict, labels: list[tuple[str, str, str]]
     lines = [INTERVAL_HEADING, "",
              "With every other setting as above (the estimates do not depend on these), the fused vy error's variance "
              "model s^2 = (interval_covariance sigma_vy)^2 + (interval_disagreement d)^2 + interval_floor_mps^2 + "
-             "(interval_relative vy)^2 (`estimator.fused.calibrate_vy_interval`: interval_covariance held at 1, the "
+             "(interval_relative vy)^2 (`estimator.fused.calibrate_vy_interval`: interval_covariance the one of "
+             f"{', '.join(map(str, COVARIANCE_WEIGHTS))} that puts the most items in the band leave-one-log-out, the "
              "rest such that on every fit item the mean of error^2 / s^2 is near 1), and interval_z, the median over "
              "the items of each item's 95 % quantile of |error| / s. Fitted on the fit items of NW inside and of GPR "
              "inside (GPR on the CommonRoad items only); judged leave-one-log-out (every item of the left-out log, "
@@ -328,6 +330,7 @@ def interval_traces(stores: dict, items, cr_names: set, noise: FusedNoise) -> tu
     return traces, labels
 
 
+COVARIANCE_WEIGHTS = (0.05, 0.1, 0.25, 0.5, 1.0)  # weights on the filter's vy covariance tried (coasting adds apart)
 INTERVAL_FORMS = {"rear": "", "both": "both_"}  # the bicycle forms "auto" gives (every fit vehicle understeers:
 # "rear"; a car that does not: "both"), and the prefix of their interval settings in FusedNoise
 
@@ -339,11 +342,19 @@ def fit_intervals(stores: dict, items, cr_names: set, noise: FusedNoise) -> tupl
     for form, prefix in INTERVAL_FORMS.items():
         n_form = replace(noise, bicycle_form=form)
         traces, labels = interval_traces(stores, items, cr_names, n_form)
-        fitted, cov = fit_interval(traces, [n for n, _s, _k in labels], n_form.for_form(form))
-        print("interval", form, fitted, flush=True)
-        updates.update({prefix + k: v for k, v in fitted.items() if not (prefix and k == "interval_covariance")})
+        names = [n for n, _s, _k in labels]
+        tried = []
+        for c in COVARIANCE_WEIGHTS:  # the weight on the filter's own covariance: the most items in the band,
+            fitted, cov = fit_interval(traces, names, n_form.for_form(form), covariance=c)  # leave-one-log-out
+            tried.append((int(np.sum((np.asarray(cov["held_out"]) >= COVERAGE_BAND[0])
+                                     & (np.asarray(cov["held_out"]) <= COVERAGE_BAND[1]))), c, fitted, cov))
+            print("interval", form, c, tried[-1][0], fitted, flush=True)
+        _n, _c, fitted, cov = max(tried, key=lambda x: (x[0], x[1]))
+        updates.update({prefix + k: v for k, v in fitted.items()})
         lines = interval_section(fitted, cov, labels)
         lines[0] = f"{lines[0]}, bicycle form `{form}` (settings {prefix or 'interval_'}*)"
+        lines.insert(2, "Weights on the covariance tried (items in 0.90-0.97 leave-one-log-out): "
+                        + ", ".join(f"{c:g}: {k}" for k, c, _f, _cv in tried) + ".\n")
         section += lines + [""]
     return updates, section
 
