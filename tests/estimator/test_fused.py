@@ -317,3 +317,26 @@ def test_interval_disagreement_widens_vy_only_and_leaves_the_estimates(fused, he
     assert np.all(wb >= wa - 1e-12)
     gap = np.abs(a["kernel_vy"] - a["vy_est"]).to_numpy()
     assert np.nanmax(wb - wa) > 0.0 and np.nanmax(gap) > 0.0
+
+
+def test_a_kernel_that_keeps_disagreeing_with_the_physics_is_trusted_less(ref_logs, held_out_logs):
+    """A store whose vy is off by 0.3 m/s everywhere: with the disagreement gain the filter leans on its physics
+    and keeps its error well below the wrong kernel's pull; on the right store the gain changes little."""
+    from dataclasses import replace
+
+    from velheal.estimator import ReferenceStore
+
+    wrong = ReferenceStore.build([d.assign(vy=d["vy"] + 0.3) for _, d, _ in ref_logs], [v for _, _, v in ref_logs],
+                                 tests=[n for n, _, _ in ref_logs])
+    right = ReferenceStore.build([d for _, d, _ in ref_logs], [v for _, _, v in ref_logs],
+                                 tests=[n for n, _, _ in ref_logs])
+    _name, df, v = held_out_logs[0]
+    m, L = v.mass_kg, v.cg_to_front_m + v.cg_to_rear_m
+    c = (10.0 * m * G_MPS2 * v.cg_to_rear_m / L, 11.5 * m * G_MPS2 * v.cg_to_front_m / L)  # synthetic's tires
+
+    def rmse(store, gain):
+        est = FusedEstimator("nw", noise=replace(FusedNoise(), kernel_disagreement_gain=gain)).fit(store)
+        return float(np.sqrt(np.mean((est.predict(df, v, axle_stiffness_n_per_rad=c)["estimate"] - df["vy"]) ** 2)))
+
+    assert rmse(wrong, 8.0) < 0.5 * rmse(wrong, 0.0)
+    assert rmse(right, 8.0) < rmse(right, 0.0) + 0.01
