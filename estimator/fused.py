@@ -124,25 +124,25 @@ class FusedNoise:
     kernel_confidence_every: int = 4  # NW: the neighbours' spread and distance found every this many steps (cost)
     kernel_gpr_gain: float = 16.0  # GPR: + this x its own predictive standard deviation
     kernel_extrapolation_factor: float = 1.0
-    kernel_disagreement_gain: float = 8.0  # + this x the running RMS kernel - filter vy (a kernel that keeps
-    # disagreeing with the physics is trusted less: adaptive measurement noise)
+    kernel_disagreement_gain: float = 0.0  # + this x the running RMS kernel - filter vy (a kernel that keeps
+    # disagreeing with the physics is trusted less); 8 fits the simulator set best but costs the real car (README)
     kernel_feed_filter: bool = False  # the kernel's previous-vy feature: the filter's vy (else its own recursion)
     interval_scale: float = 1.0  # vx: 95 % half-width = 1.96 x this x its sigma (the gain is unchanged)
     # vy: 95 % half-width = interval_z sqrt((interval_covariance sigma_vy)^2 + (interval_disagreement d)^2
     #     + interval_floor_mps^2 + (interval_relative vy)^2), d the RMS of kernel vy - filter vy over interval_tau_s
     interval_covariance: float = 0.05
-    interval_disagreement: float = 0.455
+    interval_disagreement: float = 0.468
     interval_floor_mps: float = 0.0
-    interval_relative: float = 0.249
-    interval_z: float = 2.1
+    interval_relative: float = 0.268
+    interval_z: float = 2.05
     interval_tau_s: float = 1.0
     # the same model of a filter with the both-axle bicycle correction (bicycle_form "both", or "auto" on a car
     # that does not understeer), whose errors differ: its own weights
     both_interval_covariance: float = 0.25
-    both_interval_disagreement: float = 0.608
+    both_interval_disagreement: float = 0.672
     both_interval_floor_mps: float = 0.0
-    both_interval_relative: float = 0.282
-    both_interval_z: float = 2.11
+    both_interval_relative: float = 0.227
+    both_interval_z: float = 2.12
 
     def __post_init__(self) -> None:
         for name in ("gate_reset_steps", "kernel_neighbours", "kernel_confidence_every"):
