@@ -175,7 +175,8 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     calib_log, held_back = split_log(logs / f"{CALIBRATION_LOG}_noisy.parquet", eval_dir, CALIBRATION_S)
     car = out / "calibrated" / "bmw_320i.vehicle.toml"
     cal = run_calibration([calib_log], str(calib_log.with_name(calib_log.name.removesuffix(".parquet")
-                                                                + ".vehicle.toml")), car, progress=False)
+                                                                + ".vehicle.toml")), car, progress=False,
+                          threads=workers)
     print("      " + cal.table().replace("\n", "\n      "))
     cspec = (SweepSpec(vehicle=str(car), flick_limit_ratios=(0.8, 1.0, 1.3, 1.6), ait_cross_kph=(40.0, 75.0, 105.0),
                        ait_slopes_mps2=(1.0, 2.0)) if quick else SweepSpec(vehicle=str(car)))
