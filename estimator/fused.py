@@ -387,29 +387,30 @@ class FusedFilter:
             r_dot = (r_m - r_last) / DT_S
             ok = True
             if self.bicycle_form == "axles":
-                z = ay_m + iz * r_dot / (m * b)
                 g = L / (m * b)
                 pred = g * c_f * (delta - (vy + a * r) / vx)
-                h[0] = g * c_f * (vy + a * r) / (vx * vx)
-                h[1] = -g * c_f / vx
-                h[4] = g * c_f * a / vx
-                h[5] = pred / kc if learn else 0.0
-                sigma = math.hypot(n.axle_ay_mps2 + n.axle_ay_growth * abs(z), n.yaw_accel_radps2 * iz / (m * b))
-                ok = self.update(h, z - pred, sigma * sigma, n.gate_sigmas, "front", may_reset=may_reset)
+                ok = self._axle_update(ay_m + iz * r_dot / (m * b), pred, g * c_f * (vy + a * r) / (vx * vx),
+                                       -g * c_f / vx, g * c_f * a / vx, kc, learn, iz, m * b, "front", may_reset)
                 vx, vy, r = float(self.x[0]), float(self.x[1]), r_m - float(self.x[4])
                 kc = float(self.x[5])
                 c_r = kc * self.stiffness[1]
-            z = ay_m - iz * r_dot / (m * a)
             g = L / (m * a)
             pred = g * c_r * (b * r - vy) / vx
-            h[0] = -pred / vx
-            h[1] = -g * c_r / vx
-            h[4] = -g * c_r * b / vx
-            h[5] = pred / kc if learn else 0.0
-            sigma = math.hypot(n.axle_ay_mps2 + n.axle_ay_growth * abs(z), n.yaw_accel_radps2 * iz / (m * a))
-            ok = self.update(h, z - pred, sigma * sigma, n.gate_sigmas, "bicycle", may_reset=may_reset) and ok
+            ok = self._axle_update(ay_m - iz * r_dot / (m * a), pred, -pred / vx, -g * c_r / vx, -g * c_r * b / vx,
+                                   kc, learn, iz, m * a, "bicycle", may_reset) and ok
         self.x[5] = min(max(float(self.x[5]), STIFFNESS_RANGE[0]), STIFFNESS_RANGE[1])
         return ok
+
+    def _axle_update(self, z: float, pred: float, d_vx: float, d_vy: float, d_br: float, kc: float, learn: bool,
+                     iz: float, m_arm: float, channel: str, may_reset: bool) -> bool:
+        """One axle's correction: its measured acceleration ``z`` against the linear tire's ``pred``, with the
+        Jacobian entries for vx, vy, b_r (k_c's is pred / k_c); the yaw-acceleration noise enters as
+        I_z r' / ``m_arm`` (m times the other axle's lever arm)."""
+        n, h = self.noise, self._h_bike
+        h[0], h[1], h[4] = d_vx, d_vy, d_br
+        h[5] = pred / kc if learn else 0.0
+        sigma = math.hypot(n.axle_ay_mps2 + n.axle_ay_growth * abs(z), n.yaw_accel_radps2 * iz / m_arm)
+        return self.update(h, z - pred, sigma * sigma, n.gate_sigmas, channel, may_reset=may_reset)
 
     def update_vy(self, value: float, sigma: float) -> bool:
         """A direct pseudo-measurement of vy (the kernel estimate) with standard deviation ``sigma``."""
@@ -571,6 +572,7 @@ class FusedStream:
         self._smooth = min(DT_S / n.interval_tau_s, 1.0)
         self.failures = 0  # numerical failures caught in step (counted, shown by the caller)
         self._p_corrected = 0.0  # the vy variance after the last corrected sample (coasting adds to it)
+        self._interval = est.noise.for_form(self.filter.bicycle_form)  # the vy interval model of this form
 
     def kernel_sigma(self, k) -> float:
         """Standard deviation (m/s) given to the kernel's vy ``k`` (a :class:`~estimator.core.StepResult`).
@@ -655,7 +657,7 @@ class FusedStream:
             nan = math.nan
             return FusedResult(t, nan, nan, nan, nan, nan, nan, nan, 0, 0, False, False)
         vx_lo, vx_hi = f.interval(0)
-        n = self.est.noise.for_form(f.bicycle_form)
+        n = self._interval
         p_vy = float(f.P[1, 1])
         if valid:
             self._p_corrected = p_vy
