@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import tomli_w
 
 from velheal.atomic import OutputConflict, write_many, write_text
 from velheal.models.envelope import envelope, exceedance
@@ -266,12 +267,13 @@ def _finite_inputs(maneuver: Maneuver, dt_s: float = 0.005) -> bool:
 
 def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditions, runs: Sequence[RunSpec],
                    out_dir: str, write_ids: Sequence[str], slots: int = 8,
-                   tilt_rad: tuple[float, float] = (0.0, 0.0)) -> list[str]:
+                   tilt_rad: tuple[float, float] = (0.0, 0.0)) -> dict[str, dict[str, Any]]:
     """Simulate the runs named in ``write_ids`` as one queue through a refilling batch of ``slots`` vehicles
     (one compiled MuJoCo model), label them, and write (atomically) ``<id>.parquet`` + ``<id>.vehicle.toml``
     whose ``[test]`` table holds the run's parameters, envelope figures, status and stop reason. A run that
     cannot be built or raises is written as failed. ``tilt_rad``: the road's (bank, grade) of every run.
-    Returns the ids written."""
+    Returns each written run's ``[test]`` table as its sidecar reads back (id -> table, in the queue's order), so
+    that the parent builds ``runs.csv`` without reading the files again."""
     from velheal.sim.simulator import simulate
 
     out = Path(out_dir)
@@ -298,7 +300,7 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
                 results[run.name] = simulate(run)
             except Exception as exc:
                 errors[run.name] = f"exception: {type(exc).__name__}: {exc}"
-    written, files = [], []
+    written, files = {}, []
     for r in runs:
         if r.id not in todo:
             continue
@@ -321,7 +323,7 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
         test.update(_run_figures(frame))
         test["lost_control"] = test["stop_reason"] in LOST_CONTROL_REASONS
         files += log_files(out / f"{r.id}.parquet", frame, vehicle, test=test)
-        written.append(r.id)
+        written[r.id] = tomllib.loads(tomli_w.dumps({"test": {k: v for k, v in test.items() if v is not None}}))["test"]
     write_many(files)  # the whole queue's logs with one flush
     return written
 
@@ -425,12 +427,15 @@ def _finished(out_dir: Path, run_id: str) -> dict[str, Any] | None:
     return test
 
 
-def runs_table(out_dir: str | os.PathLike, runs: Sequence[RunSpec]) -> pd.DataFrame:
-    """One row per run (``RUNS_COLUMNS``), read from the runs' sidecars; a run without output is 'missing'."""
+def runs_table(out_dir: str | os.PathLike, runs: Sequence[RunSpec],
+               known: Mapping[str, Mapping[str, Any]] | None = None) -> pd.DataFrame:
+    """One row per run (``RUNS_COLUMNS``), read from the runs' sidecars; a run without output is 'missing'.
+    ``known``: ``[test]`` tables of runs written in this process's sweep (:func:`simulate_batch`), not read again."""
     out = Path(out_dir)
+    known = known or {}
     rows = []
     for r in runs:
-        t = _finished(out, r.id)
+        t = known[r.id] if r.id in known else _finished(out, r.id)
         if t is not None:
             row = {c: t.get(c, math.nan) for c in RUNS_COLUMNS}
         else:
@@ -441,9 +446,10 @@ def runs_table(out_dir: str | os.PathLike, runs: Sequence[RunSpec]) -> pd.DataFr
     return pd.DataFrame(rows, columns=list(RUNS_COLUMNS))
 
 
-def write_runs_csv(out_dir: str | os.PathLike, runs: Sequence[RunSpec]) -> pd.DataFrame:
-    """Rebuild ``runs.csv`` from the sidecars and write it atomically."""
-    table = runs_table(out_dir, runs)
+def write_runs_csv(out_dir: str | os.PathLike, runs: Sequence[RunSpec],
+                   known: Mapping[str, Mapping[str, Any]] | None = None) -> pd.DataFrame:
+    """Rebuild ``runs.csv`` from the sidecars (``known``: as in :func:`runs_table`) and write it atomically."""
+    table = runs_table(out_dir, runs, known)
     buf = io.StringIO()
     table.to_csv(buf, index=False, lineterminator="\n")
     write_text(Path(out_dir) / "runs.csv", buf.getvalue())
@@ -502,15 +508,18 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
         for f in warm:
             f.result()
         n_todo = sum(len(p[5]) for p in payloads)
+        written: dict[str, dict[str, Any]] = {}
         with tqdm(total=n_todo, unit="run", desc="sweep", disable=not progress) as bar:
             def done(i, result, error):
                 if error is not None:
                     errors.append(f"queue {i}: {type(error).__name__}: {error}")
+                else:
+                    written.update(result)
                 bar.update(len(payloads[i][5]))
 
             if payloads:
                 run_all(ex, simulate_batch, payloads, done)
-    table = write_runs_csv(out, runs)
+    table = write_runs_csv(out, runs, written)
     if timing is not None:
         simulated = table[table["id"].isin({r.id for r in missing})]
         timing.update(vehicle_s=float(pd.to_numeric(simulated["n_samples"], errors="coerce").fillna(0).sum()

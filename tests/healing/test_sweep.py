@@ -23,6 +23,7 @@ from velheal.healing.sweep import (
     run_sweep,
     simulate_batch,
     sweep_settings,
+    write_runs_csv,
 )
 from velheal.models.envelope import envelope, exceedance
 
@@ -84,6 +85,10 @@ def test_sweep_writes_a_logged_test_per_run_and_a_runs_table(small_sweep):
     assert set(table.status) <= {"ok", "stopped"}
     on_disk = pd.read_csv(out / "runs.csv")
     assert list(on_disk.id) == [r.id for r in grid(SMALL)]
+    # the table the workers handed back is the one the sidecars give when read again
+    written = (out / "runs.csv").read_bytes()
+    write_runs_csv(out, grid(SMALL))
+    assert (out / "runs.csv").read_bytes() == written
     row = table.set_index("id").loc["flick_v080_mu0.8_l1"]
     frame = pd.read_parquet(out / "flick_v080_mu0.8_l1.parquet")
     test = tomllib.loads((out / "flick_v080_mu0.8_l1.vehicle.toml").read_text())["test"]
@@ -165,8 +170,10 @@ def test_simulate_batch_writes_only_the_requested_outputs(tmp_path):
     runs = [r for r in grid(SMALL) if r.maneuver == FLICK][:2]
     written = simulate_batch(SMALL.resolved_vehicle(), SMALL.driver(), SMALL.stops, runs, str(tmp_path),
                              [runs[1].id])
-    assert written == [runs[1].id]
+    assert list(written) == [runs[1].id]
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"{runs[1].id}.parquet", f"{runs[1].id}.vehicle.toml"]
+    # what it returns is the run's [test] table as its sidecar reads back (runs.csv is built from it)
+    assert written[runs[1].id] == tomllib.loads((tmp_path / f"{runs[1].id}.vehicle.toml").read_text())["test"]
 
 
 def test_a_banked_sweep_runs_on_its_road_and_records_it(tmp_path):
