@@ -48,4 +48,45 @@ def evaluate(truth, estimate_frame: pd.DataFrame) -> dict:
     return out
 
 
-__all__ = ["evaluate"]
+def kinematic_residual(vy, ay_mps2, yaw_rate_radps, vx_mps, *, window_s: float = 1.0, dt_s: float = 0.025
+                       ) -> np.ndarray:
+    """How far a vy estimate is from the IMU's kinematics, without its truth: per window of ``window_s``
+    starting at each sample, e_i = vy[i+k] - vy[i] - dt sum_{j=i}^{i+k-1} (a_y,j - r_j vx_j) (m/s; the lateral
+    kinematics vy' = a_y - r vx integrated as the fused filter predicts), less the mean over all windows (a
+    constant accelerometer offset or road bank adds the same to every window). A true vy leaves only the
+    sensors' errors; an estimate whose swings are too wide, too narrow or late leaves more.
+
+    Inputs: arrays of shape (n,) at ``dt_s``. Returns shape (n,): NaN for the last k samples and for windows
+    that touch a non-finite value."""
+    vy, ay, r, vx = (np.asarray(a, dtype=float).reshape(-1) for a in (vy, ay_mps2, yaw_rate_radps, vx_mps))
+    n = len(vy)
+    if not len(ay) == len(r) == len(vx) == n:
+        raise ValueError(f"kinematic_residual: vy has {n} values, ay {len(ay)}, yaw_rate {len(r)}, vx {len(vx)}")
+    if not (window_s > 0 and dt_s > 0):
+        raise ValueError("kinematic_residual: window_s and dt_s must be positive")
+    k = max(1, int(round(window_s / dt_s)))
+    out = np.full(n, np.nan)
+    if n <= k:
+        return out
+    rate = ay - r * vx
+    bad = ~(np.isfinite(rate) & np.isfinite(vy))
+    c = np.concatenate(([0.0], np.cumsum(np.where(bad, 0.0, rate)) * dt_s))
+    nbad = np.concatenate(([0], np.cumsum(bad)))
+    e = vy[k:] - vy[:-k] - (c[k:n] - c[:n - k])
+    e[(nbad[k + 1:n + 1] - nbad[:n - k]) > 0] = np.nan  # a window over samples i..i+k with a bad value
+    ok = np.isfinite(e)
+    if ok.any():
+        e[ok] -= e[ok].mean()
+    out[:n - k] = e
+    return out
+
+
+def kinematic_residual_rms(vy, ay_mps2, yaw_rate_radps, vx_mps, *, window_s: float = 1.0,
+                           dt_s: float = 0.025) -> float:
+    """RMS of :func:`kinematic_residual` over its finite windows (m/s; NaN when there is none)."""
+    e = kinematic_residual(vy, ay_mps2, yaw_rate_radps, vx_mps, window_s=window_s, dt_s=dt_s)
+    e = e[np.isfinite(e)]
+    return float(np.sqrt(np.mean(e * e))) if len(e) else math.nan
+
+
+__all__ = ["evaluate", "kinematic_residual", "kinematic_residual_rms"]

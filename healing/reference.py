@@ -14,7 +14,7 @@ from __future__ import annotations
 import hashlib
 import warnings
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
@@ -28,6 +28,7 @@ from velheal.models.vehicle import Vehicle
 from velheal.sim.simulator import Run, simulate
 
 from .admission import AdmissionSettings, admit
+from .consistency import CheckSettings, check_additions
 from .constants import vehicle_constants
 from .executor import process_pool, start_workers
 from .library import LibrarySpec, library_runs
@@ -230,8 +231,10 @@ def _by_source(rows: pd.DataFrame) -> dict[str, int]:
 class AdmissionReport:
     """What became of the generated rows, per source (``regen``, ``manifold``): ``rows`` read from the logs,
     ``removed_by_reduction`` (K-means), ``refused_dense`` (the base store is dense around them),
-    ``refused_by_cap`` (over ``max_added_share`` of the base), ``admitted``; the four last add up to ``rows``.
-    ``threshold_d_k``: the density distance an admitted row had to exceed (NaN when every row is admitted)."""
+    ``refused_by_cap`` (over ``max_added_share`` of the base), ``refused_by_check`` (they made the car's own
+    logs less consistent with their kinematics, :mod:`healing.consistency`), ``admitted``; the five last add up
+    to ``rows``. ``threshold_d_k``: the density distance an admitted row had to exceed (NaN when every row is
+    admitted). ``check``: the kinematic check's logs, settings and residuals (None without check logs)."""
 
     rows: dict[str, int]
     removed_by_reduction: dict[str, int]
@@ -240,13 +243,15 @@ class AdmissionReport:
     admitted: dict[str, int]
     threshold_d_k: float
     settings: dict
+    refused_by_check: dict[str, int] = field(default_factory=dict)
+    check: dict | None = None
 
     def as_dict(self) -> dict:
         return {"rows": self.rows, "removed_by_reduction": self.removed_by_reduction,
                 "refused_dense": self.refused_dense, "refused_by_cap": self.refused_by_cap,
-                "admitted": self.admitted,
+                "refused_by_check": self.refused_by_check, "admitted": self.admitted,
                 "threshold_d_k": None if self.threshold_d_k != self.threshold_d_k else self.threshold_d_k,
-                "settings": self.settings}
+                "settings": self.settings, "check": self.check}
 
     def lines(self) -> list[str]:
         """One line per source, for the terminal."""
@@ -255,7 +260,16 @@ class AdmissionReport:
             out.append(f"{src}: {self.rows[src]} rows read, {self.removed_by_reduction.get(src, 0)} removed by "
                        f"the K-means reduction, {self.refused_dense.get(src, 0)} refused where the base store is "
                        f"dense, {self.refused_by_cap.get(src, 0)} refused by the cap, "
-                       f"{self.admitted.get(src, 0)} admitted")
+                       + (f"{self.refused_by_check.get(src, 0)} refused by the kinematic check, "
+                          if self.check is not None else "")
+                       + f"{self.admitted.get(src, 0)} admitted")
+        if self.check is not None:
+            tol = self.check["tolerance"]
+            for log, base in self.check["residual_base_mps"].items():
+                each = ", ".join(f"{s} {d[log]:.3f}{' (refused)' if s in self.check['refused_sources'] else ''}"
+                                 for s, d in self.check["residual_with_source_mps"].items())
+                out.append(f"kinematic check on {log}: NW's residual {base:.3f} m/s on the base store; with "
+                           f"{each} (a source is refused above {tol:g}x the base)")
         return out
 
 
@@ -266,8 +280,8 @@ def _minus(a: dict[str, int], b: dict[str, int]) -> dict[str, int]:
 def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate", reduce_again: bool = False,
          reduction: ReductionSettings = ReductionSettings(),
          max_added_share: float = MAX_ADDED_SHARE, sensor_noise: SensorNoise | None = None,
-         seed: int = 0, trust_log: bool = False, admission: AdmissionSettings = AdmissionSettings()
-         ) -> ReferenceStore:
+         seed: int = 0, trust_log: bool = False, admission: AdmissionSettings = AdmissionSettings(),
+         check_logs: Sequence[LoggedTest] = (), check: CheckSettings = CheckSettings()) -> ReferenceStore:
     """Write a healed store at ``out``: the base rows plus the additions' rows; the inputs are never modified.
 
     ``separate`` (default): the additions are reduced on their own, admitted only where the base store is
@@ -277,11 +291,16 @@ def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate"
     ``reduce_again``: one more reduction of the result (thesis). ``sensor_noise``: the additions' measured
     channels are corrupted (seeded, :func:`rows_of_frame`). Measured in the demo setting: noise on the base
     library and the additions changed NW by -0.01..+0.12 m/s and made recursive GPR worse on several tests, so
-    it is off by default. The store's manifest records what became of the generated rows
-    (:class:`AdmissionReport`, also ``store.admission``).
+    it is off by default. ``check_logs``: logged tests of the car the store is healed for (measured channels
+    only, their ``vy`` never read); the rows left after admission and cap that make them less consistent with
+    their kinematics are refused (``check``, :func:`~velheal.healing.consistency.check_additions`; separate mode
+    only). The store's manifest records what became of the generated rows (:class:`AdmissionReport`, also
+    ``store.admission``).
     """
     if mode not in HEAL_MODES:
         raise ValueError(f"heal mode must be one of {HEAL_MODES}, got {mode!r}")
+    if check_logs and mode != "separate":
+        raise ValueError("the kinematic check (check logs) needs heal mode 'separate'")
     base = ReferenceStore.load(reference)
     added, inputs = addition_rows(add, sensor_noise, seed, trust_log=trust_log)
     base_rows = base.table
@@ -296,11 +315,17 @@ def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate"
         reduced = reduce_rows(added, reduction)
         verdict = admit(base, reduced, admission)
         sparse = reduced[verdict.admitted].reset_index(drop=True)
-        kept = cap_additions(sparse, len(base_rows), max_added_share, reduction.seed)
+        capped = cap_additions(sparse, len(base_rows), max_added_share, reduction.seed)
+        kept, check_record = capped, None
+        if check_logs:
+            checked = check_additions(base, capped, check_logs, check)
+            kept = capped[checked.kept].reset_index(drop=True)
+            check_record = {"logs": [t.name for t in check_logs], **check.as_dict(), **checked.as_dict()}
         merged = pd.concat([base_rows, kept], ignore_index=True)
         report = AdmissionReport(read, _minus(read, _by_source(reduced)), _minus(_by_source(reduced),
-                                 _by_source(sparse)), _minus(_by_source(sparse), _by_source(kept)),
-                                 _by_source(kept), verdict.threshold, admission.as_dict())
+                                 _by_source(sparse)), _minus(_by_source(sparse), _by_source(capped)),
+                                 _by_source(kept), verdict.threshold, admission.as_dict(),
+                                 _minus(_by_source(capped), _by_source(kept)) if check_logs else {}, check_record)
     if reduce_again:
         merged = reduce_rows(merged, reduction)
     base_input = {"path": str(reference), "sha256": base.manifest.get("content", {}), "rows": len(base_rows),

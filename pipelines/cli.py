@@ -167,12 +167,22 @@ def cmd_heal(args: argparse.Namespace) -> int:
         raise UsageError(f"--admit-quantile must lie in [0, 1], got {args.admit_quantile}")
     addition_rows([Path(d) for d in args.add], trust_log=args.trust_log)  # every added log validated first
     from velheal.healing.admission import AdmissionSettings
+    from velheal.healing.consistency import CheckSettings
+    from velheal.models.logio import ESTIMATION_COLUMNS, read_log
     from velheal.models.sensors import SensorNoise
+
+    if args.check_log and args.mode != "separate":
+        raise UsageError("--check-log needs --mode separate (the thesis merge admits no rule)")
+    if not (math.isfinite(args.check_tolerance) and args.check_tolerance >= 1.0):
+        raise UsageError(f"--check-tolerance must be a finite number >= 1, got {args.check_tolerance}")
+    check_logs = [read_log(Path(p), require=(*ESTIMATION_COLUMNS, "vx"), trust_log=args.trust_log)
+                  for p in args.check_log]
 
     store = heal(Path(args.reference), [Path(d) for d in args.add], out, mode=args.mode,
                  reduce_again=args.reduce_again, max_added_share=share,
                  sensor_noise=SensorNoise() if args.sensor_noise else None, seed=args.seed,
-                 trust_log=args.trust_log, admission=AdmissionSettings(rule=args.admit, quantile=args.admit_quantile))
+                 trust_log=args.trust_log, admission=AdmissionSettings(rule=args.admit, quantile=args.admit_quantile),
+                 check_logs=check_logs, check=CheckSettings(tolerance=args.check_tolerance))
     for line in store.admission.lines():
         print(line)
     by = store.manifest.get("rows_by_source", {})
@@ -409,6 +419,13 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--admit-quantile", type=float, default=0.5,
                    help="sparse admission: a generated row enters when the base store is sparser around it than "
                         "around this share of its own rows (default 0.5)")
+    h.add_argument("--check-log", action="append", default=[], metavar="LOG",
+                   help="a logged test of the car the store is healed for (repeat; measured channels only, its vy "
+                        "never read): generated rows that make its NW estimate less consistent with its IMU "
+                        "kinematics (vy' = ay - r vx) than the base store's are refused")
+    h.add_argument("--check-tolerance", type=float, default=1.1,
+                   help="kinematic check: a sample counts as harmed where the healed estimate's local residual "
+                        "exceeds this times the base store's (default 1.1)")
     h.add_argument("--sensor-noise", action="store_true",
                    help="corrupt the added rows' measured channels with automotive-grade sensor noise, seeded per "
                         "test by --seed; truth kept")
