@@ -25,13 +25,14 @@ from velheal.estimator import ReferenceStore
 from velheal.estimator.selection import clear_tree_cache
 from velheal.estimator.store import MANIFEST_HASH, StoreError
 from velheal.estimator.figures import estimation_panels, methods_overlay, worst_point_distribution
+from velheal.estimator.metrics import kinematic_residual_rms
 from velheal.healing.constants import vehicle_constants
 from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
 
 from .estimate import failure_summary, fitted_estimator, metrics_of, run_estimation, write_estimate
 
 METRIC_COLUMNS = ("log", "method", "reference", "target", "n_points", "total_s", "per_point_ms", "rmse", "r2",
-                  "max_abs_err", "coverage", "beta_rmse_deg", "kernel", "setup_s")
+                  "max_abs_err", "coverage", "beta_rmse_deg", "kernel", "setup_s", "kinematic_residual_mps")
 WARM_UP_SAMPLES = 8  # estimated once, untimed, before a job's first log: compilation and first-call costs
 
 
@@ -173,13 +174,17 @@ def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, co
         failures = failure_summary(res.frame)
         if failures:
             invalid.append(f"{tag}: {failures}")
-        beta = (_beta_rmse_deg(test, res.frame["estimate"].to_numpy(float), res.frame["valid"].to_numpy(bool))
-                if target == "vy" else math.nan)
+        beta = kin = math.nan
+        if target == "vy":
+            vy, valid = res.frame["estimate"].to_numpy(float), res.frame["valid"].to_numpy(bool)
+            beta = _beta_rmse_deg(test, vy, valid)
+            f = test.frame  # vy-blind: how far the estimate is from the IMU's kinematics (no truth read)
+            kin = kinematic_residual_rms(np.where(valid, vy, np.nan), f["ay"], f["yaw_rate"], f["vx"])
         rows.append({"log": test.name, "method": method, "reference": ref_name, "target": target,
                      "n_points": m["n_points"], "total_s": res.total_s, "per_point_ms": res.per_point_ms,
                      "rmse": m["rmse"], "r2": m["r2"], "max_abs_err": m["max_abs_err"],
                      "coverage": m["coverage"], "beta_rmse_deg": beta, "kernel": kernel,
-                     "setup_s": setup_s})
+                     "setup_s": setup_s, "kinematic_residual_mps": kin})
         frames.append((test.name, f"{label} / {ref_name}", res.frame))
         fig = estimation_panels(test, res, out / "figures" / f"{tag}.png",
                                 title=f"{test.name}: {label.upper()} on {ref_name}, {target}")
@@ -265,15 +270,16 @@ def _json_rows(table: pd.DataFrame) -> list[dict]:
 
 
 def format_table(table: pd.DataFrame) -> str:
-    """The thesis's table layout: test points, total run time, per-estimate time, RMSE, r^2, max error."""
+    """The thesis's table layout: test points, total run time, per-estimate time, RMSE, r^2, max error; then
+    the sideslip RMSE and the vy-blind kinematic residual (:func:`~velheal.estimator.metrics.kinematic_residual`)."""
     unit = "m/s"
     lines = [f"{'log':34s} {'method':9s} {'reference':22s} {'points':>6s} {'total s':>8s} {'ms/pt':>7s} "
-             f"{'RMSE ' + unit:>10s} {'r2':>7s} {'max err':>8s} {'beta deg':>8s}"]
+             f"{'RMSE ' + unit:>10s} {'r2':>7s} {'max err':>8s} {'beta deg':>8s} {'kin m/s':>8s}"]
     for r in table.itertuples():
         method = f"{r.method}-{r.kernel}" if isinstance(r.kernel, str) and r.kernel else r.method
         lines.append(f"{r.log[:34]:34s} {method:9s} {str(r.reference)[:22]:22s} {r.n_points:6d} "
                      f"{r.total_s:8.2f} {r.per_point_ms:7.3f} {r.rmse:10.4f} {r.r2:7.3f} {r.max_abs_err:8.3f} "
-                     f"{r.beta_rmse_deg:8.3f}")
+                     f"{r.beta_rmse_deg:8.3f} {r.kinematic_residual_mps:8.3f}")
     return "\n".join(lines)
 
 

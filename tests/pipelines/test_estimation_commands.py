@@ -8,6 +8,7 @@ import pandas as pd
 import pytest
 
 from velheal.estimator import ReferenceStore, evaluate
+from velheal.estimator.metrics import kinematic_residual_rms
 from velheal.pipelines.cli import main
 
 
@@ -54,6 +55,11 @@ def test_compare_rmse_equals_rmse_of_estimate_output(world, tmp_path):
         rmse = evaluate(pd.read_parquet(logs[1])["vy"].to_numpy(), pd.read_parquet(est))["rmse"]
         row = table[(table["log"] == "sine") & (table["method"] == method)]
         assert float(row["rmse"].iloc[0]) == pytest.approx(rmse, rel=1e-12)
+        # the vy-blind kinematic residual: that of the estimate file, and no larger than its error can make it
+        log, f = pd.read_parquet(logs[1]), pd.read_parquet(est)
+        kin = kinematic_residual_rms(f["estimate"], log["ay"], log["yaw_rate"], log["vx"])
+        assert float(row["kinematic_residual_mps"].iloc[0]) == pytest.approx(kin, rel=1e-12)
+        assert kin <= 2 * rmse + kinematic_residual_rms(log["vy"], log["ay"], log["yaw_rate"], log["vx"])
 
 
 def test_heal_modes_give_their_documented_stores_and_never_modify_the_inputs(world, tmp_path, tree_digest):
