@@ -24,7 +24,7 @@ import pandas as pd
 
 from velheal.estimator import KernelEstimator, ReferenceStore
 from velheal.estimator.features import DT_S
-from velheal.estimator.metrics import kinematic_residual
+from velheal.estimator.metrics import kinematic_residual_rms
 from velheal.models.logio import LoggedTest
 
 from .constants import vehicle_constants
@@ -79,17 +79,13 @@ class _Log:
     def estimate(self, est: KernelEstimator) -> np.ndarray:
         return est.predict(self.frame, self.vehicle)["estimate"].to_numpy(dtype=float)
 
-    def residual(self, vy: np.ndarray, window_s: float) -> np.ndarray:
-        return kinematic_residual(vy, *self.imu, window_s=window_s, dt_s=DT_S)
+    def residual_rms(self, est: KernelEstimator, window_s: float) -> float:
+        """The RMS kinematic residual (m/s) of ``est``'s vy estimate of this log."""
+        return kinematic_residual_rms(self.estimate(est), *self.imu, window_s=window_s, dt_s=DT_S)
 
 
 def _nw(store: ReferenceStore) -> KernelEstimator:
     return KernelEstimator("vy", "nw", "default", speed="log").fit(store)
-
-
-def _rms(e: np.ndarray) -> float:
-    e = e[np.isfinite(e)]
-    return float(np.sqrt(np.mean(e * e))) if len(e) else float("nan")
 
 
 def check_additions(base: ReferenceStore, added: pd.DataFrame, logs: Sequence[LoggedTest],
@@ -103,14 +99,14 @@ def check_additions(base: ReferenceStore, added: pd.DataFrame, logs: Sequence[Lo
         return CheckVerdict(kept, {}, {}, [])
     checks = [_Log(t) for t in logs]
     est = _nw(base)
-    res_base = {c.name: _rms(c.residual(c.estimate(est), settings.window_s)) for c in checks}
+    res_base = {c.name: c.residual_rms(est, settings.window_s) for c in checks}
     res_source: dict[str, dict[str, float]] = {}
     refused = []
     sources = added["source"].to_numpy()
     for src in sorted(set(sources)):
         mine = sources == src
         est = _nw(ReferenceStore.from_rows(pd.concat([base.table, added[mine]], ignore_index=True)))
-        res_source[src] = {c.name: _rms(c.residual(c.estimate(est), settings.window_s)) for c in checks}
+        res_source[src] = {c.name: c.residual_rms(est, settings.window_s) for c in checks}
         if any(not res_source[src][name] <= settings.tolerance * res_base[name] for name in res_base):
             kept[mine] = False
             refused.append(src)
