@@ -292,9 +292,9 @@ def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate"
     channels are corrupted (seeded, :func:`rows_of_frame`). Measured in the demo setting: noise on the base
     library and the additions changed NW by -0.01..+0.12 m/s and made recursive GPR worse on several tests, so
     it is off by default. ``check_logs``: logged tests of the car the store is healed for (measured channels
-    only, their ``vy`` never read); the rows left after admission and cap that make them less consistent with
-    their kinematics are refused (``check``, :func:`~velheal.healing.consistency.check_additions`; separate mode
-    only). The store's manifest records what became of the generated rows (:class:`AdmissionReport`, also
+    only, their ``vy`` never read); a source whose rows, left after admission and cap, make one of them less
+    consistent with its kinematics is refused whole (``check``, :func:`~velheal.healing.consistency.check_additions`;
+    separate mode only). The store's manifest records what became of the generated rows (:class:`AdmissionReport`, also
     ``store.admission``).
     """
     if mode not in HEAL_MODES:

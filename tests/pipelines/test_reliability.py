@@ -222,3 +222,20 @@ def test_a_store_smaller_than_one_neighbourhood_is_refused(world, tiny_store, tm
                  "--out", str(tmp_path / "e.parquet")]) == 2
     _one_error_line(capsys, "holds 1 rows", "needs at least")
     assert not (tmp_path / "e.parquet").exists()
+
+
+def test_heal_refuses_a_bad_check_log_or_tolerance_with_nothing_written(world, tmp_path, capsys):
+    _, store, logs = world
+    regen = tmp_path / "regen"
+    assert main(["regen", str(logs[0]), "--mu", "0.5", "--out", str(regen), "--quiet"]) == 0
+    broken = tmp_path / "broken.parquet"
+    pd.read_parquet(logs[0]).drop(columns=["yaw_rate"]).to_parquet(broken)
+    (tmp_path / "broken.vehicle.toml").write_text(logs[0].with_name(logs[0].stem + ".vehicle.toml").read_text())
+    assert main(["heal", "--reference", str(store), "--add", str(regen), "--out", str(tmp_path / "h"),
+                 "--check-log", str(broken)]) == 2
+    _one_error_line(capsys, "broken.parquet", "yaw_rate")
+    assert not (tmp_path / "h").exists()
+    assert main(["heal", "--reference", str(store), "--add", str(regen), "--out", str(tmp_path / "h"),
+                 "--check-log", str(logs[0]), "--check-tolerance", "0.9"]) == 2
+    _one_error_line(capsys, "--check-tolerance must be a finite number >= 1")
+    assert not (tmp_path / "h").exists()
