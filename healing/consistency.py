@@ -73,7 +73,7 @@ class _Log:
         f = test.frame
         self.name = test.name
         self.vehicle = vehicle_constants(test.vehicle)
-        self.frame = f.drop(columns=[c for c in ("vy",) if c in f.columns])
+        self.frame = f.drop(columns="vy", errors="ignore")
         self.imu = tuple(self.frame[c].to_numpy(dtype=float) for c in ("ay", "yaw_rate", "vx"))
 
     def estimate(self, est: KernelEstimator) -> np.ndarray:
