@@ -79,7 +79,7 @@ def calibrated_sidecar(cal: Calibration, prior: Vehicle, source_doc: dict[str, A
 
 def run_calibration(logs: Sequence[Path], vehicle: str, out: Path, *, mu: float | None = None,
                     hold: Sequence[str] = HELD_BY_DEFAULT, max_nfev: int = 20,
-                    progress: bool = True, threads: int = 1) -> Calibration:
+                    progress: bool = True, threads: int = 1, at_bound: str = "keep") -> Calibration:
     """Read and validate every log, calibrate, write ``out`` atomically; returns the ``Calibration``."""
     if out.exists() and out.is_dir():
         raise CalibrationError(f"{out}: --out must be a file (CAR.vehicle.toml), a folder is in the way", "out")
@@ -89,7 +89,8 @@ def run_calibration(logs: Sequence[Path], vehicle: str, out: Path, *, mu: float 
     source = _source_doc(vehicle)
     tests = [read_log(Path(p), require=USED_COLUMNS) for p in logs]  # every check before any work
     say = (lambda s: print(s, flush=True)) if progress else None
-    cal = calibrate(tests, prior, mu=mu, hold=hold, max_nfev=max_nfev, progress=say, threads=threads)
+    cal = calibrate(tests, prior, mu=mu, hold=hold, max_nfev=max_nfev, progress=say, threads=threads,
+                    at_bound=at_bound)
     doc = calibrated_sidecar(cal, prior, source)
     text = tomli_w.dumps(doc)
     # the file must read back as a car (a value out of its bounds is refused here, before anything is written)

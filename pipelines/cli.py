@@ -324,7 +324,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise UsageError(f"--hold and --free both name {', '.join(both)}")
     hold = tuple(k for k in known if (k in HELD_BY_DEFAULT or k in args.hold) and k not in args.free)
     cal = run_calibration([Path(p) for p in args.logs], args.vehicle, out, mu=args.mu, hold=hold,
-                          max_nfev=args.max_evaluations, progress=not args.quiet, threads=args.workers)
+                          max_nfev=args.max_evaluations, progress=not args.quiet, threads=args.workers,
+                          at_bound=args.at_bound)
     print(cal.table())
     if cal.failed_replays:
         print(f"{cal.failed_replays} of {cal.n_replays} replays diverged during the fit (counted as penalties)")
@@ -478,6 +479,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(repeat)")
     k.add_argument("--workers", type=int, default=2,
                    help="threads that advance the replays (default 2; the same file whatever the number)")
+    k.add_argument("--at-bound", choices=("keep", "prior"), default="keep",
+                   help="a fitted parameter that ends at its calibration bound: keep the bound (default), or "
+                        "return it to its prior as not identifiable and refit the rest")
     k.add_argument("--quiet", action="store_true", help="no progress output")
 
     v = sub.add_parser("vehicles", help="list the vehicle presets")

@@ -120,6 +120,7 @@ CANDIDATES: tuple[Candidate, ...] = (
 # resolution to stay fitted (the sensor-noise test at the start uses the resolution itself).
 AT_FIT_FACTOR = 3.0
 MAX_FITS = 3
+AT_BOUND = ("keep", "prior")  # calibrate(at_bound=...): a parameter the fit ends at its bound keeps it, or its prior
 COARSE_STIFFNESS_SCALES = (0.7, 0.85, 1.0, 1.2, 1.45)
 COARSE_GAIN = 0.98  # the coarse start replaces the prior only if it lowers the cost by more than 2 %
 # A log at its limit proves less friction than the road has (its smoothed peak is reached by a few samples):
@@ -470,15 +471,22 @@ def _selection(jac: np.ndarray, which: list[int], resolution: np.ndarray, weight
 def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None = None,
               candidates: Sequence[Candidate] = CANDIDATES, hold: Sequence[str] = HELD_BY_DEFAULT,
               driver: DriverSettings | None = None, max_nfev: int = 20,
-              progress: Callable[[str], None] | None = None, threads: int = 1) -> Calibration:
+              progress: Callable[[str], None] | None = None, threads: int = 1,
+              at_bound: str = "keep") -> Calibration:
     """Identify ``vehicle``'s simulator parameters from ``tests`` (logged tests of that car).
 
     ``mu``: the road friction prior when the logs do not state one (``[test] mu``); all logs must share one
     friction prior, since one road friction is fitted. ``hold``: candidate keys kept at the prior car's value
     (reported as held, not fitted). ``threads``: the replays of a batch advance in this many threads (the same
-    numbers, sooner on as many cores). Returns a ``Calibration``; never raises on a diverging
+    numbers, sooner on as many cores). ``at_bound``: what becomes of a fitted parameter that ends at one of its
+    calibration bounds (friction and the proven drive and brake limits aside, whose lower bounds the logs set):
+    ``"keep"`` the bound as its value (with a note), ``"prior"`` it returns to its prior as not identifiable (the
+    least squares pressed it against a limit no car of its kind passes: the model's form, not this parameter, is
+    what the logs disagree with) and the rest is refitted. Returns a ``Calibration``; never raises on a diverging
     replay (it is a penalty).
     """
+    if at_bound not in AT_BOUND:
+        raise CalibrationError(f"at_bound must be one of {', '.join(AT_BOUND)}, got {at_bound!r}", "at_bound")
     t_start = time.perf_counter()
     if not tests:
         raise CalibrationError("calibration needs at least one log", "logs")
@@ -648,6 +656,16 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
             if w is None:
                 w = residual_weights(r1, prob.channel_blocks())
             kept2, sigmas, why = _selection(jac1, kept, AT_FIT_FACTOR * res_tol, w, keys)
+            if at_bound == "prior":
+                pressed = [k for k in kept2 if k != i_mu and k not in raised
+                           and (theta[k] <= lo[k] + 1e-6 or theta[k] >= hi[k] - 1e-6)]
+                for k in pressed:
+                    kept2.remove(k)
+                    side = "lower" if theta[k] <= lo[k] + 1e-6 else "upper"
+                    why[k] = (f"the fit pressed it to its {side} calibration bound "
+                              f"({cands[k].value(priors[k], theta[k]):.4g}): the model's form, not this parameter")
+                if pressed:
+                    _, sigmas, _ = _selection(jac1, kept2, np.full(n, np.inf), w, keys)
             if i_mu is not None and i_mu in kept2:
                 mu_fit = cands[i_mu].value(priors[i_mu], theta[i_mu])
                 if peak_use < NEAR_LIMIT * mu_fit:

@@ -106,6 +106,27 @@ def test_planted_stiffness_and_inertia_are_recovered_from_a_noisy_sine_steer(pri
     assert cal.residuals_after["yaw_rate"] < 0.5 * cal.residuals_before["yaw_rate"]
 
 
+@pytest.mark.parametrize("at_bound", ["keep", "prior"])
+def test_a_parameter_pressed_to_its_bound_keeps_the_bound_or_returns_to_its_prior(prior, at_bound):
+    """A rear stiffness 3x the prior's lies beyond the calibration's 2.5x bound: "keep" reports the bound (with
+    a note), "prior" gives it back its prior as not identifiable and refits the front alone."""
+    true = prior.replace(c_alpha_rear_n_per_rad=3.0 * prior.c_alpha_rear_n_per_rad)
+    log = _logged(true, M.sine_steer(80, 60.0, 0.8, cycles=4), 0.9, 0.9)
+    cal = C.calibrate([log], prior, candidates=_subset("c_alpha_front_n_per_rad", "c_alpha_rear_n_per_rad"),
+                      hold=(), at_bound=at_bound)
+    rear = next(p for p in cal.parameters if p.key == "c_alpha_rear_n_per_rad")
+    front = next(p for p in cal.parameters if p.key == "c_alpha_front_n_per_rad")
+    if at_bound == "keep":
+        assert rear.identifiable and rear.value == pytest.approx(2.5 * prior.c_alpha_rear_n_per_rad, rel=1e-4)
+        assert any("c_alpha_rear_n_per_rad ended at its upper calibration bound" in n for n in cal.notes)
+    else:
+        assert not rear.identifiable and rear.value == prior.c_alpha_rear_n_per_rad
+        assert "upper calibration bound" in rear.reason
+        assert front.identifiable and cal.vehicle.c_alpha_rear_n_per_rad == prior.c_alpha_rear_n_per_rad
+    with pytest.raises(C.CalibrationError, match="at_bound"):
+        C.calibrate([log], prior, at_bound="clip")
+
+
 def test_a_planted_tire_form_is_chosen_over_the_priors_and_its_stiffness_recovered(prior):
     """A car whose tires are a steep brush curve with stiffness linear in load (a Magic-Formula-like tire):
     fitted from the prior's Fiala form the stiffnesses would compensate; the form of ``COARSE_TIRE_FORMS``
