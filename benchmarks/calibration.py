@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import time
+from functools import partial
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -25,7 +26,8 @@ import numpy as np
 import pandas as pd
 
 from velheal.models.logio import LoggedTest, data_root, read_log
-from velheal.sim.calibrate import calibrate, friction_lower_bound
+from velheal.sim.calibrate import calibrate as _calibrate
+from velheal.sim.calibrate import friction_lower_bound
 from velheal.sim.regen import regenerate
 from velheal.sim.simulator import StopConditions
 
@@ -89,6 +91,13 @@ def replay_metrics(test: LoggedTest, vehicle, mu: float | None = None) -> dict:
 
 
 def main() -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--at-bound", choices=("keep", "prior"), default="keep", help="calibrate(at_bound=...)")
+    ap.add_argument("--report", default=str(HERE / "results" / "calibration.md"), help="report to write")
+    args = ap.parse_args()
+    calibrate = partial(_calibrate, at_bound=args.at_bound)
     shipped = sorted(p for p in (data_root() / "logs").glob("*_noisy.parquet"))
     logs = shipped + generated_logs()
     tests = {p.name.removesuffix("_noisy.parquet"): read_log(p, require=["vx", "vy"]) for p in logs}
@@ -163,7 +172,7 @@ def main() -> None:
     friction = pd.DataFrame(friction_rows)
     ptable = pd.DataFrame(params)
     total = time.perf_counter() - t_all
-    write_report(table, ptable, cross, friction, total)
+    write_report(table, ptable, cross, friction, total, Path(args.report), args.at_bound)
 
 
 def _met(table: pd.DataFrame, suffix: str) -> dict:
@@ -175,7 +184,7 @@ def _met(table: pd.DataFrame, suffix: str) -> dict:
 
 
 def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame, friction: pd.DataFrame,
-                 total_s: float) -> None:
+                 total_s: float, out: Path, at_bound: str = "keep") -> None:
     try:
         import tabulate  # noqa: F401  (pandas' to_markdown needs it)
 
@@ -234,7 +243,8 @@ def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame,
         f"Total time of this benchmark: {total_s:.0f} s (2-core machine shared with other work).",
         "",
     ]
-    out = HERE / "results" / "calibration.md"
+    lines.insert(1, f"\n`calibrate(at_bound={at_bound!r})`: a parameter the fit presses to its bound "
+                    + ("keeps the bound." if at_bound == "keep" else "returns to its prior, the rest refitted."))
     out.write_text("\n".join(lines), encoding="utf-8")
     print(f"wrote {out}")
 
