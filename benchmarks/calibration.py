@@ -26,6 +26,8 @@ import numpy as np
 import pandas as pd
 
 from velheal.models.logio import LoggedTest, data_root, read_log
+from velheal.pipelines.calibrate import SELECT, replay_kinematic_residual
+from velheal.sim.calibrate import RESTRICTED_FITS
 from velheal.sim.calibrate import calibrate as _calibrate
 from velheal.sim.calibrate import friction_lower_bound
 from velheal.sim.regen import regenerate
@@ -95,9 +97,13 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--at-bound", choices=("keep", "prior"), default="keep", help="calibrate(at_bound=...)")
+    ap.add_argument("--select", choices=SELECT, default="kinematic", help="how the fit kept is chosen "
+                    "(as `velheal calibrate --select`)")
     ap.add_argument("--report", default=str(HERE / "results" / "calibration.md"), help="report to write")
     args = ap.parse_args()
-    calibrate = partial(_calibrate, at_bound=args.at_bound)
+    calibrate = partial(_calibrate, at_bound=args.at_bound,
+                        restricted=() if args.select == "single" else RESTRICTED_FITS,
+                        score=replay_kinematic_residual if args.select == "kinematic" else None)
     shipped = sorted(p for p in (data_root() / "logs").glob("*_noisy.parquet"))
     logs = shipped + generated_logs()
     tests = {p.name.removesuffix("_noisy.parquet"): read_log(p, require=["vx", "vy"]) for p in logs}
@@ -114,7 +120,9 @@ def main() -> None:
                      "held_out": name.startswith("ho_"),
                      **{f"{k}_before": before[k] for k in ("yaw_rel", "ay_rel", "vy_corr", "vy_std")},
                      **{f"{k}_after": after[k] for k in ("yaw_rel", "ay_rel", "vy_corr", "vy_std")},
-                     "fitted": ", ".join(cal.fitted) or "-", "calib_s": wall})
+                     "fitted": ", ".join(cal.fitted) or "-",
+                     "held_by_fit": (cal.fits[0].held.removeprefix("c_alpha_").removesuffix("_n_per_rad") or "-")
+                     if cal.fits else "-", "calib_s": wall})
         for p in cal.parameters:
             if p.identifiable or p.key == "mu":
                 params.append({"log": name, "parameter": p.key, "prior": p.prior, "value": p.value,
@@ -172,7 +180,7 @@ def main() -> None:
     friction = pd.DataFrame(friction_rows)
     ptable = pd.DataFrame(params)
     total = time.perf_counter() - t_all
-    write_report(table, ptable, cross, friction, total, Path(args.report), args.at_bound)
+    write_report(table, ptable, cross, friction, total, Path(args.report), args.at_bound, args.select)
 
 
 def _met(table: pd.DataFrame, suffix: str) -> dict:
@@ -184,7 +192,7 @@ def _met(table: pd.DataFrame, suffix: str) -> dict:
 
 
 def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame, friction: pd.DataFrame,
-                 total_s: float, out: Path, at_bound: str = "keep") -> None:
+                 total_s: float, out: Path, at_bound: str = "keep", select: str = "kinematic") -> None:
     try:
         import tabulate  # noqa: F401  (pandas' to_markdown needs it)
 
@@ -244,7 +252,12 @@ def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame,
         "",
     ]
     lines.insert(1, f"\n`calibrate(at_bound={at_bound!r})`: a parameter the fit presses to its bound "
-                    + ("keeps the bound." if at_bound == "keep" else "returns to its prior, the rest refitted."))
+                    + ("keeps the bound." if at_bound == "keep" else "returns to its prior, the rest refitted.")
+                    + f" `--select {select}`: " + {
+                        "kinematic": "fits with every candidate free and with each axle's stiffness held; the car "
+                                     "whose replayed vy best obeys the log's a_y - r v_x is kept (`held_by_fit`).",
+                        "cost": "the same fits, the lowest least-squares cost kept (`held_by_fit`).",
+                        "single": "one fit, every candidate free."}[select])
     out.write_text("\n".join(lines), encoding="utf-8")
     print(f"wrote {out}")
 

@@ -17,11 +17,37 @@ from typing import Any
 
 import tomli_w
 
+import numpy as np
+import pandas as pd
+
 from velheal.atomic import write_bytes
+from velheal.estimator.metrics import kinematic_residual
 from velheal.models.logio import data_root, load_vehicle, read_log
 from velheal.models.vehicle import SIDECAR_FIELDS, Vehicle
-from velheal.sim.calibrate import (FRICTION, HELD_BY_DEFAULT, USED_COLUMNS, Calibration, CalibrationError,
-                                   calibrate)
+from velheal.sim.calibrate import (FRICTION, HELD_BY_DEFAULT, RESTRICTED_FITS, USED_COLUMNS, Calibration,
+                                   CalibrationError, calibrate)
+
+# How the fit is chosen: "kinematic" (default) fits with every candidate free and with each of RESTRICTED_FITS
+# held, and keeps the car whose replayed vy best obeys the log's own kinematics; "cost" the same fits, the lowest
+# least-squares cost; "single" one fit with every candidate free.
+SELECT = ("kinematic", "cost", "single")
+
+
+def replay_kinematic_residual(pairs: Sequence[tuple[pd.DataFrame, pd.DataFrame]]) -> float:
+    """RMS (m/s) over every log's 1 s windows of the replay's change of vy less the log's own
+    integral of a_y - r v_x (``estimator.metrics.kinematic_residual``): how far the car's replayed lateral
+    velocity is from what the measured car's IMU says its lateral velocity did. Never reads the log's vy."""
+    sq, count = 0.0, 0
+    for log, sim in pairs:
+        n = len(log)
+        t = log["t"].to_numpy(float)
+        e = kinematic_residual(sim["vy"].to_numpy(float)[:n], log["ay"].to_numpy(float),
+                               log["yaw_rate"].to_numpy(float), log["vx"].to_numpy(float),
+                               dt_s=float(np.median(np.diff(t))))
+        e = e[np.isfinite(e)]
+        sq += float(np.dot(e, e))
+        count += len(e)
+    return math.sqrt(sq / count) if count else math.inf
 
 
 def _round(x: float, digits: int = 6) -> float:
@@ -69,6 +95,9 @@ def calibrated_sidecar(cal: Calibration, prior: Vehicle, source_doc: dict[str, A
         "channels": list(cal.channels),
         "replays": cal.n_replays,
         "failed_replays": cal.failed_replays,
+        **({"fits": [{"held": f.held, "cost": _round(f.cost, 6), "fitted": list(f.fitted),
+                      **({"replay_kinematic_residual_mps": _round(f.score, 4)} if math.isfinite(f.score)
+                         or f.score == math.inf else {})} for f in cal.fits]} if cal.fits else {}),
         **({"notes": list(cal.notes)} if cal.notes else {}),
         "parameters": params,
         "residuals": {c: {"before": _round(cal.residuals_before[c], 4), "after": _round(cal.residuals_after[c], 4)}
@@ -79,8 +108,13 @@ def calibrated_sidecar(cal: Calibration, prior: Vehicle, source_doc: dict[str, A
 
 def run_calibration(logs: Sequence[Path], vehicle: str, out: Path, *, mu: float | None = None,
                     hold: Sequence[str] = HELD_BY_DEFAULT, max_nfev: int = 20,
-                    progress: bool = True, threads: int = 1, at_bound: str = "keep") -> Calibration:
-    """Read and validate every log, calibrate, write ``out`` atomically; returns the ``Calibration``."""
+                    progress: bool = True, threads: int = 1, at_bound: str = "keep",
+                    select: str = "kinematic") -> Calibration:
+    """Read and validate every log, calibrate, write ``out`` atomically; returns the ``Calibration``.
+
+    ``select``: one of ``SELECT``, how the fit kept is chosen."""
+    if select not in SELECT:
+        raise CalibrationError(f"select must be one of {', '.join(SELECT)}, got {select!r}", "select")
     if out.exists() and out.is_dir():
         raise CalibrationError(f"{out}: --out must be a file (CAR.vehicle.toml), a folder is in the way", "out")
     if not out.name.endswith(".toml"):
@@ -90,7 +124,8 @@ def run_calibration(logs: Sequence[Path], vehicle: str, out: Path, *, mu: float 
     tests = [read_log(Path(p), require=USED_COLUMNS) for p in logs]  # every check before any work
     say = (lambda s: print(s, flush=True)) if progress else None
     cal = calibrate(tests, prior, mu=mu, hold=hold, max_nfev=max_nfev, progress=say, threads=threads,
-                    at_bound=at_bound)
+                    at_bound=at_bound, restricted=() if select == "single" else RESTRICTED_FITS,
+                    score=replay_kinematic_residual if select == "kinematic" else None)
     doc = calibrated_sidecar(cal, prior, source)
     text = tomli_w.dumps(doc)
     # the file must read back as a car (a value out of its bounds is refused here, before anything is written)
@@ -99,4 +134,4 @@ def run_calibration(logs: Sequence[Path], vehicle: str, out: Path, *, mu: float 
     return cal
 
 
-__all__ = ["FRICTION", "calibrated_sidecar", "run_calibration"]
+__all__ = ["FRICTION", "SELECT", "calibrated_sidecar", "replay_kinematic_residual", "run_calibration"]

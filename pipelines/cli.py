@@ -325,7 +325,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     hold = tuple(k for k in known if (k in HELD_BY_DEFAULT or k in args.hold) and k not in args.free)
     cal = run_calibration([Path(p) for p in args.logs], args.vehicle, out, mu=args.mu, hold=hold,
                           max_nfev=args.max_evaluations, progress=not args.quiet, threads=args.workers,
-                          at_bound=args.at_bound)
+                          at_bound=args.at_bound, select=args.select)
     print(cal.table())
     if cal.failed_replays:
         print(f"{cal.failed_replays} of {cal.n_replays} replays diverged during the fit (counted as penalties)")
@@ -482,6 +482,10 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--at-bound", choices=("keep", "prior"), default="keep",
                    help="a fitted parameter that ends at its calibration bound: keep the bound (default), or "
                         "return it to its prior as not identifiable and refit the rest")
+    k.add_argument("--select", choices=("kinematic", "cost", "single"), default="kinematic",
+                   help="fit with every candidate free and with each axle's cornering stiffness held, and keep "
+                        "the car whose replayed vy best obeys the log's own a_y - r v_x (default), or the "
+                        "lowest least-squares cost (cost); or one fit, every candidate free (single)")
     k.add_argument("--quiet", action="store_true", help="no progress output")
 
     v = sub.add_parser("vehicles", help="list the vehicle presets")

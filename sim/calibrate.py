@@ -164,6 +164,17 @@ class ParameterResult:
     reason: str = ""  # why not identifiable
 
 
+@dataclass(frozen=True)
+class FitTried:
+    """One of the fits ``calibrate(restricted=...)`` tried: the candidate it held besides ``hold`` ("" for none),
+    its scaled cost, its replays' score (NaN without ``score``) and what it fitted."""
+
+    held: str
+    cost: float
+    score: float
+    fitted: tuple[str, ...]
+
+
 @dataclass
 class Calibration:
     """The outcome: the calibrated vehicle, per-parameter results, residual RMS per channel before/after."""
@@ -179,6 +190,8 @@ class Calibration:
     failed_replays: int = 0
     wall_s: float = 0.0
     notes: list[str] = field(default_factory=list)
+    cost: float = math.nan  # scaled least-squares cost of the result's replays
+    fits: list[FitTried] = field(default_factory=list)  # the fits tried (``restricted``), the one kept first
 
     @property
     def fitted(self) -> list[str]:
@@ -275,6 +288,16 @@ def friction_lower_bound(frame: pd.DataFrame) -> float:
     return max(0.0, (peak - NOISE_FLOOR["ay"] - noise) / G)
 
 
+def replay_runs(vehicle: Vehicle, mu: float, frames: Sequence[pd.DataFrame], names: Sequence[str],
+                driver: DriverSettings) -> list[Run]:
+    """The replays of logged tests (``used_frame``s) on ``vehicle`` at road friction ``mu``: each log's swa applied,
+    its vx tracked, its bank and grade, no stop condition; one ``Run`` per log, in order."""
+    return [Run(vehicle, replay(f["t"].to_numpy(), f["swa"].to_numpy(), f["vx"].to_numpy(),
+                                name=f"calibration replay of {name}"),
+                logged_road(f, float(mu)), StopConditions.none(), driver, name=name)
+            for f, name in zip(frames, names)]
+
+
 @dataclass
 class _Problem:
     """The logs, their replays' inputs and the bookkeeping of one calibration."""
@@ -321,11 +344,7 @@ class _Problem:
                 except VehicleError:  # e.g. a roll centre above the CG: no car, a penalty like a divergence
                     refused.add(k)
                     continue
-                for i, f in enumerate(self.logs):
-                    man = replay(f["t"].to_numpy(), f["swa"].to_numpy(), f["vx"].to_numpy(),
-                                 name=f"calibration replay of {self.names[i]}")
-                    runs.append(Run(vehicle, man, logged_road(f, float(mu)), StopConditions.none(), self.driver,
-                                    name=self.names[i]))
+                runs.extend(replay_runs(vehicle, mu, self.logs, self.names, self.driver))
             results = simulate(runs, threads=self.threads) if runs else []
             self.n_replays += len(runs)
             it = iter(results)
@@ -468,11 +487,82 @@ def _selection(jac: np.ndarray, which: list[int], resolution: np.ndarray, weight
     return keep, sig, reasons
 
 
+# A score of a calibrated car's replays: (log's used_frame, replay frame) per log -> lower is better. vy-blind by
+# construction: the log frames are cut to USED_COLUMNS.
+ReplayScore = Callable[[Sequence[tuple[pd.DataFrame, pd.DataFrame]]], float]
+# The front/rear stiffness balance that sets vy lies along a valley of r and ay (issue 10): the fits that hold
+# one of them at the prior car's value end in other basins, and r and ay alone do not choose among them.
+RESTRICTED_FITS = ("c_alpha_front_n_per_rad", "c_alpha_rear_n_per_rad")
+
+
 def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None = None,
               candidates: Sequence[Candidate] = CANDIDATES, hold: Sequence[str] = HELD_BY_DEFAULT,
               driver: DriverSettings | None = None, max_nfev: int = 20,
               progress: Callable[[str], None] | None = None, threads: int = 1,
-              at_bound: str = "keep") -> Calibration:
+              at_bound: str = "keep", restricted: Sequence[str] = (),
+              score: ReplayScore | None = None) -> Calibration:
+    """Identify ``vehicle``'s simulator parameters from ``tests``; see :func:`calibrate_one` for one fit.
+
+    ``restricted``: candidate keys (e.g. ``RESTRICTED_FITS``); besides the fit of every free candidate, one fit
+    per key with that key also held at the prior car's value. The fit kept has the lowest ``score`` of its
+    replays (each log's ``used_frame`` and the calibrated car's replay of it; a replay that fails scores
+    infinity), or without ``score`` the lowest scaled cost; ties keep the earliest (every candidate free).
+    The result's ``fits`` lists every fit tried, ``n_replays`` and ``wall_s`` count them all.
+    """
+    free = {c.key for c in candidates} - set(hold)
+    unknown = sorted(set(restricted) - {c.key for c in CANDIDATES})
+    if unknown:
+        raise CalibrationError(f"cannot restrict {', '.join(unknown)}: not a calibration candidate "
+                               f"({', '.join(c.key for c in CANDIDATES)})", "restricted")
+    variants = ["", *(k for k in dict.fromkeys(restricted) if k in free)]
+    one = dict(mu=mu, candidates=candidates, driver=driver, max_nfev=max_nfev, progress=progress, threads=threads,
+               at_bound=at_bound)
+    if len(variants) == 1 and score is None:
+        return calibrate_one(tests, vehicle, hold=hold, **one)
+    t0 = time.perf_counter()
+    tried: list[tuple[Calibration, float]] = []
+    for i, extra in enumerate(variants):
+        if progress is not None and len(variants) > 1:
+            progress(f"fit {i + 1} of {len(variants)}: " + (f"{extra} held" if extra else "every candidate free"))
+        cal = calibrate_one(tests, vehicle, hold=(*hold, *([extra] if extra else [])), **one)
+        s = math.nan
+        if score is not None:
+            frames = [used_frame(t) for t in tests]
+            runs = replay_runs(cal.vehicle, cal.mu, frames, cal.logs, driver or DriverSettings())
+            replays = simulate(runs, threads=threads)
+            s = (math.inf if any(r.failed or len(r.frame) < len(f) for r, f in zip(replays, frames))
+                 else float(score([(f, r.frame) for f, r in zip(frames, replays)])))
+            if not math.isfinite(s):
+                s = math.inf
+        tried.append((cal, s))
+    by = (lambda k: tried[k][1]) if score is not None else (lambda k: tried[k][0].cost)
+    best = min(range(len(tried)), key=by)
+    cal = tried[best][0]
+    fits = [FitTried(variants[k], tried[k][0].cost, tried[k][1], tuple(tried[k][0].fitted))
+            for k in [best, *(k for k in range(len(tried)) if k != best)]]
+    criterion = "score of its replays" if score is not None else "scaled cost"
+    if len(variants) > 1:
+        listed = "; ".join(f"{f.held + ' held' if f.held else 'every candidate free'}: cost {f.cost:.4g}"
+                           + (f", score {f.score:.4g}" if score is not None else "") for f in fits)
+        cal.notes.append(f"{len(variants)} fits tried, the lowest {criterion} kept ({listed})")
+        if variants[best]:
+            for p in cal.parameters:
+                if p.key == variants[best]:
+                    p.reason = (f"held at the prior car's value: the fit that held it had the lowest {criterion} "
+                                f"of {len(variants)}")
+        if progress is not None:
+            progress(f"  {cal.notes[-1]}")
+    return dataclasses.replace(cal, fits=fits, n_replays=sum(c.n_replays + len(tests) * (score is not None)
+                                                             for c, _ in tried),
+                               failed_replays=sum(c.failed_replays for c, _ in tried),
+                               wall_s=time.perf_counter() - t0)
+
+
+def calibrate_one(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None = None,
+                  candidates: Sequence[Candidate] = CANDIDATES, hold: Sequence[str] = HELD_BY_DEFAULT,
+                  driver: DriverSettings | None = None, max_nfev: int = 20,
+                  progress: Callable[[str], None] | None = None, threads: int = 1,
+                  at_bound: str = "keep") -> Calibration:
     """Identify ``vehicle``'s simulator parameters from ``tests`` (logged tests of that car).
 
     ``mu``: the road friction prior when the logs do not state one (``[test] mu``); all logs must share one
@@ -738,9 +828,11 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
     if not kept:  # nothing fitted: the prior car, with what the logs prove (friction, drive and brake limits)
         vehicle_out, mu_out = prob.params(theta_base)
     return Calibration(vehicle_out, float(mu_out), results, rms_before, rms_after, names, RESIDUAL_CHANNELS,
-                       prob.n_replays, prob.failed, time.perf_counter() - t_start, notes)
+                       prob.n_replays, prob.failed, time.perf_counter() - t_start, notes,
+                       cost(theta if kept else theta_base))
 
 
-__all__ = ["CANDIDATES", "Calibration", "CalibrationError", "Candidate", "ParameterResult", "RESIDUAL_CHANNELS",
-           "USED_COLUMNS", "calibrate", "channel_noise", "friction_lower_bound", "friction_peak_use",
+__all__ = ["CANDIDATES", "Calibration", "CalibrationError", "Candidate", "FitTried", "ParameterResult",
+           "RESIDUAL_CHANNELS", "RESTRICTED_FITS", "ReplayScore", "USED_COLUMNS", "calibrate", "calibrate_one",
+           "replay_runs", "channel_noise", "friction_lower_bound", "friction_peak_use",
            "longitudinal_lower_bounds", "used_frame"]

@@ -67,6 +67,35 @@ def test_the_calibrated_sidecar_holds_fitted_values_and_how_they_were_found(cali
     assert not set(doc["simulator"]) & {"name", *SIDECAR_FIELDS}
 
 
+def test_the_sidecar_lists_the_fits_tried_and_the_one_kept_first(calibrated):
+    fits = tomllib.loads(calibrated.read_text())["calibration"]["fits"]
+    assert sorted(f["held"] for f in fits) == ["", "c_alpha_front_n_per_rad", "c_alpha_rear_n_per_rad"]
+    scores = [f["replay_kinematic_residual_mps"] for f in fits]
+    assert scores[0] == min(scores) and all(s >= 0 for s in scores)
+
+
+def test_the_replay_kinematic_residual_prefers_the_true_car_and_never_reads_vy(planted):
+    """The true car's replay obeys the noisy log's kinematics to within its sensors' errors; a car whose rear
+    axle is 40 % softer (vy too wide) or twice as stiff (too narrow) does not; the log's vy is never read."""
+    from velheal.pipelines.calibrate import replay_kinematic_residual
+    from velheal.sim.calibrate import replay_runs, used_frame
+    from velheal.sim.simulator import DriverSettings
+
+    log, true = planted
+    frame = used_frame(read_log(log))
+    assert "vy" not in frame.columns
+
+    def score(car):
+        (res,) = simulate(replay_runs(car, 0.9, [frame], ["slc70"], DriverSettings()))
+        return replay_kinematic_residual([(frame, res.frame)])
+
+    right = score(true)
+    c_r = true.c_alpha_rear_n_per_rad
+    assert right < 0.02  # m/s over 1 s windows: the accelerometer's noise and bias, integrated
+    for wrong in (true.replace(c_alpha_rear_n_per_rad=0.6 * c_r), true.replace(c_alpha_rear_n_per_rad=2.0 * c_r)):
+        assert score(wrong) > 2.0 * right
+
+
 def test_a_fitted_one_of_the_eight_numbers_is_written_in_its_top_level_place():
     prior = load_vehicle("d_class")
     fitted = 1.1 * prior.yaw_inertia_kgm2

@@ -310,3 +310,49 @@ def test_a_failed_replay_keeps_the_samples_it_reached_and_pays_the_penalty_for_t
     assert np.all(r[j, :5] == 0.5 * C.CHANNEL_WEIGHT["yaw_rate"])
     assert np.all(r[:, 5:] == 77.0)
     assert np.all(r[[k for k in range(len(C.RESIDUAL_CHANNELS)) if k != j], :5] == 0.0)
+
+
+@pytest.fixture(scope="module")
+def balance_log(prior):
+    """A noisy sine steer of a d_class whose front stiffness is 15 % above the preset's and rear 10 % below."""
+    true = prior.replace(c_alpha_front_n_per_rad=1.15 * prior.c_alpha_front_n_per_rad,
+                         c_alpha_rear_n_per_rad=0.9 * prior.c_alpha_rear_n_per_rad)
+    return _logged(true, M.sine_steer(80, 60.0, 0.8, cycles=2), 0.9, 0.9), true
+
+
+def _score_rear(pairs):
+    """A replay score that prefers a stiff rear: the replays' mean |vy| (the log frames carry no vy)."""
+    assert all("vy" not in log.columns for log, _ in pairs)
+    return float(np.mean([np.mean(np.abs(sim["vy"].to_numpy())) for _, sim in pairs]))
+
+
+@pytest.mark.parametrize("criterion", ["cost", "score"])
+def test_restricted_fits_hold_each_key_and_the_lowest_criterion_is_kept(prior, balance_log, criterion):
+    """One fit per restricted key besides the free one: each is the fit with that key also held (two paths, the
+    same car), the kept one has the lowest cost (the free fit: the model is exact) or the lowest score."""
+    log, true = balance_log
+    stiff = _subset("c_alpha_front_n_per_rad", "c_alpha_rear_n_per_rad")
+    score = _score_rear if criterion == "score" else None
+    cal = C.calibrate([log], prior, candidates=stiff, hold=(), max_nfev=6, restricted=C.RESTRICTED_FITS,
+                      score=score)
+    assert [f.held for f in cal.fits][1:] != [] and sorted(f.held for f in cal.fits) == ["", *C.RESTRICTED_FITS]
+    values = [f.cost if score is None else f.score for f in cal.fits]
+    assert values[0] == min(values)
+    if score is None:
+        assert cal.fits[0].held == ""
+        for key in ("c_alpha_front_n_per_rad", "c_alpha_rear_n_per_rad"):
+            assert getattr(cal.vehicle, key) == pytest.approx(getattr(true, key), rel=0.05), key
+    else:  # the weak planted rear lets the car slide: holding the rear at the (stiffer) prior keeps vy smallest
+        assert cal.fits[0].held == "c_alpha_rear_n_per_rad"
+        rear = next(p for p in cal.parameters if p.key == "c_alpha_rear_n_per_rad")
+        assert not rear.identifiable and "lowest score" in rear.reason
+    kept = cal.fits[0]
+    alone = C.calibrate([log], prior, candidates=stiff, hold=(kept.held,) if kept.held else (), max_nfev=6)
+    assert alone.vehicle == cal.vehicle and alone.cost == kept.cost
+    assert cal.n_replays > alone.n_replays and any("3 fits tried" in n for n in cal.notes)
+
+
+def test_restricting_an_unknown_key_is_refused(prior, balance_log):
+    with pytest.raises(C.CalibrationError) as err:
+        C.calibrate([balance_log[0]], prior, restricted=("c_alpha_middle",))
+    assert err.value.field == "restricted" and "c_alpha_middle" in str(err.value)
