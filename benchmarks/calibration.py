@@ -1,6 +1,6 @@
 """Fidelity after calibration (issue 10 item 4): the shipped CommonRoad logs and held-out CommonRoad logs.
 
-Run: ``.venv/bin/python benchmarks/calibration.py`` (needs ``pip install '.[logs]'`` for the held-out logs;
+Run: ``.venv/bin/python -m benchmarks.calibration`` (needs ``pip install '.[logs]'`` for the held-out logs;
 without it only the shipped logs are used). Writes ``benchmarks/results/calibration.md``.
 
 * per log: calibrate on the log itself (its noisy variant; measured channels only), replay it at its own
