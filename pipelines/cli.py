@@ -527,6 +527,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"velheal {args.command}: interrupted", file=sys.stderr)
         return 1
+    except BrokenPipeError:  # the reader of stdout went away (`velheal regen ... | head -1`): no traceback
+        with contextlib.suppress(OSError, ValueError):  # and none again when the interpreter flushes stdout
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":

@@ -239,3 +239,18 @@ def test_heal_refuses_a_bad_check_log_or_tolerance_with_nothing_written(world, t
                  "--check-log", str(logs[0]), "--check-tolerance", "0.9"]) == 2
     _one_error_line(capsys, "--check-tolerance must be a finite number >= 1")
     assert not (tmp_path / "h").exists()
+
+
+def test_a_closed_output_pipe_ends_a_command_with_exit_1_and_no_traceback(monkeypatch):
+    """`velheal vehicles | head -1`: the reader goes away; the command stops quietly instead of a traceback."""
+    import io
+
+    class ClosedPipe(io.TextIOBase):
+        def write(self, text):
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def fileno(self):
+            raise io.UnsupportedOperation("no file descriptor")
+
+    monkeypatch.setattr("sys.stdout", ClosedPipe())
+    assert main(["vehicles"]) == 1
