@@ -7,8 +7,9 @@
 3. sweep the harsh-maneuver manifolds (flick, acceleration in turn) on the Chevrolet Equinox and heal;
 4. calibrate the BMW 320i (the car of tests 2 and 6) on the first 10 s of its noisy step steer (measured channels
    only), sweep the flick and acceleration-in-turn manifolds of that calibrated car and heal with sparse
-   admission; compare base, the Equinox manifold and the calibrated car's on held-back logs (the flick, the
-   step steer's last 10 s, the lane change of another car);
+   admission, and regenerate those 10 s with the calibrated car (around its calibrated friction) into a second
+   healed store; compare base, the Equinox manifold and the calibrated car's two on held-back logs (the flick,
+   the step steer's last 10 s, the lane change of another car);
 5. regenerate the real Stanford run (evaluation only: it is never put into a store) at mu 0.9, 1.0, 1.1 and heal;
 6. compare base and healed stores with NW, GPR, the Kalman-filter baseline and the fused filter (NW and GPR inside)
    on the shipped noisy logs and the Stanford run's last 90 s; print the tables; write figures and one HTML report.
@@ -31,7 +32,7 @@ from velheal.healing.executor import process_pool
 from velheal.healing.figures import regen_overlay
 from velheal.atomic import OutputConflict, write_text
 from velheal.healing.reference import build_reference, heal
-from velheal.models.logio import data_root, read_log, write_log
+from velheal.models.logio import data_root, load_vehicle, read_log, read_sidecar, write_log
 from velheal.sim.calibrate import friction_lower_bound
 
 from .compare import compare, format_table, load_inputs, release_memory
@@ -168,7 +169,8 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     heal(stores / "base", [out / "sweep"], stores / "healed_manifold")
     _done(t0)
 
-    t0 = _step(4, n, f"calibrate the BMW 320i on the first {CALIBRATION_S:g} s of its step steer, sweep it, heal")
+    t0 = _step(4, n, f"calibrate the BMW 320i on the first {CALIBRATION_S:g} s of its step steer, sweep and "
+                     "regenerate it, heal")
     from .calibrate import run_calibration
 
     eval_dir = out / "eval_logs"
@@ -183,6 +185,14 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     cruns = run_sweep(cspec, out / "sweep_calibrated", workers=workers, progress=True)
     print(f"      {len(cruns)} runs of the calibrated car; status: {cruns['status'].value_counts().to_dict()}")
     admission = heal(stores / "base", [out / "sweep_calibrated"], stores / "healed_calibrated").admission
+    for line in admission.lines():
+        print("      " + line)
+    # the calibration log itself regenerated with the calibrated car (`velheal regen --vehicle CAR`)
+    cal_mus, why = regen_frictions(read_sidecar(car)[2].get("calibration"))
+    print(f"      regenerate the calibration log with the calibrated car: mu {', '.join(f'{m:g}' for m in cal_mus)}, "
+          f"{why}")
+    regenerate(calib_log, cal_mus, out / "regen_calibrated", progress=True, vehicle=load_vehicle(str(car)))
+    admission = heal(stores / "base", [out / "regen_calibrated"], stores / "healed_calibrated_regen").admission
     for line in admission.lines():
         print("      " + line)
     _done(t0)
@@ -212,9 +222,10 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
         print(format_table(real))
         _done(t0)
 
-        t0 = _step(7, n, "compare: the calibrated car's manifold against the Equinox's, held-back logs")
+        t0 = _step(7, n, "compare: the calibrated car's manifold and regeneration against the Equinox's "
+                         "manifold, held-back logs")
         held = [logs / "lat6_flick_80kph_noisy.parquet", held_back, logs / "lat1_dlc_85kph_dry_noisy.parquet"]
-        cal_refs = [stores / s for s in ("base", "healed_manifold", "healed_calibrated")]
+        cal_refs = [stores / s for s in ("base", "healed_manifold", "healed_calibrated", "healed_calibrated_regen")]
         calibrated = compare(load_inputs(held, cal_refs, "vy", keep_stores=keep), ("nw", "gpr", "kf", "fused"),
                              "vy", out / "compare_calibrated", kernels=("nw",), executor=pool)
         print(format_table(calibrated))

@@ -2,6 +2,7 @@
 
 import re
 
+import pandas as pd
 import pytest
 
 from velheal.pipelines.cli import main
@@ -16,5 +17,9 @@ def test_quick_demo_writes_tables_and_a_report_whose_figures_exist(tmp_path):
         html = (out / sub / "report.html").read_text()
         srcs = re.findall(r'<img src="([^"]+)"', html)
         assert srcs and all((out / sub / s).is_file() for s in srcs)
+    # the calibrated car's regeneration of the step steer's first 10 s heals its held-back last 10 s
+    cal = pd.read_csv(out / "compare_calibrated" / "metrics.csv")
+    nw = cal[(cal["method"] == "nw") & cal["log"].str.endswith("_after10s")].set_index("reference")["rmse"]
+    assert nw["healed_calibrated_regen"] < 0.5 * nw["base"]
     index = (out / "index.html").read_text()
     assert all((out / s).is_file() for s in re.findall(r'<img src="([^"]+)"', index))
