@@ -49,6 +49,16 @@ are covered within 90-97 % with its weight at the smallest tried, 0.05; the vari
 adds over missing samples enters at full weight), the disagreement and the size of vy (the model mismatch of tires and
 store scales with the sideslip) say more.
 
+Two models side by side (multiple-model adaptive estimation): the filter above, and the same filter for a car
+that the linear bicycle model does not describe (its bicycle and axle standard deviations x ``alt_bicycle_factor``,
+the kernel trusted by its own confidence: NW without the distance term, GPR with ``alt_kernel_gpr_gain``). Both
+take every correction; the estimate is their mixture, weighted by the likelihood of each one's bicycle
+innovations, log N(innovation; 0, S) with the squared normalised innovation capped at ``gate_sigmas``^2, counted
+only where |a_y| < ``model_check_ay_mps2`` (where the linear tires claim to hold, so that a tire at its limit is no
+evidence) and forgotten over ``model_check_tau_s`` (0: the first filter alone). On the simulator fit set the
+second model's weight stays near 0.01; on a real car whose linear model's innovations are ten times its stated
+noise it takes over.
+
 A sample with a missing or non-finite channel is flagged ``valid=False``: the filter predicts through it with the
 last good IMU sample and recovers. The noise settings (:class:`FusedNoise` defaults) were fitted once on
 simulator data, never on a log being estimated (``tools/fit_fused_noise.py``,
@@ -127,6 +137,10 @@ class FusedNoise:
     kernel_disagreement_gain: float = 0.0  # + this x the running RMS kernel - filter vy (a kernel that keeps
     # disagreeing with the physics is trusted less); 8 fits the simulator set best but costs the real car (README)
     kernel_feed_filter: bool = False  # the kernel's previous-vy feature: the filter's vy (else its own recursion)
+    model_check_tau_s: float = 5.0  # the second model (module docstring): evidence forgotten over this (0: off)
+    model_check_ay_mps2: float = 3.0  # bicycle innovations are evidence only below this |a_y|
+    alt_bicycle_factor: float = 3.0  # the second model's bicycle and axle standard deviations x this
+    alt_kernel_gpr_gain: float = 1.0  # the second model's GPR gain (its NW has no distance term)
     interval_scale: float = 1.0  # vx: 95 % half-width = 1.96 x this x its sigma (the gain is unchanged)
     # vy: 95 % half-width = interval_z sqrt((interval_covariance sigma_vy)^2 + (interval_disagreement d)^2
     #     + interval_floor_mps^2 + (interval_relative vy)^2), d the RMS of kernel vy - filter vy over interval_tau_s
@@ -162,7 +176,7 @@ class FusedNoise:
                 raise ValueError(f"FusedNoise: {f.name} must be a finite number >= 0, got {v!r}")
         for name in ("q_v_mps", "p0_v_mps", "p0_bias_a_mps2", "p0_bias_r_radps", "wheel_mps", "gate_sigmas",
                      "bicycle_ay_mps2", "u_min_mps", "kinematic_vy_mps", "kernel_floor_mps", "interval_scale",
-                     "interval_z", "interval_tau_s", "both_interval_z"):
+                     "interval_z", "interval_tau_s", "both_interval_z", "alt_bicycle_factor"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FusedNoise: {name} must be positive")
 
@@ -171,6 +185,14 @@ class FusedNoise:
         if form != "both":
             return self
         return replace(self, **{k: getattr(self, f"both_{k}") for k in BOTH_INTERVAL})
+
+    def alternative(self) -> FusedNoise:
+        """The second model's settings: the linear bicycle model not this car's, the kernel trusted by its own
+        confidence."""
+        k = self.alt_bicycle_factor
+        return replace(self, bicycle_ay_mps2=k * self.bicycle_ay_mps2, bicycle_ay_growth=k * self.bicycle_ay_growth,
+                       axle_ay_mps2=k * self.axle_ay_mps2, axle_ay_growth=k * self.axle_ay_growth,
+                       kernel_distance_mps=0.0, kernel_gpr_gain=self.alt_kernel_gpr_gain, model_check_tau_s=0.0)
 
     def describe(self) -> str:
         return ", ".join(f"{k}={str(v).lower() if isinstance(v, bool) else v if isinstance(v, str) else format(v, 'g')}"
@@ -246,6 +268,9 @@ def _update(x, P, h, innovation, variance, gate):
     return True
 
 
+EVIDENCE_CHANNELS = ("bicycle", "front")  # the corrections whose innovations weigh the two models
+
+
 class FusedFilter:
     """The extended Kalman filter on x = [vx, vy, b_ax, b_ay, b_r, k_c] (module docstring); plain numbers only.
 
@@ -284,6 +309,8 @@ class FusedFilter:
         self.rejected = 0  # wheel and bicycle corrections refused by the gates (counted, shown by the caller)
         self._refused = {"wheels": 0, "bicycle": 0, "front": 0}  # refusals in a row
         self._r_last: float | None = None  # the previous sample's gyro reading (the yaw acceleration)
+        self.loglik = 0.0  # log-likelihood of its bicycle innovations while ``evidence`` (the model check)
+        self.evidence = False
 
     # --- prediction ---------------------------------------------------------------------------------------
 
@@ -312,6 +339,10 @@ class FusedFilter:
         A gated ``channel`` refused ``gate_reset_steps`` times in a row is taken ungated once, the velocities'
         variance first raised by ``p0_v_mps**2`` (the state is suspect): a wrong state must not lock out the very
         correction that would bring it back."""
+        if self.evidence and channel in EVIDENCE_CHANNELS:
+            s = float(variance) + float(h @ self.P @ h)
+            if s > 0.0 and math.isfinite(innovation):
+                self.loglik -= 0.5 * (math.log(s) + min(innovation * innovation / s, self.noise.gate_sigmas ** 2))
         if channel is not None and may_reset and self._refused[channel] >= self.noise.gate_reset_steps:
             gate = None
             self.P[0, 0] += self.noise.p0_v_mps ** 2
@@ -415,17 +446,6 @@ class FusedFilter:
     def update_vy(self, value: float, sigma: float) -> bool:
         """A direct pseudo-measurement of vy (the kernel estimate) with standard deviation ``sigma``."""
         return self.update(self._h_vy, value - float(self.x[1]), sigma * sigma)
-
-    def interval(self, i: int, extra_var: float = 0.0, *, scale: float | None = None, z: float = Z95
-                 ) -> tuple[float, float]:
-        """Interval of state ``i``: +-``z`` sqrt((``scale`` sigma)^2 + ``extra_var``), ``scale`` by default
-        ``interval_scale`` (``extra_var``: what the filter's covariance cannot see, e.g. its disagreement with
-        the kernel)."""
-        scale = self.noise.interval_scale if scale is None else scale
-        var = scale ** 2 * max(float(self.P[i, i]), 0.0) + max(extra_var, 0.0)
-        half = z * math.sqrt(var)
-        v = float(self.x[i])
-        return v - half, v + half
 
 
 def understeer_gradient(vehicle: VehicleConstants, axle_stiffness_n_per_rad: tuple[float, float]) -> float:
@@ -561,13 +581,18 @@ class FusedStream:
         self.est = est
         self.vehicle = vehicle
         self.filter = FusedFilter(vehicle, est.noise, axle_stiffness_n_per_rad=axle_stiffness_n_per_rad)
+        tau = est.noise.model_check_tau_s
+        self.alt = (FusedFilter(vehicle, est.noise.alternative(), axle_stiffness_n_per_rad=axle_stiffness_n_per_rad)
+                    if tau > 0.0 else None)  # the second model (module docstring)
+        self._forget = math.exp(-DT_S / tau) if tau > 0.0 else 1.0
+        self.alt_weight = 0.0  # the second model's weight after the last sample
         self.kernel = est.kernel_.stream(vehicle)
         self._gpr = est.kernel == "gpr"
         self._lo, self._hi = est.kernel_.y_range_
         n = est.noise
         self._neighbourhood = not self._gpr and (n.kernel_spread_gain > 0.0 or n.kernel_distance_mps > 0.0)
         self._tree = est.kernel_.selector_.rotated().arrays if self._neighbourhood else None
-        self._confidence = (0, 0.0)  # (calls until the next neighbour search, the NW neighbourhood term)
+        self._confidence = (0, 0.0, 0.0)  # (calls until the next neighbour search, NW's spread and distance terms)
         self.disagreement2 = 0.0  # running mean square (m/s)^2 of kernel vy - filter vy over interval_tau_s
         self._smooth = min(DT_S / n.interval_tau_s, 1.0)
         self.failures = 0  # numerical failures caught in step (counted, shown by the caller)
@@ -575,38 +600,46 @@ class FusedStream:
         self._interval = est.noise.for_form(self.filter.bicycle_form)  # the vy interval model of this form
 
     def kernel_sigma(self, k) -> float:
-        """Standard deviation (m/s) given to the kernel's vy ``k`` (a :class:`~estimator.core.StepResult`).
+        """Standard deviation (m/s) given to the kernel's vy ``k`` (a :class:`~estimator.core.StepResult`) by the
+        first model; :meth:`kernel_sigmas` gives both.
 
         Floor (what no neighbourhood sees: the simulator-to-car mismatch) plus the neighbourhood's own doubt:
         GPR its predictive standard deviation; NW a thin ellipsoid (n_ellipsoid), the disagreement of the store
         rows nearest to the query (their vy spread) and how far away they are (their mean distance in ellipsoid
         radii: the store does not cover the query; on simulator logs the kernel's error grows about as its square);
         times ``kernel_extrapolation_factor`` outside the store's bounds."""
+        return self.kernel_sigmas(k)[0]
+
+    def kernel_sigmas(self, k) -> tuple[float, float]:
+        """The kernel's standard deviation for the first model and for the second (NW without the distance term,
+        GPR with ``alt_kernel_gpr_gain``)."""
         n = self.est.noise
         if self._gpr and math.isfinite(k.upper):
             sigma = n.kernel_floor_mps + n.kernel_gpr_gain * (k.upper - k.lower) / (2.0 * Z95)
+            alt = n.kernel_floor_mps + n.alt_kernel_gpr_gain * (k.upper - k.lower) / (2.0 * Z95)
         else:
-            sigma = n.kernel_floor_mps + n.kernel_count_mps / math.sqrt(max(k.n_ellipsoid, 1))
+            sigma = alt = n.kernel_floor_mps + n.kernel_count_mps / math.sqrt(max(k.n_ellipsoid, 1))
             if self._neighbourhood and self.kernel.last_features is not None:
-                sigma += self._neighbourhood_term()
+                spread, distance = self._neighbourhood_terms()
+                sigma, alt = sigma + (spread + distance), alt + spread
         if k.extrapolating:
-            sigma *= n.kernel_extrapolation_factor
-        return sigma
+            sigma, alt = sigma * n.kernel_extrapolation_factor, alt * n.kernel_extrapolation_factor
+        return sigma, alt
 
-    def _neighbourhood_term(self) -> float:
-        """NW's spread and distance term (m/s), from its ``kernel_neighbours`` nearest store rows, searched every
+    def _neighbourhood_terms(self) -> tuple[float, float]:
+        """NW's spread and distance terms (m/s), from its ``kernel_neighbours`` nearest store rows, searched every
         ``kernel_confidence_every`` calls (the exact k-nearest search in the kernel's own tree; held between)."""
-        left, term = self._confidence
+        left, spread, distance = self._confidence
         if left <= 0:
             n, kern = self.est.noise, self.est.kernel_
             z = np.ascontiguousarray(kern.selector_.scaled(self.kernel.last_features), dtype=float)
             idx, d2, _n, _cap = _tree_query(self._tree, z, MODE_NEIGHBOURS, n.kernel_neighbours, n.kernel_neighbours,
                                             math.inf)
-            term = (n.kernel_spread_gain * float(kern.y_[idx].std())
-                    + n.kernel_distance_mps * float(np.sqrt(d2).mean()) ** n.kernel_distance_power)
+            spread = n.kernel_spread_gain * float(kern.y_[idx].std())
+            distance = n.kernel_distance_mps * float(np.sqrt(d2).mean()) ** n.kernel_distance_power
             left = n.kernel_confidence_every
-        self._confidence = (left - 1, term)
-        return term
+        self._confidence = (left - 1, spread, distance)
+        return spread, distance
 
     def step(self, sample: Mapping[str, float]) -> FusedResult:
         t = math.nan
@@ -616,56 +649,95 @@ class FusedStream:
             ok = all(map(math.isfinite, raw))
         except (KeyError, TypeError, ValueError, AttributeError):
             ok = False
-        f = self.filter
         if ok:
             try:
                 return self._step(t, raw)
             except Exception:  # a numerical failure must not stop a 40 Hz loop: counted, then coasted
                 self.failures += 1
-        if f.started:
-            f.coast()
+        for g in self._filters():
+            if g.started:
+                g.coast()
         return self._result(t, math.nan, 0, 0, False, False)
+
+    def _filters(self) -> list[FusedFilter]:
+        return [self.filter] if self.alt is None else [self.filter, self.alt]
 
     def _step(self, t: float, raw: list[float]) -> FusedResult:
         swa, w_fl, w_fr, w_rl, w_rr, ax, ay, r = raw
         omega = [w_fl, w_fr, w_rl, w_rr]
-        f, n = self.filter, self.est.noise
+        n = self.est.noise
         delta = swa / self.vehicle.steering_ratio
-        if not f.started:
-            f.start(omega, delta, r)
-        else:
-            f.predict(ax, ay, r)
-        f.update_wheels(omega, delta, r, ax)
+        filters = self._filters()
+        evidence = abs(ay) < n.model_check_ay_mps2
+        for g in filters:
+            if not g.started:
+                g.start(omega, delta, r)
+            else:
+                g.predict(ax, ay, r)
+            g.update_wheels(omega, delta, r, ax)
+            g.loglik *= self._forget
+            g.evidence = evidence
         sample = dict(zip(SAMPLE_COLUMNS, raw))
-        sample["t"], sample["vx"] = t, float(f.x[0])
+        sample["t"], sample["vx"] = t, self.mean(0)
         k = self.kernel.step(sample)
-        f.update_bicycle(delta, ay, r)
+        for g in filters:
+            g.update_bicycle(delta, ay, r)
+            g.evidence = False
         if k.valid:
-            f.update_vy(k.estimate, math.hypot(self.kernel_sigma(k), n.kernel_disagreement_gain
-                                               * math.sqrt(self.disagreement2)))
-        if not (math.isfinite(f.x[0]) and math.isfinite(f.x[1])):
-            raise FloatingPointError("non-finite fused state")
+            sigmas = self.kernel_sigmas(k)
+            doubt = n.kernel_disagreement_gain * math.sqrt(self.disagreement2)
+            for g, sigma in zip(filters, sigmas):
+                g.update_vy(k.estimate, math.hypot(sigma, doubt))
+        for g in filters:
+            if not (math.isfinite(g.x[0]) and math.isfinite(g.x[1])):
+                raise FloatingPointError("non-finite fused state")
+        if self.alt is not None:  # the second model's weight: the likelihood ratio of the bicycle innovations
+            odds = self.alt.loglik - self.filter.loglik
+            self.alt_weight = 1.0 / (1.0 + math.exp(-odds)) if odds > -700.0 else 0.0
+        vy = self.mean(1)
         if k.valid:
-            self.disagreement2 += self._smooth * ((k.estimate - float(f.x[1])) ** 2 - self.disagreement2)
+            self.disagreement2 += self._smooth * ((k.estimate - vy) ** 2 - self.disagreement2)
         if n.kernel_feed_filter:
-            self.kernel.set_previous(min(max(float(f.x[1]), self._lo), self._hi))
+            self.kernel.set_previous(min(max(vy, self._lo), self._hi))
         return self._result(t, k.estimate, k.n_ellipsoid, k.n_used, True, k.extrapolating)
+
+    def mean(self, i: int) -> float:
+        """State ``i`` of the mixture (the first filter's alone without the second model)."""
+        if self.alt is None:
+            return float(self.filter.x[i])
+        w = self.alt_weight
+        return (1.0 - w) * float(self.filter.x[i]) + w * float(self.alt.x[i])
+
+    def variance(self, i: int) -> float:
+        """Variance of state ``i`` of the mixture: the weighted variances and the spread of the means."""
+        if self.alt is None:
+            return float(self.filter.P[i, i])
+        w, m = self.alt_weight, self.mean(i)
+        return ((1.0 - w) * (float(self.filter.P[i, i]) + (float(self.filter.x[i]) - m) ** 2)
+                + w * (float(self.alt.P[i, i]) + (float(self.alt.x[i]) - m) ** 2))
 
     def _result(self, t: float, kernel_vy: float, n_ell: int, n_used: int, valid: bool, extrap: bool) -> FusedResult:
         f = self.filter
         if not f.started:
             nan = math.nan
             return FusedResult(t, nan, nan, nan, nan, nan, nan, nan, 0, 0, False, False)
-        vx_lo, vx_hi = f.interval(0)
         n = self._interval
-        p_vy = float(f.P[1, 1])
+        p_vy = self.variance(1)
         if valid:
             self._p_corrected = p_vy
         coasting = max(p_vy - self._p_corrected, 0.0)  # what the missing samples added, at full weight
-        vy_lo, vy_hi = f.interval(1, vy_interval_extra(n, self.disagreement2, float(f.x[1])) + coasting,
-                                  scale=n.interval_covariance, z=n.interval_z)
-        return FusedResult(t, float(f.x[0]), vx_lo, vx_hi, float(f.x[1]), vy_lo, vy_hi, kernel_vy, int(n_ell),
-                           int(n_used), valid, extrap)
+        vx, vy = self.mean(0), self.mean(1)
+        vx_lo, vx_hi = _interval(vx, self.variance(0), 0.0, self.est.noise.interval_scale, Z95)
+        vy_lo, vy_hi = _interval(vy, p_vy, vy_interval_extra(n, self.disagreement2, vy) + coasting,
+                                 n.interval_covariance, n.interval_z)
+        return FusedResult(t, vx, vx_lo, vx_hi, vy, vy_lo, vy_hi, kernel_vy, int(n_ell), int(n_used), valid, extrap)
+
+
+def _interval(mean: float, var: float, extra_var: float, scale: float, z: float) -> tuple[float, float]:
+    """+-``z`` sqrt((``scale`` sigma)^2 + ``extra_var``) about ``mean`` (``extra_var``: what the covariance cannot
+    see, e.g. the disagreement with the kernel)."""
+    half = z * math.sqrt(scale ** 2 * max(var, 0.0) + max(extra_var, 0.0))
+    return mean - half, mean + half
 
 
 __all__ = ["FUSED_COLUMNS", "KERNELS", "FusedEstimator", "FusedFilter", "FusedNoise", "FusedResult", "FusedStream",

@@ -69,7 +69,7 @@ def test_stream_reports_the_interval_of_the_variance_model(store, held_out_logs)
     for row in df.itertuples(index=False):
         r = stream.step(dict(row._asdict()))
         if r.valid:
-            var = stream.filter.P[1, 1]
+            var = stream.variance(1)  # the mixture of the two models (the first alone while the second has no weight)
             got.append(0.5 * (r.vy_upper - r.vy_lower))
             want.append(noise.interval_z * np.sqrt(noise.interval_covariance ** 2 * var
                                                    + vy_interval_extra(noise, stream.disagreement2, r.vy)))
