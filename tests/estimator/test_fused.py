@@ -2,6 +2,7 @@
 batch equals stream, and the truth columns never read."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -340,3 +341,27 @@ def test_a_kernel_that_keeps_disagreeing_with_the_physics_is_trusted_less(ref_lo
 
     assert rmse(wrong, 8.0) < 0.5 * rmse(wrong, 0.0)
     assert rmse(right, 8.0) < rmse(right, 0.0) + 0.01
+
+
+def test_the_second_model_is_silent_where_the_bicycle_holds_and_takes_over_where_it_does_not(store, held_out_logs):
+    """Both-axle bicycle correction, the held-out car's true stiffnesses: on its clean logs the bicycle
+    innovations match their stated noise, the second model keeps a weight near 0 and the estimate is the single
+    filter's; with 0.6 m/s^2 of white noise on a_y (a real car's accelerometer, ten times what the bicycle's
+    sigma at small a_y states) the second model takes over and the error falls below 0.8 x the single filter's."""
+    both = replace(FusedNoise(), bicycle_form="both")
+    two = FusedEstimator("nw", noise=both).fit(store)
+    one = FusedEstimator("nw", noise=replace(both, model_check_tau_s=0.0)).fit(store)
+    for _name, clean, v in held_out_logs:
+        m, L = v.mass_kg, v.cg_to_front_m + v.cg_to_rear_m
+        c = (10.0 * m * G_MPS2 * v.cg_to_rear_m / L, 11.5 * m * G_MPS2 * v.cg_to_front_m / L)  # synthetic's tires
+        noisy = clean.assign(ay=clean["ay"] + np.random.default_rng(1).normal(0.0, 0.6, len(clean)))
+        for df, weight_ok, error_ok in ((clean, lambda w: w < 0.05, lambda a, b: a <= 1.01 * b),
+                                        (noisy, lambda w: w > 0.9, lambda a, b: a < 0.8 * b)):
+            stream = two.stream(v, axle_stiffness_n_per_rad=c)
+            weights, est = [], []
+            for row in df.itertuples(index=False):
+                est.append(stream.step(dict(row._asdict())).vy)
+                weights.append(stream.alt_weight)
+            e_two = np.sqrt(np.mean((np.array(est) - df["vy"]) ** 2))
+            e_one = np.sqrt(np.mean((one.predict(df, v, axle_stiffness_n_per_rad=c)["estimate"] - df["vy"]) ** 2))
+            assert weight_ok(np.mean(weights)) and error_ok(e_two, e_one), (np.mean(weights), e_two, e_one)
