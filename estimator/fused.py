@@ -55,7 +55,9 @@ the kernel trusted by its own confidence: NW without the distance term, GPR with
 take every correction; the estimate is their mixture, weighted by the likelihood of each one's bicycle
 innovations, log N(innovation; 0, S) with the squared normalised innovation capped at ``gate_sigmas``^2, counted
 only where |a_y| < ``model_check_ay_mps2`` (where the linear tires claim to hold, so that a tire at its limit is no
-evidence) and forgotten over ``model_check_tau_s`` (0: the first filter alone). On the simulator fit set the
+evidence) and forgotten over ``model_check_tau_s`` of such samples (0: the first filter alone); before any
+evidence the two weigh the same (measured both ways: a prior for the first model helps a simulator log cut
+mid-turn, 0.033 -> 0.030 m/s, and costs the real car's first second, 0.237 -> 0.296). On the simulator fit set the
 second model's weight stays near 0.01; on a real car whose linear model's innovations are ten times its stated
 noise it takes over.
 
@@ -585,7 +587,7 @@ class FusedStream:
         self.alt = (FusedFilter(vehicle, est.noise.alternative(), axle_stiffness_n_per_rad=axle_stiffness_n_per_rad)
                     if tau > 0.0 else None)  # the second model (module docstring)
         self._forget = math.exp(-DT_S / tau) if tau > 0.0 else 1.0
-        self.alt_weight = 0.0  # the second model's weight after the last sample
+        self.alt_weight = 0.5 if tau > 0.0 else 0.0  # the second model's weight after the last sample
         self.kernel = est.kernel_.stream(vehicle)
         self._gpr = est.kernel == "gpr"
         self._lo, self._hi = est.kernel_.y_range_
@@ -675,7 +677,8 @@ class FusedStream:
             else:
                 g.predict(ax, ay, r)
             g.update_wheels(omega, delta, r, ax)
-            g.loglik *= self._forget
+            if evidence:  # old evidence fades as new arrives (a long turn past the linear range holds the weights)
+                g.loglik *= self._forget
             g.evidence = evidence
         sample = dict(zip(SAMPLE_COLUMNS, raw))
         sample["t"], sample["vx"] = t, self.mean(0)
