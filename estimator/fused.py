@@ -64,7 +64,9 @@ noise it takes over.
 A sample with a missing or non-finite channel is flagged ``valid=False``: the filter predicts through it with the
 last good IMU sample and recovers. The noise settings (:class:`FusedNoise` defaults) were fitted once on
 simulator data, never on a log being estimated (``tools/fit_fused_noise.py``,
-``benchmarks/results/fused_noise_fit.md``).
+``benchmarks/results/fused_noise_fit.md``); the second model's (``model_check_*``, ``alt_*``), on which the
+simulator fit set is neutral, were set a priori and checked on the real run's development window (its 100-200 s,
+healed from its 0-100 s), never on the seconds it is scored on (README).
 """
 
 from __future__ import annotations
@@ -97,7 +99,8 @@ STIFFNESS_RANGE = (0.3, 3.0)  # the cornering-stiffness factor k_c is kept insid
 @dataclass(frozen=True)
 class FusedNoise:
     """Noise settings of the fused filter (standard deviations, SI units; ``q_*`` per sample step or per
-    sqrt(s) as named). Defaults fitted on simulator data (``tools/fit_fused_noise.py``)."""
+    sqrt(s) as named). Defaults fitted on simulator data (``tools/fit_fused_noise.py``), the second model's
+    checked on a real run's development window (module docstring)."""
 
     q_v_mps: float = 0.003  # velocity random walk per step (accelerometer noise, unmodelled roll and pitch)
     q_bias_a_mps2_rts: float = 0.003  # accelerometer-bias random walk per sqrt(s)

@@ -520,6 +520,7 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
     if len(variants) == 1 and score is None:
         return calibrate_one(tests, vehicle, hold=hold, **one)
     t0 = time.perf_counter()
+    frames = [used_frame(t) for t in tests] if score is not None else []
     tried: list[tuple[Calibration, float]] = []
     for i, extra in enumerate(variants):
         if progress is not None and len(variants) > 1:
@@ -527,7 +528,6 @@ def calibrate(tests: Sequence[LoggedTest], vehicle: Vehicle, *, mu: float | None
         cal = calibrate_one(tests, vehicle, hold=(*hold, *([extra] if extra else [])), **one)
         s = math.nan
         if score is not None:
-            frames = [used_frame(t) for t in tests]
             runs = replay_runs(cal.vehicle, cal.mu, frames, cal.logs, driver or DriverSettings())
             replays = simulate(runs, threads=threads)
             s = (math.inf if any(r.failed or len(r.frame) < len(f) for r, f in zip(replays, frames))
