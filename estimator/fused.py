@@ -88,7 +88,7 @@ from .selection import MODE_NEIGHBOURS, _tree_query
 from .store import ReferenceStore
 
 KERNELS = ("nw", "gpr")
-FUSED_COLUMNS = ("vx_est", "vx_lower", "vx_upper", "vy_est", "vy_lower", "vy_upper", "kernel_vy")
+FUSED_COLUMNS = ("vx_est", "vx_lower", "vx_upper", "vy_est", "vy_lower", "vy_upper", "kernel_vy", "model_weight")
 AX_BAND_MPS2 = 0.5  # |a_x| below this counts as free rolling
 BICYCLE_FORMS = ("auto", "both", "rear", "axles")
 BOTH_INTERVAL = ("interval_covariance", "interval_disagreement", "interval_floor_mps", "interval_relative",
@@ -205,7 +205,9 @@ class FusedNoise:
 
 
 class FusedResult(NamedTuple):
-    """One fused step: both targets with their 95 % intervals, the kernel's own vy and its neighbourhood."""
+    """One fused step: both targets with their 95 % intervals, the kernel's own vy and its neighbourhood, and the
+    second model's weight (1: this car's bicycle innovations say its linear model does not describe it, and the
+    estimate rests on the kernel and the IMU)."""
 
     t: float
     vx: float
@@ -219,6 +221,7 @@ class FusedResult(NamedTuple):
     n_used: int
     valid: bool
     extrapolating: bool
+    model_weight: float = math.nan
 
 
 @numba.njit(cache=True)
@@ -574,6 +577,7 @@ def results_frame(rows: list[FusedResult], target: str) -> pd.DataFrame:
                                                        "sample)"),
         "vx_est": r["vx"], "vx_lower": r["vx_lower"], "vx_upper": r["vx_upper"],
         "vy_est": r["vy"], "vy_lower": r["vy_lower"], "vy_upper": r["vy_upper"], "kernel_vy": r["kernel_vy"],
+        "model_weight": r["model_weight"],
     })
     return out
 
@@ -736,7 +740,8 @@ class FusedStream:
         vx_lo, vx_hi = _interval(vx, self.variance(0), 0.0, self.est.noise.interval_scale, Z95)
         vy_lo, vy_hi = _interval(vy, p_vy, vy_interval_extra(n, self.disagreement2, vy) + coasting,
                                  n.interval_covariance, n.interval_z)
-        return FusedResult(t, vx, vx_lo, vx_hi, vy, vy_lo, vy_hi, kernel_vy, int(n_ell), int(n_used), valid, extrap)
+        return FusedResult(t, vx, vx_lo, vx_hi, vy, vy_lo, vy_hi, kernel_vy, int(n_ell), int(n_used), valid, extrap,
+                           self.alt_weight)
 
 
 def _interval(mean: float, var: float, extra_var: float, scale: float, z: float) -> tuple[float, float]:

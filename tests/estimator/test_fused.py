@@ -365,3 +365,5 @@ def test_the_second_model_is_silent_where_the_bicycle_holds_and_takes_over_where
             e_two = np.sqrt(np.mean((np.array(est) - df["vy"]) ** 2))
             e_one = np.sqrt(np.mean((one.predict(df, v, axle_stiffness_n_per_rad=c)["estimate"] - df["vy"]) ** 2))
             assert weight_ok(np.mean(weights)) and error_ok(e_two, e_one), (np.mean(weights), e_two, e_one)
+            column = two.predict(df, v, axle_stiffness_n_per_rad=c)["model_weight"].to_numpy()
+            np.testing.assert_array_equal(column, weights)  # the estimate file says which model it rests on
