@@ -32,7 +32,8 @@ from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
 from .estimate import failure_summary, fitted_estimator, metrics_of, run_estimation, write_estimate
 
 METRIC_COLUMNS = ("log", "method", "reference", "target", "n_points", "total_s", "per_point_ms", "rmse", "r2",
-                  "max_abs_err", "coverage", "beta_rmse_deg", "kernel", "setup_s", "kinematic_residual_mps")
+                  "max_abs_err", "coverage", "beta_rmse_deg", "kernel", "setup_s", "kinematic_residual_mps",
+                  "model_weight_mean")
 WARM_UP_SAMPLES = 8  # estimated once, untimed, before a job's first log: compilation and first-call costs
 
 
@@ -184,7 +185,9 @@ def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, co
                      "n_points": m["n_points"], "total_s": res.total_s, "per_point_ms": res.per_point_ms,
                      "rmse": m["rmse"], "r2": m["r2"], "max_abs_err": m["max_abs_err"],
                      "coverage": m["coverage"], "beta_rmse_deg": beta, "kernel": kernel,
-                     "setup_s": setup_s, "kinematic_residual_mps": kin})
+                     "setup_s": setup_s, "kinematic_residual_mps": kin,
+                     "model_weight_mean": (float(res.frame["model_weight"].mean()) if "model_weight" in res.frame
+                                           else math.nan)})
         frames.append((test.name, f"{label} / {ref_name}", res.frame))
         fig = estimation_panels(test, res, out / "figures" / f"{tag}.png",
                                 title=f"{test.name}: {label.upper()} on {ref_name}, {target}")

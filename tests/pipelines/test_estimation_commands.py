@@ -60,6 +60,12 @@ def test_compare_rmse_equals_rmse_of_estimate_output(world, tmp_path):
         kin = kinematic_residual_rms(f["estimate"], log["ay"], log["yaw_rate"], log["vx"])
         assert float(row["kinematic_residual_mps"].iloc[0]) == pytest.approx(kin, rel=1e-12)
         assert kin <= 2 * rmse + kinematic_residual_rms(log["vy"], log["ay"], log["yaw_rate"], log["vx"])
+        # the fused rows say which of its two models they rest on (the mean of the file's model_weight)
+        weight = float(row["model_weight_mean"].iloc[0])
+        if method == "fused":
+            assert weight == pytest.approx(float(f["model_weight"].mean()), rel=1e-12) and 0.0 <= weight <= 1.0
+        else:
+            assert np.isnan(weight)
 
 
 def test_heal_modes_give_their_documented_stores_and_never_modify_the_inputs(world, tmp_path, tree_digest):
