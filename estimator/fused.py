@@ -51,7 +51,9 @@ store scales with the sideslip) say more.
 
 Two models side by side (multiple-model adaptive estimation): the filter above, and the same filter for a car
 that the linear bicycle model does not describe (its bicycle and axle standard deviations x ``alt_bicycle_factor``,
-the kernel trusted by its own confidence: NW without the distance term, GPR with ``alt_kernel_gpr_gain``). Both
+the kernel trusted by its own confidence: NW without the distance term, GPR with ``alt_kernel_gpr_gain``; its
+accelerometer offsets held at 0 unless ``alt_accel_bias``: with no linear model that holds, they are not separable
+from the kernel's slow errors, and learning them cost the real car's development window 0.525 -> 0.567). Both
 take every correction; the estimate is their mixture, weighted by the likelihood of each one's bicycle
 innovations, log N(innovation; 0, S) with the squared normalised innovation capped at ``gate_sigmas``^2, counted
 only where |a_y| < ``model_check_ay_mps2`` (where the linear tires claim to hold, so that a tire at its limit is no
@@ -146,6 +148,8 @@ class FusedNoise:
     model_check_ay_mps2: float = 3.0  # bicycle innovations are evidence only below this |a_y|
     alt_bicycle_factor: float = 3.0  # the second model's bicycle and axle standard deviations x this
     alt_kernel_gpr_gain: float = 1.0  # the second model's GPR gain (its NW has no distance term)
+    alt_accel_bias: bool = False  # the second model learns accelerometer offsets (default: held at 0; without a
+    # linear model that holds they are not separable from the kernel's slow errors)
     interval_scale: float = 1.0  # vx: 95 % half-width = 1.96 x this x its sigma (the gain is unchanged)
     # vy: 95 % half-width = interval_z sqrt((interval_covariance sigma_vy)^2 + (interval_disagreement d)^2
     #     + interval_floor_mps^2 + (interval_relative vy)^2), d the RMS of kernel vy - filter vy over interval_tau_s
@@ -168,6 +172,8 @@ class FusedNoise:
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                 raise ValueError(f"FusedNoise: {name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.alt_accel_bias, bool):
+            raise ValueError(f"FusedNoise: alt_accel_bias must be true or false, got {self.alt_accel_bias!r}")
         if not isinstance(self.kernel_feed_filter, bool):
             raise ValueError(f"FusedNoise: kernel_feed_filter must be true or false, got {self.kernel_feed_filter!r}")
         if self.bicycle_form not in BICYCLE_FORMS:
@@ -197,7 +203,8 @@ class FusedNoise:
         k = self.alt_bicycle_factor
         return replace(self, bicycle_ay_mps2=k * self.bicycle_ay_mps2, bicycle_ay_growth=k * self.bicycle_ay_growth,
                        axle_ay_mps2=k * self.axle_ay_mps2, axle_ay_growth=k * self.axle_ay_growth,
-                       kernel_distance_mps=0.0, kernel_gpr_gain=self.alt_kernel_gpr_gain, model_check_tau_s=0.0)
+                       kernel_distance_mps=0.0, kernel_gpr_gain=self.alt_kernel_gpr_gain, model_check_tau_s=0.0,
+                       **({} if self.alt_accel_bias else {"q_bias_a_mps2_rts": 0.0, "p0_bias_a_mps2": 1e-4}))
 
     def describe(self) -> str:
         return ", ".join(f"{k}={str(v).lower() if isinstance(v, bool) else v if isinstance(v, str) else format(v, 'g')}"
