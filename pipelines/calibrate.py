@@ -15,10 +15,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import tomli_w
-
 import numpy as np
 import pandas as pd
+import tomli_w
 
 from velheal.atomic import write_bytes
 from velheal.estimator.metrics import kinematic_residual
@@ -96,8 +95,8 @@ def calibrated_sidecar(cal: Calibration, prior: Vehicle, source_doc: dict[str, A
         "replays": cal.n_replays,
         "failed_replays": cal.failed_replays,
         **({"fits": [{"held": f.held, "cost": _round(f.cost, 6), "fitted": list(f.fitted),
-                      **({"replay_kinematic_residual_mps": _round(f.score, 4)} if math.isfinite(f.score)
-                         or f.score == math.inf else {})} for f in cal.fits]} if cal.fits else {}),
+                      **({} if math.isnan(f.score) else {"replay_kinematic_residual_mps": _round(f.score, 4)})}
+                     for f in cal.fits]} if cal.fits else {}),
         **({"notes": list(cal.notes)} if cal.notes else {}),
         "parameters": params,
         "residuals": {c: {"before": _round(cal.residuals_before[c], 4), "after": _round(cal.residuals_after[c], 4)}

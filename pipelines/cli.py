@@ -422,11 +422,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "around this share of its own rows (default 0.5)")
     h.add_argument("--check-log", action="append", default=[], metavar="LOG",
                    help="a logged test of the car the store is healed for (repeat; measured channels only, its vy "
-                        "never read): generated rows that make its NW estimate less consistent with its IMU "
-                        "kinematics (vy' = ay - r vx) than the base store's are refused")
+                        "never read): a source (regen, manifold) whose rows make its NW estimate less consistent "
+                        "with its IMU kinematics (vy' = ay - r vx) than the base store's is refused whole")
     h.add_argument("--check-tolerance", type=float, default=1.1,
-                   help="kinematic check: a sample counts as harmed where the healed estimate's local residual "
-                        "exceeds this times the base store's (default 1.1)")
+                   help="kinematic check: a source is refused when a check log's residual with its rows exceeds "
+                        "this times the base store's (default 1.1)")
     h.add_argument("--sensor-noise", action="store_true",
                    help="corrupt the added rows' measured channels with automotive-grade sensor noise, seeded per "
                         "test by --seed; truth kept")

@@ -74,6 +74,17 @@ def test_the_sidecar_lists_the_fits_tried_and_the_one_kept_first(calibrated):
     assert scores[0] == min(scores) and all(s >= 0 for s in scores)
 
 
+def test_the_command_line_offers_the_choices_the_library_knows():
+    """The parser lists its choices literally (it imports no simulator); they are the library's."""
+    from velheal.pipelines.calibrate import SELECT
+    from velheal.pipelines.cli import build_parser
+    from velheal.sim.calibrate import AT_BOUND
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command").choices["calibrate"]
+    choices = {a.dest: tuple(a.choices) for a in sub._actions if a.choices}
+    assert choices["select"] == SELECT and choices["at_bound"] == AT_BOUND
+
+
 def test_the_replay_kinematic_residual_prefers_the_true_car_and_never_reads_vy(planted):
     """The true car's replay obeys the noisy log's kinematics to within its sensors' errors; a car whose rear
     axle is 40 % softer (vy too wide) or twice as stiff (too narrow) does not; the log's vy is never read."""
