@@ -19,6 +19,17 @@ from velheal.plotting import plt, save_figure
 from .features import VehicleConstants
 
 
+def _margins(fig, *, title: bool, hspace: float, left_in: float = 0.85, right_in: float = 0.2,
+             bottom_in: float = 0.55) -> None:
+    """Fixed margins in inches (room for the tick labels, axis labels and the title) instead of
+    ``tight_layout``, which measured every artist and cost 0.35 of a panel figure's 0.55 s: the demo draws
+    hundreds of these figures."""
+    w, h = fig.get_size_inches()
+    top_in = 0.55 if title else 0.2
+    fig.subplots_adjust(left=left_in / w, right=1 - right_in / w, bottom=bottom_in / h, top=1 - top_in / h,
+                        hspace=hspace)
+
+
 def methods_overlay(test, curves: list[tuple[str, pd.DataFrame]], target: str, path: Path, title: str = "") -> Path:
     """One log, every method x reference: truth and each estimate over time, the fused 95 % intervals shaded,
     and the sideslip (deg, from each estimate and the logged vx) below for vy."""
@@ -57,7 +68,7 @@ def methods_overlay(test, curves: list[tuple[str, pd.DataFrame]], target: str, p
     axes[-1, 0].set_xlabel("t (s)")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    _margins(fig, title=bool(title), hspace=0.08)
     return save_figure(fig, path)
 
 
@@ -95,7 +106,7 @@ def estimation_panels(test, estimation, path: Path, title: str = "") -> Path:
         ax.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    _margins(fig, title=bool(title), hspace=0.1)
     return save_figure(fig, path)
 
 
@@ -114,8 +125,8 @@ def worst_point_distribution(test, estimation, estimator, store, vehicle: Vehicl
     k = int(np.nanargmax(err))
     stream = estimator.stream(vehicle)
     frame = test.frame
-    for i in range(k + 1):
-        stream.step(frame.iloc[i].to_dict())
+    for row in frame.iloc[:k + 1].to_dict("records"):
+        stream.step(row)
     x = stream.last_features
     if x is None:
         return None
@@ -135,17 +146,24 @@ def worst_point_distribution(test, estimation, estimator, store, vehicle: Vehicl
     d = len(names)
     cols = 6
     rows_ = math.ceil(d / cols)
-    fig = plt.figure(figsize=(12, 4 + 1.8 * rows_))
-    grid = fig.add_gridspec(1 + rows_, cols, height_ratios=[2.2] + [1] * rows_)
-    ax = fig.add_subplot(grid[0, :])
+    # inches: title 0.45, box plot 2.4, its rotated labels 0.8, then per row of histograms 1.2 + 0.55 of titles
+    # and ticks, bottom 0.35 (fixed margins: tight_layout cost more than the drawing)
+    width, height = 12.0, 4.0 + 1.75 * rows_
+    fig = plt.figure(figsize=(width, height))
+    box_top = 1 - 0.45 / height
+    box_bottom = box_top - 2.4 / height
+    ax = fig.add_axes((0.7 / width, box_bottom, 1 - 0.9 / width, box_top - box_bottom))
     ax.boxplot([Xn[:, j] for j in range(d)], tick_labels=names, showfliers=True)
     ax.plot(range(1, d + 1), xn, "r*", ms=10, label="test point")
     ax.set_ylabel("normalised value")
     ax.tick_params(axis="x", rotation=60, labelsize=7)
     ax.legend(fontsize=8)
     ax.set_title(f"{len(idx)} reference points at t = {frame['t'].iloc[k]:.2f} s, |error| = {err[k]:.3f} m/s")
+    col_w = (width - 0.8 - 0.45 * (cols - 1)) / cols
     for j in range(d):
-        a = fig.add_subplot(grid[1 + j // cols, j % cols])
+        row, col = divmod(j, cols)
+        top = box_bottom - (0.8 + 0.3 + 1.75 * row) / height
+        a = fig.add_axes(((0.6 + col * (col_w + 0.45)) / width, top - 1.2 / height, col_w / width, 1.2 / height))
         col = Xn[:, j]
         lo_j, hi_j = float(col.min()), float(col.max())
         if hi_j - lo_j < 1e-6:  # (nearly) constant over the selection: one bar around the value
@@ -154,7 +172,6 @@ def worst_point_distribution(test, estimation, estimator, store, vehicle: Vehicl
         a.axvline(xn[j], color="r")
         a.set_title(names[j], fontsize=7)
         a.tick_params(labelsize=6)
-    fig.tight_layout()
     return save_figure(fig, path)
 
 
