@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from matplotlib.ticker import MaxNLocator
 
 from velheal.plotting import plt, save_figure
 
@@ -168,10 +169,13 @@ def worst_point_distribution(test, estimation, estimator, store, vehicle: Vehicl
         lo_j, hi_j = float(col.min()), float(col.max())
         if hi_j - lo_j < 1e-6:  # (nearly) constant over the selection: one bar around the value
             lo_j, hi_j = lo_j - 1e-3, hi_j + 1e-3
-        a.hist(col, bins=10, range=(lo_j, hi_j), color="tab:blue")  # 10 equal sub-intervals (Figure 6.4)
+        counts, edges = np.histogram(col, bins=10, range=(lo_j, hi_j))  # 10 equal sub-intervals (Figure 6.4)
+        a.stairs(counts, edges, fill=True, color="tab:blue")  # one patch, not ten bars: the figure is drawn often
         a.axvline(xn[j], color="r")
         a.set_title(names[j], fontsize=7)
         a.tick_params(labelsize=6)
+        a.xaxis.set_major_locator(MaxNLocator(4))
+        a.yaxis.set_major_locator(MaxNLocator(4, integer=True))
     return save_figure(fig, path)
 
 
