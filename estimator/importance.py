@@ -10,7 +10,6 @@ Importance variants (all normalised to sum 1 as eq. 3.13):
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import rankdata
 
 VARIANTS = ("pearson", "pearson_abs", "spearman", "spearman_abs")
 
@@ -51,6 +50,8 @@ def pearson(X: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def spearman_ranks(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The ranks the ``spearman`` variants correlate: of each column of X (shape (n, d)), of y and of |y|."""
+    from scipy.stats import rankdata  # here, not at the top: scipy.stats costs 0.6 s of every estimator import
+
     X = np.asarray(X, dtype=float)
     y = np.asarray(y, dtype=float)
     return np.apply_along_axis(rankdata, 0, X), rankdata(y), rankdata(np.abs(y))

@@ -205,6 +205,117 @@ NO_GUESS = -1.0
 TREE_GUESS = 1.2  # first radius of a tree query / previous (k_max + 1)-th distance; speed only, 1.0-1.3 equal
 
 
+@numba.njit(cache=True)
+def _build_tree(Zr, leaf, dp):
+    """The nodes of :class:`RotatedTree` over the rotated points Zr (shape (n, d)), breadth first: a node of more
+    than ``leaf`` points splits along its axis of largest variance, near the middle of that axis's range, snapped
+    to whole leaf blocks with each child at least a quarter of them (boxes hug the manoeuvre trajectories the
+    store is made of; against the widest axis cut at the median it visits fewer leaves: 1.5x faster); identical
+    points split anyway, so a leaf is never more than one block. Returns perm (store index of each tree
+    position), child (first child of a node, -1 for a leaf; the second follows it), start, end (the node's
+    positions) and box (its min over ``[:d]``, max over ``[dp:dp + d]``). Compiled, on a copy of the points kept
+    in tree order: the same loop in numpy cost 1.1 s on the 113 892-row base store, paid by every process that
+    estimates on it."""
+    n, d = Zr.shape
+    cap = 2 * (n // leaf + 1) + 1
+    perm = np.arange(n, dtype=np.int64)
+    P = Zr.copy()  # the points in tree order: P[i] = Zr[perm[i]]
+    start = np.zeros(cap, dtype=np.int64)
+    end = np.zeros(cap, dtype=np.int64)
+    child = np.full(cap, -1, dtype=np.int64)
+    end[0] = n
+    m = 1
+    q = 0
+    mean = np.empty(d)
+    var = np.empty(d)
+    vals = np.empty(n)
+    tmp_p = np.empty((n, d))
+    tmp_i = np.empty(n, dtype=np.int64)
+    while q < m:
+        s0, e0 = start[q], end[q]
+        size = e0 - s0
+        if size > leaf:
+            blocks = -(-size // leaf)
+            mean[:] = 0.0
+            var[:] = 0.0
+            for i in range(s0, e0):
+                for a in range(d):
+                    mean[a] += P[i, a]
+            for a in range(d):
+                mean[a] /= size
+            for i in range(s0, e0):
+                for a in range(d):
+                    dev = P[i, a] - mean[a]
+                    var[a] += dev * dev
+            ax = -1
+            best = 0.0
+            for a in range(d):
+                if var[a] > best:
+                    best = var[a]
+                    ax = a
+            if ax >= 0:
+                lo = np.inf
+                hi = -np.inf
+                for i in range(s0, e0):
+                    v = P[i, ax]
+                    vals[i - s0] = v
+                    lo = min(lo, v)
+                    hi = max(hi, v)
+                half = 0.5 * (lo + hi)
+                below = 0
+                for i in range(size):
+                    if vals[i] < half:
+                        below += 1
+                least = max(1, (blocks + 3) // 4)
+                mid = leaf * min(max(int(np.round(below / leaf)), least), blocks - least)
+                # the mid smallest to the left (ties at the cut in position order), each side in position order
+                cut = np.partition(vals[:size], mid - 1)[mid - 1]
+                n_less = 0
+                for i in range(size):
+                    if vals[i] < cut:
+                        n_less += 1
+                ties = mid - n_less
+                left = 0
+                right = mid
+                for i in range(size):
+                    v = vals[i]
+                    if v < cut or (v == cut and ties > 0):
+                        if v == cut:
+                            ties -= 1
+                        j = left
+                        left += 1
+                    else:
+                        j = right
+                        right += 1
+                    tmp_i[j] = perm[s0 + i]
+                    tmp_p[j] = P[s0 + i]
+                perm[s0:e0] = tmp_i[:size]
+                P[s0:e0] = tmp_p[:size]
+            else:
+                mid = leaf * -(-blocks // 2)
+            child[q] = m
+            start[m], end[m] = s0, s0 + mid
+            start[m + 1], end[m + 1] = s0 + mid, e0
+            m += 2
+        q += 1
+    box = np.zeros((m, 2 * dp))
+    for k in range(m - 1, -1, -1):  # children come after their parent: leaves from their points, then unions
+        c = child[k]
+        for a in range(d):
+            if c < 0:
+                lo = np.inf
+                hi = -np.inf
+                for i in range(start[k], end[k]):
+                    lo = min(lo, P[i, a])
+                    hi = max(hi, P[i, a])
+            else:
+                lo = min(box[c, a], box[c + 1, a])
+                hi = max(box[c, dp + a], box[c + 1, dp + a])
+            box[k, a] = lo
+            box[k, dp + a] = hi
+    return perm, child[:m].copy(), start[:m].copy(), end[:m].copy(), box
+
+
 class RotatedTree:
     """Exact k-nearest search of :class:`EllipsoidSelector`: a k-d tree in the principal axes of the scaled
     points (distances are rotation invariant; the axes of correlated history lags make its boxes tight),
@@ -225,38 +336,9 @@ class RotatedTree:
             w, U = np.linalg.eigh(np.cov((Z - c).T))
             if np.isfinite(w).all():
                 V = np.ascontiguousarray(U[:, ::-1])
-        Zr = (Z - c) @ V
-        perm = np.arange(n, dtype=np.int64)
-        start, end, child = [0], [n], [-1]
-        q = 0
-        while q < len(start):
-            s0, e0 = start[q], end[q]
-            if e0 - s0 > leaf:
-                pts = Zr[perm[s0:e0]]
-                spread = pts.var(axis=0)
-                blocks = -(-(e0 - s0) // leaf)
-                if (spread > 0).any():
-                    # The axis of largest variance, cut near the middle of its range (snapped to whole blocks,
-                    # each child at least a quarter): boxes hug the manoeuvre trajectories the store is made
-                    # of. Against the widest axis cut at the median it visits fewer leaves: 1.5x faster.
-                    ax = int(np.argmax(spread))
-                    below = int((pts[:, ax] < 0.5 * (pts[:, ax].min() + pts[:, ax].max())).sum())
-                    least = max(1, (blocks + 3) // 4)
-                    mid = leaf * min(max(round(below / leaf), least), blocks - least)
-                    perm[s0:e0] = perm[s0:e0][np.argpartition(pts[:, ax], mid)]
-                else:  # identical points: split anyway, a leaf is never more than one block
-                    mid = leaf * -(-blocks // 2)
-                child[q] = len(start)
-                start += [s0, s0 + mid]
-                end += [s0 + mid, e0]
-                child += [-1, -1]
-            q += 1
+        Zr = np.ascontiguousarray((Z - c) @ V)
         dp = -(-d // 8) * 8  # boxes padded to whole SIMD registers
-        box = np.zeros((len(start), 2 * dp))
-        for i in range(len(start)):
-            P = Zr[perm[start[i]:end[i]]]
-            box[i, :d] = P.min(axis=0)
-            box[i, dp:dp + d] = P.max(axis=0)
+        perm, child, start, end, box = _build_tree(Zr, int(leaf), dp)
         nb = -(-n // leaf)
         blocks = np.zeros((nb * leaf, d))
         blocks[:n] = Z[perm]
@@ -264,8 +346,7 @@ class RotatedTree:
         self.c, self.V = c, V
         self.radius = float(np.sqrt((Zr * Zr).sum(axis=1)).max()) if n else 0.0
         # The fields of TreeArrays as a plain tuple: numba unboxes it faster than a named one.
-        self.arrays = (blocks, perm, np.asarray(child, dtype=np.int64), np.asarray(start, dtype=np.int64),
-                       np.asarray(end, dtype=np.int64), box, c, V, ROT_TOL * (1.0 + self.radius))
+        self.arrays = (blocks, perm, child, start, end, box, c, V, ROT_TOL * (1.0 + self.radius))
 
 
 @numba.njit(inline="always")

@@ -204,3 +204,31 @@ def test_rotated_tree_splits_identical_points_into_blocks(n_same, n_other):
             got = sel.query(z, mode, 20, 400)
             ref = sel.exhaustive(z, mode, 20, 400)
             assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1]) and got[2] == ref[2]
+
+
+@pytest.mark.parametrize("n,d,ties", [(1, 2, False), (33, 3, False), (1000, 15, False), (2000, 4, True)])
+def test_rotated_tree_nodes_partition_their_points_and_boxes_hold_them(n, d, ties):
+    """What the best-first search assumes of the compiled build: perm is a permutation; a node's two children
+    split its positions at a whole leaf block; leaves hold at most one block, all but the last a full one; every
+    box holds the rotated points of its node (the search prunes on it)."""
+    from velheal.estimator.selection import TREE_LEAF, RotatedTree
+
+    rng = np.random.default_rng(n + d)
+    Z = rng.normal(size=(n, d))
+    if ties:
+        Z = np.round(Z, 1)  # many equal coordinates: cuts through runs of equal values
+    tree = RotatedTree(Z)
+    blocks, perm, child, start, end, box, c, V, _ = tree.arrays
+    assert np.array_equal(np.sort(perm), np.arange(n))
+    inner = np.flatnonzero(child >= 0)
+    assert (start[child[inner]] == start[inner]).all() and (end[child[inner] + 1] == end[inner]).all()
+    assert (end[child[inner]] == start[child[inner] + 1]).all() and ((end[child[inner]] - start[inner]) % TREE_LEAF == 0).all()
+    leaves = np.flatnonzero(child < 0)
+    size = end[leaves] - start[leaves]
+    assert (size <= TREE_LEAF).all() and (size[start[leaves] + TREE_LEAF <= n - 1] == TREE_LEAF).all()
+    Zr = (Z - c) @ V
+    dp = box.shape[1] // 2
+    for k in range(len(start)):
+        P = Zr[perm[start[k]:end[k]]]
+        assert (P >= box[k, :d]).all() and (P <= box[k, dp:dp + d]).all()
+    assert np.array_equal(blocks.transpose(0, 2, 1).reshape(-1, d)[:n], Z[perm])
