@@ -204,7 +204,7 @@ def _fiala(kappa, tan_alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE):
     return scale * sx, -scale * sy, slope
 
 
-@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
 def _freeze(mj, b, v):
     """Hold a stopped vehicle where it stopped: positions back to ``freeze_qpos``, no motion, no forces."""
     idx = b.idx
@@ -320,7 +320,7 @@ def _stop_code(mj, b, v, t, vx, vy, r, full_scan):
     return STOP_NONE
 
 
-@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
 def _stop(mj, b, v, t, code):
     """End vehicle ``v``'s run at ``t`` with ``code`` and freeze it (where it is, unless it diverged)."""
     b.vs[v, S_STOPPED] = 1.0
@@ -533,7 +533,7 @@ def _drag(mj, b, v, f_drag, vwx, vwy, speed):
     mj.qfrc[fd + 1] += -f_drag * vwy / speed
 
 
-@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
 def _gravity_tilt(mj, b, v, t, dt_in, psi):
     """Road bank phi and grade theta as gravity tilted in the heading frame; returns the vehicle's in-plane tilt
     force (world x, y; N).
@@ -567,7 +567,7 @@ def _gravity_tilt(mj, b, v, t, dt_in, psi):
     return m_total * dgx, m_total * dgy
 
 
-@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
 def _record_state(mj, b, v, row, t, swa, psi, vx, vy, r, vx_t, t_drive, t_brake, fx_sum, fy_sum):
     """The 40 Hz sample of vehicle ``v`` at ``t`` (the tires' columns are written by ``_corner``).
 
@@ -604,7 +604,7 @@ def _record_state(mj, b, v, row, t, swa, psi, vx, vy, r, vx_t, t_drive, t_brake,
     b.vs[v, S_W2] = mj.qvel[fd + 5]
 
 
-@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
+@numba.njit(cache=True, fastmath=False, error_model="numpy")
 def _record_accelerometer(mj, b, v, row):
     """ax, ay of an accelerometer fixed at the sprung mass's CoM, after ``mj_step2`` (qacc of the sample).
 

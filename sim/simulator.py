@@ -47,7 +47,7 @@ def compile_notice(stream=None) -> bool:
     if _NOTICE["given"] or K.run.signatures or kernel_cached() is not False:
         return False
     _NOTICE["given"] = True
-    print("velheal: compiling the simulator's step loop (once after install; about a minute on 2 cores) ...",
+    print("velheal: compiling the simulator's step loop (once after install; about 15 s on 2 cores) ...",
           file=stream or sys.stderr, flush=True)
     return True
 
