@@ -206,6 +206,37 @@ TREE_GUESS = 1.2  # first radius of a tree query / previous (k_max + 1)-th dista
 
 
 @numba.njit(cache=True)
+def _kth_smallest(vals, size, k, scratch):
+    """The k-th smallest (0-based) of vals[:size], by quickselect on ``scratch`` (np.partition's compiled
+    implementation took 8 of the tree build's 15 s of first compile)."""
+    a = scratch
+    for i in range(size):
+        a[i] = vals[i]
+    lo, hi = 0, size - 1
+    while lo < hi:
+        mid = (lo + hi) // 2  # median of three as the pivot
+        x, y, z = a[lo], a[mid], a[hi]
+        pivot = max(min(x, y), min(max(x, y), z))
+        i, j = lo, hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                a[i], a[j] = a[j], a[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            return a[k]
+    return a[k]
+
+
+@numba.njit(cache=True)
 def _build_tree(Zr, leaf, dp):
     """The nodes of :class:`RotatedTree` over the rotated points Zr (shape (n, d)), breadth first: a node of more
     than ``leaf`` points splits along its axis of largest variance, near the middle of that axis's range, snapped
@@ -229,6 +260,7 @@ def _build_tree(Zr, leaf, dp):
     mean = np.empty(d)
     var = np.empty(d)
     vals = np.empty(n)
+    scratch = np.empty(n)
     tmp_p = np.empty((n, d))
     tmp_i = np.empty(n, dtype=np.int64)
     while q < m:
@@ -236,8 +268,9 @@ def _build_tree(Zr, leaf, dp):
         size = e0 - s0
         if size > leaf:
             blocks = -(-size // leaf)
-            mean[:] = 0.0
-            var[:] = 0.0
+            for a in range(d):
+                mean[a] = 0.0
+                var[a] = 0.0
             for i in range(s0, e0):
                 for a in range(d):
                     mean[a] += P[i, a]
@@ -269,7 +302,7 @@ def _build_tree(Zr, leaf, dp):
                 least = max(1, (blocks + 3) // 4)
                 mid = leaf * min(max(int(np.round(below / leaf)), least), blocks - least)
                 # the mid smallest to the left (ties at the cut in position order), each side in position order
-                cut = np.partition(vals[:size], mid - 1)[mid - 1]
+                cut = _kth_smallest(vals, size, mid - 1, scratch)
                 n_less = 0
                 for i in range(size):
                     if vals[i] < cut:
@@ -288,9 +321,12 @@ def _build_tree(Zr, leaf, dp):
                         j = right
                         right += 1
                     tmp_i[j] = perm[s0 + i]
-                    tmp_p[j] = P[s0 + i]
-                perm[s0:e0] = tmp_i[:size]
-                P[s0:e0] = tmp_p[:size]
+                    for a in range(d):
+                        tmp_p[j, a] = P[s0 + i, a]
+                for i in range(size):
+                    perm[s0 + i] = tmp_i[i]
+                    for a in range(d):
+                        P[s0 + i, a] = tmp_p[i, a]
             else:
                 mid = leaf * -(-blocks // 2)
             child[q] = m
