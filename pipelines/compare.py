@@ -114,7 +114,7 @@ def _worker_store(path: str, digest: str) -> ReferenceStore:
         while len(_STORES) >= STORE_CACHE:  # the old store goes before the new one is read: one at a time
             _STORES.pop(next(iter(_STORES)))
         clear_tree_cache()  # the old store's trees
-        release_memory()
+        release_memory(full=True)
         store = ReferenceStore.load(path)
         if store.manifest.get(MANIFEST_HASH) != digest:
             raise StoreError(path, "changed on disk while the comparison ran")
@@ -124,14 +124,22 @@ def _worker_store(path: str, digest: str) -> ReferenceStore:
     return store
 
 
-def release_memory() -> None:
+def release_memory(*, full: bool = False) -> None:
     """Collect garbage and hand the freed heap back to the system (glibc ``malloc_trim``; elsewhere a no-op
     beyond the collection): a store's many small objects otherwise keep the process's resident size after the
-    store is gone (issue 14 item 6: the demo's process tree stays under 2 GB)."""
+    store is gone (issue 14 item 6: the demo's process tree stays under 2 GB).
+
+    What survives a collection is then frozen (``gc.freeze``: modules, the store, its trees), so that the next
+    collection scans only what came since, a job's estimates and figures (0.07 s per job otherwise, about 150
+    jobs in the demo); ``full`` (a worker moving to another store) unfreezes first, so that nothing that has
+    become garbage since is kept."""
     import ctypes
     import gc
 
+    if full:
+        gc.unfreeze()
     gc.collect()
+    gc.freeze()
     try:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):

@@ -206,7 +206,7 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     _done(t0)
 
     # the comparisons' estimators in parallel processes, one pool for all four (each worker loads a store once)
-    release_memory()  # what the steps above freed, before the workers start
+    release_memory(full=True)  # what the steps above freed, before the workers start
     with (process_pool(workers) if workers > 1 else contextlib.nullcontext()) as pool:
         t0 = _step(6, n, "compare: lateral velocity, NW / GPR / kf, base and healed stores")
         lateral = [logs / f"{name}_noisy.parquet" for name in (LATERAL[2:] if quick else LATERAL)]

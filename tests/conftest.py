@@ -10,3 +10,16 @@ from hypothesis import settings
 # the same suite gives the same examples everywhere.
 settings.register_profile("velheal", deadline=None, derandomize=True, max_examples=100)
 settings.load_profile("velheal")
+
+
+import gc  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _collector_unfrozen():
+    """A test that runs a comparison in this process leaves what survived it frozen for the collector
+    (``pipelines.compare.release_memory``, meant for a worker's lifetime): the next test starts unfrozen."""
+    yield
+    gc.unfreeze()
