@@ -28,15 +28,8 @@ import numpy as np
 import pandas as pd
 
 from .features import DEFAULT_SETS, DT_S, THESIS_SETS, FeatureStream, VehicleConstants, get_feature_set
-from .gpr import (
-    Z95,
-    GPRSettings,
-    between_group_variance,
-    fit_global_hyperparameters,
-    gpr_predict,
-    gpr_tree_neighbours,
-)
-from .nw import NWSettings, bandwidth, nw_from_distances, nw_tree_step
+from .gpr import Z95, GPRSettings, fit_global_hyperparameters, gpr_tree_step, interval_inflation
+from .nw import NWSettings, nw_tree_step
 from .selection import EllipsoidSelector, SelectionSettings, StreamSelector, auto_r0, radii
 from .store import ReferenceStore, StoreError
 
@@ -255,8 +248,8 @@ class EstimatorStream:
     """Streaming twin of :meth:`KernelEstimator.predict`; keeps its own feature history and previous output.
 
     Selection goes through a :class:`~estimator.selection.StreamSelector` (``selector``; exact, warm-started
-    along a trajectory); NW runs the whole estimate in one numba call (:func:`~estimator.nw.nw_tree_step`), GPR
-    its selection in one (:func:`~estimator.gpr.gpr_tree_neighbours`) and its fit in another. ``step`` never raises: a sample with a missing or non-finite channel gives ``valid=False``, holds the last
+    along a trajectory); NW and GPR each run the whole estimate in one numba call (:func:`~estimator.nw.nw_tree_step`,
+    :func:`~estimator.gpr.gpr_tree_step`). ``step`` never raises: a sample with a missing or non-finite channel gives ``valid=False``, holds the last
     valid estimate (NaN before the first) and is not entered into the history; the next good sample recovers.
     """
 
@@ -276,13 +269,18 @@ class EstimatorStream:
             self._nw_fast = (np.ascontiguousarray(self._lo, dtype=float), np.ascontiguousarray(self._hi, dtype=float),
                              est.selector_.lo, est.selector_.scale, tree.arrays, est.y_, int(est.selection.k_min),
                              int(est.selection.k_max))
-        self._gpr_fast = None  # the arguments of the one-call GPR selection (gpr_tree_neighbours)
-        if est.method == "gpr":
-            self._gpr_fast = (np.ascontiguousarray(self._lo, dtype=float), np.ascontiguousarray(self._hi, dtype=float),
-                              est.selector_.lo, est.selector_.scale, est.selector_.rotated().arrays, est.selector_.Z,
-                              est.y_, int(est.gpr.n_neighbours), int(est.selection.k_max))
         self._guard = est.settings.guard != "none"
         self._nw_feedback = est.settings.guard == "nw_feedback" and est.method == "gpr"
+        self._gpr_fast = None  # the arguments of the one-call GPR step (gpr_tree_step) around the query's guess
+        if est.method == "gpr":
+            g = est.gpr
+            self._gpr_fast = ((np.ascontiguousarray(self._lo, dtype=float), np.ascontiguousarray(self._hi, dtype=float),
+                               est.selector_.lo, est.selector_.scale, est.selector_.rotated().arrays, est.selector_.Z,
+                               est.y_, est.groups_, int(g.n_neighbours), int(est.selection.k_max)),
+                              (est.theta_, g.hyperparameters == "per_estimate", int(g.max_iter), self._nw_feedback,
+                               est.nw.bandwidth_rule == "median", float(est.nw.bandwidth_factor),
+                               g.interval == "honest", float(est.density_ref_), float(g.density_gain),
+                               float(est.y_cap_var_)))
         self._feedback = math.nan
         self._max_delta = est.settings.guard_rate_mps2 * DT_S
         self._fed = float(est.settings.initial_prev)
@@ -361,25 +359,21 @@ class EstimatorStream:
                 raise FloatingPointError("non-finite estimate")
             return StepResult(t, value, math.nan, math.nan, n_ell, n_used, True, extrapolating)
         stream = self.selector
-        z, d, idx, Zk, yk, n_ell, dcap2, extrapolating, finite = gpr_tree_neighbours(
-            x, *self._gpr_fast, stream.next_guess())
+        head, tail = self._gpr_fast  # GPR: selection, fit, NW feedback and interval in one numba call
+        value, var, feedback, n_ell, n_used, dcap2, extrapolating, finite, factored = gpr_tree_step(
+            x, *head, stream.next_guess(), *tail)
         stream.queries += 1
         if not finite:
             raise ValueError("selection: the query point must be finite")
         stream.record(n_ell, dcap2, est.gpr.n_neighbours)
         if est.selection.exact_count and n_ell > est.selection.k_max:
-            n_ell = est.selector_.count(z)
-        value, var, _theta, factored = gpr_predict(Zk, yk, z, est.theta_, est.gpr.hyperparameters == "per_estimate",
-                                                   est.gpr.max_iter)
-        if self._nw_feedback:
-            self._feedback = nw_from_distances(d, yk, bandwidth(d, est.nw))
-        if est.gpr.interval == "honest":
-            var += _interval_inflation(est, d, idx, var)
+            n_ell = est.selector_.count(est.selector_.scaled(x))
+        self._feedback = feedback
         half = Z95 * math.sqrt(var)
         if not math.isfinite(value):
             raise FloatingPointError("non-finite estimate")
-        return StepResult(t, float(value), value - half, value + half, int(n_ell), len(idx), factored,
-                          extrapolating, "" if factored else REASON_CHOLESKY)
+        return StepResult(t, value, value - half, value + half, n_ell, n_used, factored, extrapolating,
+                          "" if factored else REASON_CHOLESKY)
 
     def set_previous(self, value: float) -> None:
         """Replace the previous-target value fed to the next step (the fused filter feeds its own estimate)."""
@@ -427,19 +421,16 @@ def read_settings(path: str | Path) -> KernelEstimator:
 
 
 def _interval_inflation(est: KernelEstimator, d: np.ndarray, idx: np.ndarray, var: float) -> float:
-    """Extra variance (m/s)^2 for a sparse neighbourhood and for neighbours from vehicles that disagree.
+    """Extra variance (m/s)^2 for a sparse neighbourhood and for neighbours from vehicles that disagree
+    (:func:`~estimator.gpr.interval_inflation` for the neighbours of store rows idx at distances d).
 
     The total standard deviation is capped at half the store's target range (with no neighbour near, all that is
     known is that v_y lies in the range the reference covers), unless the GP's own is larger: on noisy foreign
     logs the neighbours lie 40-700 typical distances away and the uncapped interval reached +-200 m/s. (A cap at
     the store's target standard deviation, 0.12 m/s on the base store, cut the coverage on the demo's harsh
     tests from 0.12-0.69 to 0.05-0.43.)"""
-    rho = float(d.mean()) / est.density_ref_
-    yk = est.y_[idx]
-    spread = float(yk.std()) + math.sqrt(var)
-    sparse = est.gpr.density_gain * max(rho - 1.0, 0.0) * spread
-    extra = sparse * sparse + between_group_variance(yk, est.groups_[idx])
-    return min(extra, max(est.y_cap_var_ - var, 0.0))
+    return interval_inflation(np.ascontiguousarray(d, dtype=float), est.y_[idx], est.groups_[idx], float(var),
+                              float(est.density_ref_), float(est.gpr.density_gain), float(est.y_cap_var_))
 
 
 __all__ = [

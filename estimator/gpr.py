@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from .nw import H_FLOOR, nw_from_distances
 from .selection import MODE_NEIGHBOURS, _tree_query, scaled_point
 
 Z95 = 1.959963984540054
@@ -70,21 +71,43 @@ def _sqdist(Z: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _cholesky(K: np.ndarray) -> tuple:
-    n = K.shape[0]
+def _cholesky(Kf: np.ndarray, sn2: float) -> tuple:
+    """Lower Cholesky factor L of K = Kf + sn2 I (shape (n, n)) and whether K is positive definite:
+    L_ij = (K_ij - sum_{k<j} L_ik L_jk) / L_jj with k ascending, four rows' sums advanced together (independent
+    chains: 1.3x; the floats are those of one row at a time)."""
+    n = Kf.shape[0]
     L = np.zeros((n, n))
     for j in range(n):
-        s = K[j, j]
+        s = Kf[j, j] + sn2
         for k in range(j):
             s -= L[j, k] * L[j, k]
         if s <= 0.0:
             return L, False
-        L[j, j] = math.sqrt(s)
-        for i in range(j + 1, n):
-            t = K[i, j]
+        ljj = math.sqrt(s)
+        L[j, j] = ljj
+        i = j + 1
+        while i + 4 <= n:
+            t0 = Kf[i, j]
+            t1 = Kf[i + 1, j]
+            t2 = Kf[i + 2, j]
+            t3 = Kf[i + 3, j]
+            for k in range(j):
+                ljk = L[j, k]
+                t0 -= L[i, k] * ljk
+                t1 -= L[i + 1, k] * ljk
+                t2 -= L[i + 2, k] * ljk
+                t3 -= L[i + 3, k] * ljk
+            L[i, j] = t0 / ljj
+            L[i + 1, j] = t1 / ljj
+            L[i + 2, j] = t2 / ljj
+            L[i + 3, j] = t3 / ljj
+            i += 4
+        while i < n:
+            t = Kf[i, j]
             for k in range(j):
                 t -= L[i, k] * L[j, k]
-            L[i, j] = t / L[j, j]
+            L[i, j] = t / ljj
+            i += 1
     return L, True
 
 
@@ -101,49 +124,99 @@ def _solve_lower(L: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _solve_upper_t(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _chol_solve2(L: np.ndarray, b1: np.ndarray, b2: np.ndarray) -> tuple:
+    """K^-1 b1 and K^-1 b2 for K = L L^T (forward then back substitution, each sum in index order; the two
+    right-hand sides interleaved)."""
     n = L.shape[0]
-    x = np.empty(n)
+    c1 = np.empty(n)
+    c2 = np.empty(n)
+    for i in range(n):
+        s1 = b1[i]
+        s2 = b2[i]
+        for k in range(i):
+            lik = L[i, k]
+            s1 -= lik * c1[k]
+            s2 -= lik * c2[k]
+        c1[i] = s1 / L[i, i]
+        c2[i] = s2 / L[i, i]
+    x1 = np.empty(n)
+    x2 = np.empty(n)
     for i in range(n - 1, -1, -1):
-        s = b[i]
+        s1 = c1[i]
+        s2 = c2[i]
         for k in range(i + 1, n):
-            s -= L[k, i] * x[k]
-        x[i] = s / L[i, i]
-    return x
-
-
-@numba.njit(cache=True)
-def _chol_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return _solve_upper_t(L, _solve_lower(L, b))
+            lki = L[k, i]
+            s1 -= lki * x1[k]
+            s2 -= lki * x2[k]
+        x1[i] = s1 / L[i, i]
+        x2[i] = s2 / L[i, i]
+    return x1, x2
 
 
 @numba.njit(cache=True)
 def _factor(D2: np.ndarray, y: np.ndarray, p: np.ndarray) -> tuple:
-    """K, Cholesky factor, ok flag, K^-1 1, beta, alpha = K^-1 (y - beta) for log-hyperparameters p."""
+    """Kf (the noise-free kernel), the Cholesky factor of K = Kf + sn^2 I, ok flag, K^-1 1, beta,
+    alpha = K^-1 (y - beta) for log-hyperparameters p."""
     n = y.shape[0]
     ell2 = math.exp(2.0 * p[0])
     sf2 = math.exp(2.0 * p[1])
     sn2 = math.exp(2.0 * p[2])
     Kf = np.empty((n, n))
-    K = np.empty((n, n))
     for i in range(n):  # D2 is symmetric: each exp once
-        v = sf2 * math.exp(-0.5 * D2[i, i] / ell2)
-        Kf[i, i] = v
-        K[i, i] = v + sn2
+        Kf[i, i] = sf2 * math.exp(-0.5 * D2[i, i] / ell2)
         for j in range(i + 1, n):
             v = sf2 * math.exp(-0.5 * D2[i, j] / ell2)
             Kf[i, j] = v
             Kf[j, i] = v
-            K[i, j] = v
-            K[j, i] = v
-    L, ok = _cholesky(K)
+    L, ok = _cholesky(Kf, sn2)
     if not ok:
         return Kf, L, False, np.zeros(n), 0.0, np.zeros(n)
-    a1 = _chol_solve(L, np.ones(n))
-    ay = _chol_solve(L, y)
+    a1, ay = _chol_solve2(L, np.ones(n), y)
     beta = ay.sum() / a1.sum()
     alpha = ay - beta * a1
     return Kf, L, True, a1, beta, alpha
+
+
+@numba.njit(cache=True)
+def _nlml_one(D2: np.ndarray, y: np.ndarray, p: np.ndarray) -> tuple:
+    """Negative log marginal likelihood (beta profiled) of one neighbourhood, whether K was positive definite,
+    and the factors its gradient needs (Kf, L, alpha)."""
+    n = y.shape[0]
+    Kf, L, ok, _a1, beta, alpha = _factor(D2, y, p)
+    if not ok:
+        return np.inf, False, Kf, L, alpha
+    nl = 0.5 * ((y - beta) @ alpha) + 0.5 * n * _LOG2PI
+    for i in range(n):
+        nl += math.log(L[i, i])
+    return nl, True, Kf, L, alpha
+
+
+@numba.njit(cache=True)
+def _grad_one(D2: np.ndarray, Kf: np.ndarray, L: np.ndarray, alpha: np.ndarray, p: np.ndarray,
+              g: np.ndarray) -> None:
+    """Add one neighbourhood's NLML gradient in p to g (shape (3,)) from its factors (:func:`_nlml_one`)."""
+    n = alpha.shape[0]
+    ell2 = math.exp(2.0 * p[0])
+    sn2 = math.exp(2.0 * p[2])
+    T = np.zeros((n, n))  # K^-1 = T T^T, T = (L^-1)^T stored so that every inner loop runs along a row
+    for j in range(n):
+        T[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            s = 0.0
+            for k in range(j, i):
+                s -= L[i, k] * T[j, k]
+            T[j, i] = s / L[i, i]
+    for i in range(n):
+        for j in range(i, n):
+            kij = 0.0
+            for k in range(j, n):
+                kij += T[i, k] * T[j, k]
+            w = kij - alpha[i] * alpha[j]
+            c = 1.0 if i == j else 2.0
+            g[0] += c * 0.5 * w * Kf[i, j] * D2[i, j] / ell2
+            g[1] += c * w * Kf[i, j]
+            if i == j:
+                g[2] += sn2 * w
 
 
 @numba.njit(cache=True)
@@ -151,40 +224,13 @@ def _nlml_grad(D2s: np.ndarray, ys: np.ndarray, p: np.ndarray, want_grad: bool) 
     """Sum over neighbourhoods m of the negative log marginal likelihood (beta profiled) and its gradient in p."""
     total = 0.0
     g = np.zeros(3)
-    ell2 = math.exp(2.0 * p[0])
-    sn2 = math.exp(2.0 * p[2])
     for m in range(ys.shape[0]):
-        D2 = D2s[m]
-        y = ys[m]
-        n = y.shape[0]
-        Kf, L, ok, _a1, beta, alpha = _factor(D2, y, p)
+        nl, ok, Kf, L, alpha = _nlml_one(D2s[m], ys[m], p)
         if not ok:
             return np.inf, g
-        nl = 0.5 * ((y - beta) @ alpha) + 0.5 * n * _LOG2PI
-        for i in range(n):
-            nl += math.log(L[i, i])
         total += nl
-        if not want_grad:
-            continue
-        T = np.zeros((n, n))  # K^-1 = T T^T, T = (L^-1)^T stored so that every inner loop runs along a row
-        for j in range(n):
-            T[j, j] = 1.0 / L[j, j]
-            for i in range(j + 1, n):
-                s = 0.0
-                for k in range(j, i):
-                    s -= L[i, k] * T[j, k]
-                T[j, i] = s / L[i, i]
-        for i in range(n):
-            for j in range(i, n):
-                kij = 0.0
-                for k in range(j, n):
-                    kij += T[i, k] * T[j, k]
-                w = kij - alpha[i] * alpha[j]
-                c = 1.0 if i == j else 2.0
-                g[0] += c * 0.5 * w * Kf[i, j] * D2[i, j] / ell2
-                g[1] += c * w * Kf[i, j]
-                if i == j:
-                    g[2] += sn2 * w
+        if want_grad:
+            _grad_one(D2s[m], Kf, L, alpha, p, g)
     return total, g
 
 
@@ -215,6 +261,7 @@ def _minimise(D2s: np.ndarray, ys: np.ndarray, p0: np.ndarray, lo: np.ndarray, h
     if not np.isfinite(f):
         return p
     B = np.eye(3)
+    single = ys.shape[0] == 1  # one neighbourhood: the accepted trial's factors give its gradient
     for _ in range(max_iter):
         step = -(B @ g)
         if g @ step >= 0.0:
@@ -224,7 +271,11 @@ def _minimise(D2s: np.ndarray, ys: np.ndarray, p0: np.ndarray, lo: np.ndarray, h
         improved = False
         for _ls in range(30):
             q = np.minimum(np.maximum(p + t * step, lo), hi)
-            fq, _g = _nlml_grad(D2s, ys, q, False)
+            if single:
+                nl, ok, Kf, L, alpha = _nlml_one(D2s[0], ys[0], q)
+                fq = 0.0 + nl if ok else np.inf  # _nlml_grad's sum of one term
+            else:
+                fq, _g = _nlml_grad(D2s, ys, q, False)
             slope = g @ (q - p)
             if np.isfinite(fq) and fq <= f + 1e-4 * slope:
                 improved = True
@@ -234,7 +285,11 @@ def _minimise(D2s: np.ndarray, ys: np.ndarray, p0: np.ndarray, lo: np.ndarray, h
             t *= 0.5
         if not improved:
             break
-        fq, gq = _nlml_grad(D2s, ys, q, True)
+        if single:
+            gq = np.zeros(3)
+            _grad_one(D2s[0], Kf, L, alpha, q, gq)
+        else:
+            fq, gq = _nlml_grad(D2s, ys, q, True)
         s = q - p
         yk = gq - g
         sy = s @ yk
@@ -329,6 +384,139 @@ def gpr_tree_neighbours(x, lo, hi, slo, scale, tree, Z, y, k, k_max, guess):
     return z, dist, idx, Zk, yk, n_ell, dcap2, extrapolating, True
 
 
+@numba.njit(cache=True)
+def _np_block(a: np.ndarray, s: int, n: int) -> float:
+    """numpy's sum of a[s:s + n] for n <= 128: eight running sums (one running sum below 8)."""
+    if n < 8:
+        r = 0.0
+        for i in range(s, s + n):
+            r += a[i]
+        return r
+    r0, r1, r2, r3 = a[s], a[s + 1], a[s + 2], a[s + 3]
+    r4, r5, r6, r7 = a[s + 4], a[s + 5], a[s + 6], a[s + 7]
+    i = 8
+    while i < n - n % 8:
+        r0 += a[s + i]
+        r1 += a[s + i + 1]
+        r2 += a[s + i + 2]
+        r3 += a[s + i + 3]
+        r4 += a[s + i + 4]
+        r5 += a[s + i + 5]
+        r6 += a[s + i + 6]
+        r7 += a[s + i + 7]
+        i += 8
+    r = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        r += a[s + i]
+        i += 1
+    return r
+
+
+@numba.njit(cache=True)
+def _np_sum(a: np.ndarray) -> float:
+    """numpy's sum of the contiguous 1-D a to the last bit: its pairwise summation (blocks of up to 128 by
+    :func:`_np_block`, longer runs split in halves, multiples of 8, left + right). The recursion runs on an
+    explicit stack (a recursive cached numba function does not load from numba's cache)."""
+    n = a.shape[0]
+    if n <= 128:
+        return _np_block(a, 0, n)
+    start = np.empty(64, dtype=np.int64)
+    size = np.empty(64, dtype=np.int64)
+    state = np.zeros(64, dtype=np.int64)
+    left = np.empty(64)
+    top = 0
+    start[0] = 0
+    size[0] = n
+    ret = 0.0
+    while top >= 0:
+        m = size[top]
+        if m <= 128:
+            ret = _np_block(a, start[top], m)
+            top -= 1
+            continue
+        m2 = m // 2
+        m2 -= m2 % 8
+        if state[top] == 0:  # the left half next
+            state[top] = 1
+            top += 1
+            start[top], size[top], state[top] = start[top - 1], m2, 0
+        elif state[top] == 1:  # the left half's sum is in ret: the right half next
+            left[top] = ret
+            state[top] = 2
+            top += 1
+            start[top], size[top], state[top] = start[top - 1] + m2, m - m2, 0
+        else:
+            ret = left[top] + ret
+            top -= 1
+    return ret
+
+
+@numba.njit(cache=True)
+def np_mean(a: np.ndarray) -> float:
+    """``a.mean()`` of a contiguous 1-D array, numpy's floats."""
+    return _np_sum(a) / a.shape[0]
+
+
+@numba.njit(cache=True)
+def np_std(a: np.ndarray) -> float:
+    """``a.std()`` of a contiguous 1-D array, numpy's floats (mean, squared deviations, their mean, root)."""
+    n = a.shape[0]
+    m = _np_sum(a) / n
+    dev = np.empty(n)
+    for i in range(n):
+        t = a[i] - m
+        dev[i] = t * t
+    return math.sqrt(_np_sum(dev) / n)
+
+
+@numba.njit(cache=True)
+def interval_inflation(d: np.ndarray, yk: np.ndarray, gk: np.ndarray, var: float, density_ref: float,
+                       density_gain: float, cap_var: float) -> float:
+    """The ``honest`` interval's extra variance (m/s)^2 for neighbours at distances d (shape (k,)) with
+    targets yk and vehicle codes gk: (density_gain (rho - 1)_+ (std yk + sqrt var))^2 plus the between-vehicle
+    variance, rho = mean d / density_ref, capped so that the total stays within cap_var unless the GP's own
+    var is larger (:func:`estimator.core._interval_inflation` says why)."""
+    rho = np_mean(d) / density_ref
+    spread = np_std(yk) + math.sqrt(var)
+    excess = rho - 1.0
+    if 0.0 > excess:  # Python's max(rho - 1, 0) and min(...) below, operand order and all
+        excess = 0.0
+    sparse = density_gain * excess * spread
+    extra = sparse * sparse + between_group_variance(yk, gk)
+    room = cap_var - var
+    if 0.0 > room:
+        room = 0.0
+    return room if room < extra else extra
+
+
+@numba.njit(cache=True)
+def gpr_tree_step(x, lo, hi, slo, scale, tree, Z, y, groups, k, k_max, guess, theta, fit, max_iter, feedback,
+                  median, factor, honest, density_ref, density_gain, cap_var):
+    """One streaming GPR estimate in a single call, the same floats as the step by step path: the selection
+    of :func:`gpr_tree_neighbours` (arguments as there; ``groups``: the store's vehicle codes (n,)),
+    :func:`gpr_predict` (``theta``, ``fit``, ``max_iter``), when ``feedback`` the NW mean of the same
+    neighbours (:func:`estimator.nw.bandwidth`'s ``median`` rule or fixed, times ``factor``), and when
+    ``honest`` the variance plus :func:`interval_inflation` (``density_ref``, ``density_gain``, ``cap_var``).
+    Returns (estimate, variance, NW feedback or NaN, ellipsoid count capped at k_max + 1, points used,
+    squared (k_max + 1)-th distance or -1, extrapolating, z finite, factored); a non-finite z searches nothing."""
+    z, dist, idx, Zk, yk, n_ell, dcap2, extrapolating, finite = gpr_tree_neighbours(
+        x, lo, hi, slo, scale, tree, Z, y, k, k_max, guess)
+    if not finite:
+        return math.nan, math.nan, math.nan, 0, 0, -1.0, extrapolating, False, False
+    value, var, _p, factored = gpr_predict(Zk, yk, z, theta, fit, max_iter)
+    m = idx.shape[0]
+    fb = math.nan
+    if feedback:
+        h = factor * dist[m // 2] if median else factor
+        fb = nw_from_distances(dist, yk, max(h, H_FLOOR))
+    if honest:
+        gk = np.empty(m, dtype=groups.dtype)
+        for j in range(m):
+            gk[j] = groups[idx[j]]
+        var += interval_inflation(dist, yk, gk, var, density_ref, density_gain, cap_var)
+    return value, var, fb, n_ell, m, dcap2, extrapolating, True, factored
+
+
 def fit_global_hyperparameters(Zs: np.ndarray, ys: np.ndarray, max_iter: int = 100) -> np.ndarray:
     """Fast mode: one set of log-hyperparameters maximising the summed marginal likelihood of m neighbourhoods.
 
@@ -376,5 +564,7 @@ __all__ = [
     "fit_global_hyperparameters",
     "gpr_predict",
     "gpr_tree_neighbours",
+    "gpr_tree_step",
     "initial_hyperparameters",
+    "interval_inflation",
 ]

@@ -87,7 +87,7 @@ def estimators_cached() -> bool | None:
 
     try:
         return all(bool(f._cache._cache_file._load_index()) for f in
-                   (nw.nw_tree_step, gpr.gpr_tree_neighbours, selection._tree_query, fused._predict))
+                   (nw.nw_tree_step, gpr.gpr_tree_step, selection._tree_query, fused._predict))
     except Exception:  # another numba's cache layout, or a damaged index: say nothing rather than guess
         return None
 

@@ -130,8 +130,8 @@ def test_the_estimator_marks_a_cholesky_fallback_invalid(fitted, held_out_logs, 
     import velheal.estimator.core as core
 
     _, df, v = held_out_logs[0]
-    real = core.gpr_predict
-    monkeypatch.setattr(core, "gpr_predict", lambda *a: (*real(*a)[:3], False))
+    real = core.gpr_tree_step
+    monkeypatch.setattr(core, "gpr_tree_step", lambda *a: (*real(*a)[:8], False))
     out = fitted[1].predict(df.iloc[:10], v)
     assert not out["valid"].any() and (out["reason"] == core.REASON_CHOLESKY).all()
     assert out.attrs["failures"] == {core.REASON_CHOLESKY: 10}
