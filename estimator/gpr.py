@@ -192,26 +192,100 @@ def _nlml_one(D2: np.ndarray, y: np.ndarray, p: np.ndarray) -> tuple:
 
 
 @numba.njit(cache=True)
+def _inverse_factor_t(L: np.ndarray) -> np.ndarray:
+    """T = (L^-1)^T (shape (n, n), upper triangular) row by row, T_ji = -sum_{k=j}^{i-1} L_ik T_jk / L_ii with
+    k ascending; the rows are independent, so four are advanced together (the floats of one at a time)."""
+    n = L.shape[0]
+    T = np.zeros((n, n))
+    j = 0
+    while j < n:
+        b = min(4, n - j)
+        for m in range(b):  # the block's own triangle, one row at a time
+            r = j + m
+            T[r, r] = 1.0 / L[r, r]
+            for i in range(r + 1, j + b):
+                s = 0.0
+                for k in range(r, i):
+                    s -= L[i, k] * T[r, k]
+                T[r, i] = s / L[i, i]
+        if b < 4:
+            for r in range(j, j + b):
+                for i in range(j + b, n):
+                    s = 0.0
+                    for k in range(r, i):
+                        s -= L[i, k] * T[r, k]
+                    T[r, i] = s / L[i, i]
+            break
+        for i in range(j + 4, n):
+            s0 = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            s0 -= L[i, j] * T[j, j]
+            s0 -= L[i, j + 1] * T[j, j + 1]
+            s1 -= L[i, j + 1] * T[j + 1, j + 1]
+            s0 -= L[i, j + 2] * T[j, j + 2]
+            s1 -= L[i, j + 2] * T[j + 1, j + 2]
+            s2 -= L[i, j + 2] * T[j + 2, j + 2]
+            s3 = 0.0
+            for k in range(j + 3, i):
+                lik = L[i, k]
+                s0 -= lik * T[j, k]
+                s1 -= lik * T[j + 1, k]
+                s2 -= lik * T[j + 2, k]
+                s3 -= lik * T[j + 3, k]
+            lii = L[i, i]
+            T[j, i] = s0 / lii
+            T[j + 1, i] = s1 / lii
+            T[j + 2, i] = s2 / lii
+            T[j + 3, i] = s3 / lii
+        j += 4
+    return T
+
+
+@numba.njit(cache=True)
 def _grad_one(D2: np.ndarray, Kf: np.ndarray, L: np.ndarray, alpha: np.ndarray, p: np.ndarray,
               g: np.ndarray) -> None:
-    """Add one neighbourhood's NLML gradient in p to g (shape (3,)) from its factors (:func:`_nlml_one`)."""
+    """Add one neighbourhood's NLML gradient in p to g (shape (3,)) from its factors (:func:`_nlml_one`):
+    w_ij = (K^-1)_ij - alpha_i alpha_j against dK/dp, summed in (i, j >= i) order, K^-1 = T T^T
+    (:func:`_inverse_factor_t`), (K^-1)_ij = sum_{k>=j} T_ik T_jk with k ascending, four j at a time."""
     n = alpha.shape[0]
     ell2 = math.exp(2.0 * p[0])
     sn2 = math.exp(2.0 * p[2])
-    T = np.zeros((n, n))  # K^-1 = T T^T, T = (L^-1)^T stored so that every inner loop runs along a row
-    for j in range(n):
-        T[j, j] = 1.0 / L[j, j]
-        for i in range(j + 1, n):
-            s = 0.0
-            for k in range(j, i):
-                s -= L[i, k] * T[j, k]
-            T[j, i] = s / L[i, i]
+    T = _inverse_factor_t(L)
+    kij = np.empty(n)
     for i in range(n):
-        for j in range(i, n):
-            kij = 0.0
+        j = i
+        while j + 4 <= n:
+            Ti = T[i]
+            a0 = 0.0
+            a1 = 0.0
+            a2 = 0.0
+            a0 += Ti[j] * T[j, j]
+            a0 += Ti[j + 1] * T[j, j + 1]
+            a1 += Ti[j + 1] * T[j + 1, j + 1]
+            a0 += Ti[j + 2] * T[j, j + 2]
+            a1 += Ti[j + 2] * T[j + 1, j + 2]
+            a2 += Ti[j + 2] * T[j + 2, j + 2]
+            a3 = 0.0
+            for k in range(j + 3, n):
+                tik = Ti[k]
+                a0 += tik * T[j, k]
+                a1 += tik * T[j + 1, k]
+                a2 += tik * T[j + 2, k]
+                a3 += tik * T[j + 3, k]
+            kij[j] = a0
+            kij[j + 1] = a1
+            kij[j + 2] = a2
+            kij[j + 3] = a3
+            j += 4
+        while j < n:
+            s = 0.0
             for k in range(j, n):
-                kij += T[i, k] * T[j, k]
-            w = kij - alpha[i] * alpha[j]
+                s += T[i, k] * T[j, k]
+            kij[j] = s
+            j += 1
+        for j in range(i, n):
+            w = kij[j] - alpha[i] * alpha[j]
             c = 1.0 if i == j else 2.0
             g[0] += c * 0.5 * w * Kf[i, j] * D2[i, j] / ell2
             g[1] += c * w * Kf[i, j]
