@@ -263,12 +263,16 @@ class EstimatorStream:
         self._needs_vx = self._uses_u and est.settings.speed == "log"
         self._lo, self._hi = est.lo_, est.hi_
         self.selector = StreamSelector(est.selector_)
-        self._nw_fast = None  # the arguments of the one-call NW step (nw_tree_step)
+        self._nw_fast = None  # the arguments of the one-call NW step (nw_tree_step) around the query's guess
         if est.method == "nw":
             tree = est.selector_.rotated()
-            self._nw_fast = (np.ascontiguousarray(self._lo, dtype=float), np.ascontiguousarray(self._hi, dtype=float),
-                             est.selector_.lo, est.selector_.scale, tree.arrays, est.y_, int(est.selection.k_min),
-                             int(est.selection.k_max))
+            self._nw_fast = ((np.ascontiguousarray(self._lo, dtype=float), np.ascontiguousarray(self._hi, dtype=float),
+                              est.selector_.lo, est.selector_.scale, tree.arrays, est.y_, int(est.selection.k_min),
+                              int(est.selection.k_max)),
+                             (est.nw.bandwidth_rule == "median", float(est.nw.bandwidth_factor)))
+        self._k = int(est.selection.k_min if est.method == "nw" else est.gpr.n_neighbours)  # for the next guess
+        self._count_above = int(est.selection.k_max) if est.selection.exact_count else None
+        self._y_lo, self._y_hi = est.y_range_
         self._guard = est.settings.guard != "none"
         self._nw_feedback = est.settings.guard == "nw_feedback" and est.method == "gpr"
         self._gpr_fast = None  # the arguments of the one-call GPR step (gpr_tree_step) around the query's guess
@@ -343,31 +347,29 @@ class EstimatorStream:
         return result
 
     def _estimate(self, x: np.ndarray, t: float) -> StepResult:
-        est = self.est
         fast = self._nw_fast
+        stream = self.selector
         if fast is not None:  # NW: selection, bandwidth and kernel mean in one numba call
-            stream = self.selector
-            value, n_ell, n_used, extrapolating, dcap2, finite = nw_tree_step(
-                x, *fast, stream.next_guess(), est.nw.bandwidth_rule == "median", float(est.nw.bandwidth_factor))
+            head, tail = fast
+            value, n_ell, n_used, extrapolating, dcap2, finite = nw_tree_step(x, *head, stream.next_guess(), *tail)
             stream.queries += 1
             if not finite:
                 raise ValueError("selection: the query point must be finite")
-            stream.record(n_ell, dcap2, est.selection.k_min)
-            if est.selection.exact_count and n_ell > est.selection.k_max:
-                n_ell = est.selector_.count(est.selector_.scaled(x))
+            stream.record(n_ell, dcap2, self._k)
+            if self._count_above is not None and n_ell > self._count_above:
+                n_ell = self.est.selector_.count(self.est.selector_.scaled(x))
             if not math.isfinite(value):
                 raise FloatingPointError("non-finite estimate")
             return StepResult(t, value, math.nan, math.nan, n_ell, n_used, True, extrapolating)
-        stream = self.selector
         head, tail = self._gpr_fast  # GPR: selection, fit, NW feedback and interval in one numba call
         value, var, feedback, n_ell, n_used, dcap2, extrapolating, finite, factored = gpr_tree_step(
             x, *head, stream.next_guess(), *tail)
         stream.queries += 1
         if not finite:
             raise ValueError("selection: the query point must be finite")
-        stream.record(n_ell, dcap2, est.gpr.n_neighbours)
-        if est.selection.exact_count and n_ell > est.selection.k_max:
-            n_ell = est.selector_.count(est.selector_.scaled(x))
+        stream.record(n_ell, dcap2, self._k)
+        if self._count_above is not None and n_ell > self._count_above:
+            n_ell = self.est.selector_.count(self.est.selector_.scaled(x))
         self._feedback = feedback
         half = Z95 * math.sqrt(var)
         if not math.isfinite(value):
@@ -385,9 +387,13 @@ class EstimatorStream:
             return
         if self._nw_feedback:
             value = self._feedback
-        lo, hi = self.est.y_range_
-        v = min(max(value, lo), hi)
-        self._fed = min(max(v, self._fed - self._max_delta), self._fed + self._max_delta)
+        # min(max(value, lo), hi), then the same with the rate limits: Python's min and max written out
+        lo, hi = self._y_lo, self._y_hi
+        v = lo if lo > value else value
+        v = hi if hi < v else v
+        lo, hi = self._fed - self._max_delta, self._fed + self._max_delta
+        v = lo if lo > v else v
+        self._fed = hi if hi < v else v
 
 
 def write_settings(estimator: KernelEstimator, path: str | Path) -> Path:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, fields
+from operator import itemgetter
 
 import numpy as np
 import pandas as pd
@@ -358,24 +359,28 @@ class FeatureStream:
     """Incremental twin of :func:`compute_features`: one sample in, one feature vector out.
 
     ``push`` takes the raw channels as floats and returns the features (shape (d,), store column order)
-    computed with the same operations as the batch path.
+    computed with the same operations as the batch path. The quantities' histories share one flat list
+    (newest first, each as deep as its largest lag + 1), from which the features are picked by one
+    ``itemgetter``.
     """
 
     def __init__(self, vehicle: VehicleConstants, feature_set: str | FeatureSet) -> None:
         self.vehicle = vehicle
         self.fs = get_feature_set(feature_set)
         self._w = [float(x) for x in rdot_weights(self.fs)]
-        self._plan = [split_lag(f) for f in self.fs.features]
-        self._quantities = sorted({q for q, _ in self._plan})
-        self._fns = [QUANTITIES[q].fn for q in self._quantities]
-        self._slots = [(self._quantities.index(q), lag) for q, lag in self._plan]
-        self._depths = [max(lag for q2, lag in self._plan if q2 == q) + 1 for q in self._quantities]
-        self._lagged = [i for i, depth in enumerate(self._depths) if depth > 1]
+        plan = [split_lag(f) for f in self.fs.features]
+        quantities = sorted({q for q, _ in plan})
+        self._fns = [QUANTITIES[q].fn for q in quantities]
+        depths = [max(lag for q2, lag in plan if q2 == q) + 1 for q in quantities]
+        self._offsets = [sum(depths[:i]) for i in range(len(quantities))]
+        self._size = sum(depths)
+        self._runs = [(o, o + depth) for o, depth in zip(self._offsets, depths) if depth > 1]
+        self._pick = itemgetter(*[self._offsets[quantities.index(q)] + lag for q, lag in plan])
+        self._one = len(plan) == 1
         self.reset()
 
     def reset(self) -> None:
-        # per quantity (sorted names), newest first, as deep as its largest lag + 1
-        self._hist: list[list[float]] = []
+        self._hist: list[float] = []
         self._r_hist: list[float] = []
 
     def push(self, swa, omega_fl, omega_fr, omega_rl, omega_rr, ax, ay, r, u, prev) -> np.ndarray:
@@ -391,16 +396,18 @@ class FeatureStream:
              "ax": ax, "ay": ay, "r": r, "u": u, "prev": prev, "rdot": rdot}
         v, fs, hist = self.vehicle, self.fs, self._hist
         if not hist:
-            hist += [[float(fn(s, v, fs))] * depth for fn, depth in zip(self._fns, self._depths)]
+            hist += [0.0] * self._size
+            for fn, o in zip(self._fns, self._offsets):
+                hist[o] = float(fn(s, v, fs))
+            for a, b in self._runs:  # before the first sample: the first sample's values
+                hist[a + 1:b] = [hist[a]] * (b - a - 1)
         else:
-            for i, fn in enumerate(self._fns):
-                hist[i][0] = float(fn(s, v, fs))
-        out = np.array([hist[i][lag] for i, lag in self._slots])
-        for i in self._lagged:  # age the histories for the next sample
-            h = hist[i]
-            h.insert(0, h[0])
-            h.pop()
-        return out
+            for a, b in self._runs:  # age the histories by one sample
+                hist[a + 1:b] = hist[a:b - 1]
+            for fn, o in zip(self._fns, self._offsets):
+                hist[o] = float(fn(s, v, fs))
+        picked = self._pick(hist)
+        return np.array([picked] if self._one else picked)
 
 
 def store_columns(feature_sets) -> list[str]:
