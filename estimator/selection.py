@@ -17,7 +17,7 @@ included; the final 401 are radix sorted (:func:`_sort_pairs`). It is the one se
 remains only for the exact ellipsoid count (:meth:`~EllipsoidSelector.count`, ``exact_count``), the GPR
 density probe and :func:`auto_r0`. Stores are finite (the store refuses non-finite values).
 :func:`estimator.nw.nw_tree_step` runs a whole streaming NW estimate (scaling, this query, the kernel mean) in
-one numba call.
+one numba call, :func:`estimator.gpr.gpr_tree_step` a whole GPR estimate (the query, the fit, the interval).
 
 :class:`StreamSelector` is the streaming front of the same tree: it remembers the previous answer and
 passes a first search radius for the next query (:meth:`StreamSelector.next_guess`), which changes the speed
