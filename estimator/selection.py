@@ -485,8 +485,9 @@ def _sort_pairs(hd, hi, m):
         src_i, dst_i = dst_i, src_i
         passes += 1
     if passes % 2 == 1:
-        ka[:] = src_k
-        ia[:] = src_i
+        for j in range(m):  # loops, not slice copies or np.sort: their compiled machinery took 5 s of first compile
+            ka[j] = src_k[j]
+            ia[j] = src_i[j]
     j = 0
     while j < m - 1:
         if hd[j + 1] != hd[j]:
@@ -495,7 +496,13 @@ def _sort_pairs(hd, hi, m):
         e = j + 1
         while e < m and hd[e] == hd[j]:
             e += 1
-        ia[j:e] = np.sort(ia[j:e])
+        for a in range(j + 1, e):  # the run's indices ascending (insertion sort: runs are a few points)
+            v = ia[a]
+            b = a - 1
+            while b >= j and ia[b] > v:
+                ia[b + 1] = ia[b]
+                b -= 1
+            ia[b + 1] = v
         j = e
 
 
