@@ -370,12 +370,22 @@ def _minimise(D2s: np.ndarray, ys: np.ndarray, p0: np.ndarray, lo: np.ndarray, h
         if sy > 1e-12:
             rho = 1.0 / sy
             I = np.eye(3)
-            B = (I - rho * np.outer(s, yk)) @ B @ (I - rho * np.outer(yk, s)) + rho * np.outer(s, s)
+            B = (I - rho * _outer(s, yk)) @ B @ (I - rho * _outer(yk, s)) + rho * _outer(s, s)
         converged = abs(f - fq) < 1e-9 * (1.0 + abs(f)) or np.abs(s).max() < 1e-7
         p, f, g = q, fq, gq
         if converged or np.abs(g).max() < 1e-6:
             break
     return p
+
+
+@numba.njit(cache=True)
+def _outer(a, b):
+    """np.outer(a, b) for 1-d a, b (the same products; numba's np.outer took 2 s of the first compile)."""
+    out = np.empty((a.shape[0], b.shape[0]))
+    for i in range(a.shape[0]):
+        for j in range(b.shape[0]):
+            out[i, j] = a[i] * b[j]
+    return out
 
 
 @numba.njit(cache=True)
