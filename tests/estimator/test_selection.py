@@ -232,3 +232,16 @@ def test_rotated_tree_nodes_partition_their_points_and_boxes_hold_them(n, d, tie
         P = Zr[perm[start[k]:end[k]]]
         assert (P >= box[k, :d]).all() and (P <= box[k, dp:dp + d]).all()
     assert np.array_equal(blocks.transpose(0, 2, 1).reshape(-1, d)[:n], Z[perm])
+
+
+@pytest.mark.parametrize("n,levels", [(1, 0), (2, 0), (7, 2), (100, 0), (1000, 3), (1001, 1000)])
+def test_tree_build_quickselect_equals_the_sorted_value(n, levels):
+    """The tree build's cut value: the k-th smallest for every k, with runs of equal values (levels > 0)."""
+    from velheal.estimator.selection import _kth_smallest
+
+    rng = np.random.default_rng(n + levels)
+    vals = rng.integers(0, levels, n).astype(float) if levels else rng.normal(size=n)
+    scratch = np.empty(n)
+    ref = np.sort(vals)
+    for k in sorted({0, n // 3, n // 2, n - 1}):
+        assert _kth_smallest(vals, n, k, scratch) == ref[k]
