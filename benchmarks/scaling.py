@@ -240,14 +240,14 @@ def me(*args) -> list[str]:
     return [sys.executable, "-m", "benchmarks.scaling", "--child", *map(str, args)]
 
 
-def fits(last: dict | None, last_n: float, n: float) -> bool:
-    """Whether a run of size n fits in memory, extrapolating the last peak linearly."""
+def fits(last: dict | None, last_n: float, n: float, share: float = MEMORY_HEADROOM) -> bool:
+    """Whether a run of size n fits in ``share`` of the available memory, extrapolating the last peak linearly."""
     if last is None:
         return True
     import psutil
 
     need = max(last["tree_peak_mb"], last["maxrss_mb"]) * n / last_n
-    return need < MEMORY_HEADROOM * psutil.virtual_memory().available / 2**20
+    return need < share * psutil.virtual_memory().available / 2**20
 
 
 def run_estimate(base: str, sizes, log) -> list[dict]:
@@ -259,10 +259,11 @@ def run_estimate(base: str, sizes, log) -> list[dict]:
     return rows
 
 
-def run_data(kind: str, base: str, sizes, work: Path, add: Path | None, log, budget_s: float) -> list[dict]:
+def run_data(kind: str, base: str, sizes, work: Path, add: Path | None, log, budget_s: float,
+             memory_share: float = MEMORY_HEADROOM) -> list[dict]:
     rows, last, last_n = [], None, None
     for n in sizes:
-        if not fits(last, last_n, n):
+        if not fits(last, last_n, n, memory_share):
             rows.append({"rows": n, "skipped": "the extrapolated peak memory does not fit"})
             log(f"{kind} {n}: skipped (memory)")
             break
@@ -463,13 +464,20 @@ def main(argv: list[str] | None = None) -> None:
                     help="skip a sweep size whose wall time, extrapolated from the last, exceeds this")
     ap.add_argument("--data-budget-s", type=float, default=900.0,
                     help="skip a reduce/heal size whose time, extrapolated linearly from the last, exceeds this")
+    ap.add_argument("--data-sizes", help="comma-separated row counts for the reduce and heal parts (default: "
+                    "10^5, 3*10^5, 10^6, 3*10^6, 10^7; --quick: its small sizes)")
+    ap.add_argument("--memory-share", type=float, default=MEMORY_HEADROOM,
+                    help="skip a reduce/heal size whose peak memory, extrapolated linearly from the last, exceeds "
+                         "this share of the available memory")
     ap.add_argument("--out", default=str(RESULTS / "scaling"), help="results stem (.md, .json)")
     args = ap.parse_args(argv)
     parts = [p for p in args.parts.split(",") if p]
     unknown = set(parts) - set(PARTS)
     if unknown:
         ap.error(f"unknown part(s) {', '.join(sorted(unknown))}")
-    sizes = QUICK if args.quick else FULL
+    sizes = dict(QUICK if args.quick else FULL)
+    if args.data_sizes:
+        sizes["reduce"] = sizes["heal"] = tuple(int(float(v)) for v in args.data_sizes.split(",") if v)
     with tempfile.TemporaryDirectory(dir=args.work) as tmp:
         work = Path(tmp)
         base = args.store
@@ -501,11 +509,13 @@ def main(argv: list[str] | None = None) -> None:
             res["sweep"], _ = run_sweeps(sizes["sweep"], work, log, args.sweep_budget_s)
             save()
         if "reduce" in parts:
-            res["reduce"] = run_data("reduce", base, sizes["reduce"], work, None, log, args.data_budget_s)
+            res["reduce"] = run_data("reduce", base, sizes["reduce"], work, None, log, args.data_budget_s,
+                                     args.memory_share)
             save()
         if "heal" in parts:
             add = regen_addition(work)
-            res["heal"] = run_data("heal", base, sizes["heal"], work, add, log, args.data_budget_s)
+            res["heal"] = run_data("heal", base, sizes["heal"], work, add, log, args.data_budget_s,
+                                   args.memory_share)
             save()
         print(report(res))
 

@@ -43,7 +43,7 @@ def pearson(X: np.ndarray, y: np.ndarray) -> np.ndarray:
     xc = X - X.mean(axis=0)
     yc = y - y.mean()
     num = xc.T @ yc
-    den = np.sqrt((xc * xc).sum(axis=0)) * np.sqrt(yc @ yc)
+    den = np.sqrt(np.multiply(xc, xc, out=xc).sum(axis=0)) * np.sqrt(yc @ yc)  # squared in place: one (n, d) less
     with np.errstate(invalid="ignore", divide="ignore"):
         rho = np.where(den > 0, num / den, 0.0)
     return rho

@@ -76,9 +76,13 @@ class ReferenceStore:
         if len(table) == 0:
             raise StoreError(self.name, "is empty (0 rows)")
         numeric = [*self.columns, *TARGETS]
-        values = table[numeric].to_numpy(dtype=float)
-        if not np.all(np.isfinite(values)):
-            bad = [c for c, ok in zip(numeric, np.isfinite(values).all(axis=0)) if not ok]
+        # column by column (no copied sub-frame, no (n, d) boolean array); F order, as DataFrame.to_numpy gives
+        values = np.empty((len(table), len(numeric)), dtype=float, order="F")
+        for i, c in enumerate(numeric):
+            values[:, i] = table[c].to_numpy(dtype=float)
+        finite = [bool(np.isfinite(values[:, i]).all()) for i in range(len(numeric))]
+        if not all(finite):
+            bad = [c for c, ok in zip(numeric, finite) if not ok]
             raise StoreError(self.name, f"non-finite values in column(s) {', '.join(bad)}")
         bad_sources = set(table["source"].unique()) - set(SOURCES)
         if bad_sources:
@@ -284,6 +288,11 @@ class ReferenceStore:
             table = pd.concat([pd.read_parquet(path / f, engine="pyarrow") for f in files], ignore_index=True)
         except Exception as e:  # pyarrow raises several types for damaged files
             raise StoreError(path, f"corrupt Parquet data: {e}") from None
+        # Arrow's allocator keeps the pages of the read (about as large as the table again) for reuse; hand them
+        # back, so that they do not add to every later allocation's peak
+        import pyarrow as pa
+
+        pa.default_memory_pool().release_unused()
         try:
             sets = [FeatureSet.from_dict(d) for d in manifest["feature_sets"].values()]
         except (KeyError, TypeError, ValueError) as e:

@@ -32,7 +32,7 @@ from .consistency import CheckSettings, check_additions
 from .constants import vehicle_constants
 from .executor import process_pool, start_workers
 from .library import LibrarySpec, library_runs
-from .reduction import ReductionSettings, reduce
+from .reduction import ReductionSettings, normalise, reduce
 
 HEAL_MODES = ("separate", "thesis")
 BATCH = 8  # vehicles simulated at once per worker (slots of a refilling batch)
@@ -115,15 +115,16 @@ def reduction_columns(store_like: ReferenceStore | pd.DataFrame) -> list[str]:
 
 
 def reduce_rows(rows: pd.DataFrame, settings: ReductionSettings) -> pd.DataFrame:
-    """K-means reduction (thesis 3.5.1) of store rows in their min–max normalised feature and target space."""
+    """K-means reduction (thesis 3.5.1) of store rows in their min–max normalised feature and target space.
+
+    Memory: the rows, one (n, d) float64 array of the normalised columns (reduced in place, freed before the
+    kept rows are copied out) and the kept rows."""
     if len(rows) == 0:
         return rows
-    cols = reduction_columns(rows)
-    X = rows[cols].to_numpy(dtype=float)
-    lo, hi = X.min(axis=0), X.max(axis=0)
-    span = np.where(hi > lo, hi - lo, 1.0)
-    keep = reduce((X - lo) / span, settings)
-    return rows.iloc[np.sort(keep)].reset_index(drop=True)
+    x, _ = normalise(rows, reduction_columns(rows))
+    keep = reduce(x, settings, overwrite_x=True)
+    del x
+    return rows.iloc[keep].reset_index(drop=True)
 
 
 @dataclass(frozen=True)
@@ -302,12 +303,16 @@ def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate"
     if check_logs and mode != "separate":
         raise ValueError("the kinematic check (check logs) needs heal mode 'separate'")
     base = ReferenceStore.load(reference)
+    base_input = {"path": str(reference), "sha256": base.manifest.get("content", {}), "rows": len(base),
+                  "role": "reference"}
     added, inputs = addition_rows(add, sensor_noise, seed, trust_log=trust_log)
     base_rows = base.table
     rows_before = int(base.manifest.get("rows_before_reduction", len(base_rows))) + len(added)
     read = _by_source(added)
     if mode == "thesis":
-        merged = reduce_rows(pd.concat([base_rows, added], ignore_index=True), reduction)
+        merged = pd.concat([base_rows, added], ignore_index=True)
+        del base, base_rows  # the base store's table and values are not needed once merged (memory at 10^7 rows)
+        merged = reduce_rows(merged, reduction)
         kept_all = merged[merged["source"] != "original"]
         report = AdmissionReport(read, _minus(read, _by_source(kept_all)), {}, {}, _by_source(kept_all),
                                  float("nan"), {"rule": "thesis merge"})
@@ -322,14 +327,13 @@ def heal(reference: Path, add: Sequence[Path], out: Path, mode: str = "separate"
             kept = capped[checked.kept].reset_index(drop=True)
             check_record = {"logs": [t.name for t in check_logs], **check.as_dict(), **checked.as_dict()}
         merged = pd.concat([base_rows, kept], ignore_index=True)
+        del base, base_rows
         report = AdmissionReport(read, _minus(read, _by_source(reduced)), _minus(_by_source(reduced),
                                  _by_source(sparse)), _minus(_by_source(sparse), _by_source(capped)),
                                  _by_source(kept), verdict.threshold, admission.as_dict(),
                                  _minus(_by_source(capped), _by_source(kept)) if check_logs else {}, check_record)
     if reduce_again:
         merged = reduce_rows(merged, reduction)
-    base_input = {"path": str(reference), "sha256": base.manifest.get("content", {}), "rows": len(base_rows),
-                  "role": "reference"}
     store = ReferenceStore.from_rows(merged, rows_before=rows_before,
                                      inputs=[base_input, *inputs,
                                              {"heal_mode": mode, "reduce_again": bool(reduce_again),
