@@ -404,8 +404,20 @@ def _linear(ax, xs, ys) -> None:
 def figure(res: dict, path: Path) -> None:
     from velheal.plotting import plt, save_figure
 
-    fig, axes = plt.subplots(2, 2, figsize=(10, 8))
-    ax = axes[0, 0]
+    present = [bool(res.get("estimate")), bool(res.get("reduce") or res.get("heal")), bool(res.get("sweep")),
+               bool(res.get("hour"))]  # a panel for each part that ran
+    if not any(present):
+        return
+    shape = (2, 2) if sum(present) > 2 else (1, sum(present))
+    fig, grid = plt.subplots(*shape, figsize=(5 * shape[1], 4 * shape[0]), squeeze=False)
+    free = iter(grid.ravel())
+    axes = {i: next(free) for i, on in enumerate(present) if on}
+    for rest in free:
+        rest.set_visible(False)
+    dummy = plt.figure()  # draws the parts that did not run, never saved
+    for i in range(4):
+        axes.setdefault(i, dummy.add_subplot())
+    ax = axes[0]
     est = res.get("estimate", [])
     for key, label in (("nw_ms", "NW"), ("gpr_fast_ms", "GPR fast"), ("gpr_ms", "GPR per estimate")):
         pts = [(r["rows"], r[key]) for r in est if key in r]
@@ -413,7 +425,7 @@ def figure(res: dict, path: Path) -> None:
             ax.loglog(*zip(*pts), "o-", label=label)
     ax.set(xlabel="store rows", ylabel="ms per sample", title="estimate vs store size")
     ax.legend()
-    ax = axes[0, 1]
+    ax = axes[1]
     for kind, key, label in (("reduce", "reduce_s", "reduction"), ("heal", "heal_s", "heal")):
         pts = [(r["rows"], r[key]) for r in res.get(kind, []) if key in r]
         mem = [(r["rows"], r["tree_peak_mb"] / 1024) for r in res.get(kind, []) if key in r]
@@ -423,7 +435,7 @@ def figure(res: dict, path: Path) -> None:
             _linear(ax, *zip(*pts))
     ax.set(xlabel="rows", title="reduction, heal: time s, peak GB (dotted: linear)")
     ax.legend()
-    ax = axes[1, 0]
+    ax = axes[2]
     for dask in (False, True):
         pts = [(r["runs"], r["sweep_s"]) for r in res.get("sweep", []) if r.get("dask") == dask and "runs" in r]
         if pts:
@@ -431,7 +443,7 @@ def figure(res: dict, path: Path) -> None:
             _linear(ax, *zip(*pts))
     ax.set(xlabel="runs", ylabel="wall s", title="sweep (dotted: linear)")
     ax.legend()
-    ax = axes[1, 1]
+    ax = axes[3]
     for method in ("nw", "gpr"):
         rows = [r for r in res.get("hour", []) if r["method"] == method]
         if rows:
@@ -441,6 +453,7 @@ def figure(res: dict, path: Path) -> None:
             _linear(ax, [r["samples"] for r in rows], [r["wall_s"] for r in rows])
     ax.set(xlabel="log samples (144 000 = 1 hour)", title="velheal estimate of a long log (dotted: linear)")
     ax.legend()
+    plt.close(dummy)
     fig.tight_layout()
     save_figure(fig, path)
 

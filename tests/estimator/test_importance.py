@@ -30,3 +30,15 @@ def test_abs_variant_sees_sign_symmetric_dependence():
 def test_bar_chart_is_written(tmp_path):
     plot_importances(["a", "b"], [0.3, 0.7], title="t", path=tmp_path / "f.png")
     assert (tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_pearson_is_numpys_correlation_on_a_random_set():
+    from velheal.estimator.importance import pearson
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(500, 4)) @ rng.normal(size=(4, 4))
+    y = X @ rng.normal(size=4) + rng.normal(size=500)
+    X_before = X.copy()
+    expected = [np.corrcoef(X[:, j], y)[0, 1] for j in range(4)]
+    np.testing.assert_allclose(pearson(X, y), expected, rtol=1e-12)
+    np.testing.assert_array_equal(X, X_before)  # the caller's X is not squared in place

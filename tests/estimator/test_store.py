@@ -171,3 +171,14 @@ def test_files_pyarrow_skips_are_not_data(store, tmp_path):
     (path / ".DS_Store").write_bytes(b"\0")
     (path / "_notes.txt").write_text("hand-written notes")
     assert len(ReferenceStore.load(path)) == len(store)
+
+
+def test_column_wise_values_are_the_tables_columns_and_a_bad_one_is_named(store):
+    for fs in store.feature_sets.values():
+        np.testing.assert_array_equal(store.X(fs), store.table[list(fs.columns)].to_numpy(dtype=float))
+    np.testing.assert_array_equal(store.y("vy"), store.table["vy"].to_numpy())
+    table = store.table.copy()
+    col = store.columns[3]
+    table.loc[5, col] = np.nan
+    with pytest.raises(StoreError, match=f"non-finite values in column\\(s\\) {col}$"):
+        ReferenceStore.from_rows(table, list(store.feature_sets.values()))
