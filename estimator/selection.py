@@ -244,9 +244,9 @@ def _build_tree(Zr, leaf, dp):
     store is made of; against the widest axis cut at the median it visits fewer leaves: 1.5x faster); identical
     points split anyway, so a leaf is never more than one block. Returns perm (store index of each tree
     position), child (first child of a node, -1 for a leaf; the second follows it), start, end (the node's
-    positions) and box (its min over ``[:d]``, max over ``[dp:dp + d]``). Compiled, on a copy of the points kept
-    in tree order: the same loop in numpy cost 1.1 s on the 113 892-row base store, paid by every process that
-    estimates on it."""
+    positions) and box (its min over ``[:d]``, max over ``[dp:dp + d]``). Compiled, on one copy of the points
+    kept in tree order (the memory the numpy loop's root node took): that loop cost 1.1 s on the 113 892-row base
+    store, paid by every process that estimates on it."""
     n, d = Zr.shape
     cap = 2 * (n // leaf + 1) + 1
     perm = np.arange(n, dtype=np.int64)
@@ -261,7 +261,6 @@ def _build_tree(Zr, leaf, dp):
     var = np.empty(d)
     vals = np.empty(n)
     scratch = np.empty(n)
-    tmp_p = np.empty((n, d))
     tmp_i = np.empty(n, dtype=np.int64)
     while q < m:
         s0, e0 = start[q], end[q]
@@ -321,12 +320,11 @@ def _build_tree(Zr, leaf, dp):
                         j = right
                         right += 1
                     tmp_i[j] = perm[s0 + i]
+                for i in range(size):  # P's rows gathered again in the new order (no second (n, d) array)
+                    r = tmp_i[i]
+                    perm[s0 + i] = r
                     for a in range(d):
-                        tmp_p[j, a] = P[s0 + i, a]
-                for i in range(size):
-                    perm[s0 + i] = tmp_i[i]
-                    for a in range(d):
-                        P[s0 + i, a] = tmp_p[i, a]
+                        P[s0 + i, a] = Zr[r, a]
             else:
                 mid = leaf * -(-blocks // 2)
             child[q] = m
