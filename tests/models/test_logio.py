@@ -242,7 +242,8 @@ def test_a_trusted_log_is_accepted_with_a_warning(tmp_path):
     from velheal.models.logio import PlausibilityWarning
 
     path = _copy_shipped(tmp_path, lambda f: f.assign(vx=3.6 * f.vx, vy=3.6 * f.vy))
-    with pytest.warns(PlausibilityWarning, match="vx is 3.6 times the wheel speed"):
+    with pytest.warns(PlausibilityWarning, match="vx is 3.6 times the wheel speed"), \
+            pytest.warns(PlausibilityWarning, match="ay is 0.288 times vx"):  # vx*yaw_rate grows with vx
         test = read_log(path, require=("t", "swa"), trust_log=True)
     assert len(test.frame) == len(pd.read_parquet(path))
 
