@@ -147,36 +147,56 @@ def worst_point_distribution(test, estimation, estimator, store, vehicle: Vehicl
     d = len(names)
     cols = 6
     rows_ = math.ceil(d / cols)
-    # inches: title 0.45, box plot 2.4, its rotated labels 0.8, then per row of histograms 1.2 + 0.55 of titles
-    # and ticks, bottom 0.35 (fixed margins: tight_layout cost more than the drawing)
+    # inches: title 0.45, box plot 2.4, its rotated labels 0.8, then 1.75 per row of histograms (fixed margins:
+    # tight_layout cost more than the drawing)
     width, height = 12.0, 4.0 + 1.75 * rows_
     fig = plt.figure(figsize=(width, height))
     box_top = 1 - 0.45 / height
     box_bottom = box_top - 2.4 / height
-    ax = fig.add_axes((0.7 / width, box_bottom, 1 - 0.9 / width, box_top - box_bottom))
+    ax = fig.add_axes((0.85 / width, box_bottom, 1 - 1.05 / width, box_top - box_bottom))
     ax.boxplot([Xn[:, j] for j in range(d)], tick_labels=names, showfliers=True)
     ax.plot(range(1, d + 1), xn, "r*", ms=10, label="test point")
     ax.set_ylabel("normalised value")
     ax.tick_params(axis="x", rotation=60, labelsize=7)
     ax.legend(fontsize=8)
     ax.set_title(f"{len(idx)} reference points at t = {frame['t'].iloc[k]:.2f} s, |error| = {err[k]:.3f} m/s")
-    col_w = (width - 0.8 - 0.45 * (cols - 1)) / cols
-    for j in range(d):
-        row, col = divmod(j, cols)
-        top = box_bottom - (0.8 + 0.3 + 1.75 * row) / height
-        a = fig.add_axes(((0.6 + col * (col_w + 0.45)) / width, top - 1.2 / height, col_w / width, 1.2 / height))
-        col = Xn[:, j]
-        lo_j, hi_j = float(col.min()), float(col.max())
-        if hi_j - lo_j < 1e-6:  # (nearly) constant over the selection: one bar around the value
-            lo_j, hi_j = lo_j - 1e-3, hi_j + 1e-3
-        counts, edges = np.histogram(col, bins=10, range=(lo_j, hi_j))  # 10 equal sub-intervals (Figure 6.4)
-        a.stairs(counts, edges, fill=True, color="tab:blue")  # one patch, not ten bars: the figure is drawn often
-        a.axvline(xn[j], color="r")
-        a.set_title(names[j], fontsize=7)
-        a.tick_params(labelsize=6)
-        a.xaxis.set_major_locator(MaxNLocator(4))
-        a.yaxis.set_major_locator(MaxNLocator(4, integer=True))
+    hx = fig.add_axes((0.3 / width, 0.2 / height, 1 - 0.5 / width, box_bottom - 1.0 / height))
+    _histogram_cells(hx, Xn, xn, names, cols)
     return save_figure(fig, path)
+
+
+def _histogram_cells(ax, Xn: np.ndarray, xn: np.ndarray, names: Sequence[str], cols: int) -> None:
+    """Figure 6.4's histograms as small multiples in one axes: per feature a cell with its 10 equal bins over the
+    selection's range (Xn, shape (n, d)), the test point xn (shape (d,)) as a red line (an arrow at the edge
+    and its value where it lies outside that range), the range and the largest count written beside it. One axes instead of one per feature: the ticks and axes of 18 panels were
+    0.5 of the figure's 0.75 s, and compare draws one per job and log."""
+    cell_w, cell_h, gap_x, gap_y = 1.0, 0.62, 0.22, 0.38
+    for j, name in enumerate(names):
+        row, col = divmod(j, cols)
+        x0, y0 = col * (cell_w + gap_x), -row * (cell_h + gap_y)
+        values = Xn[:, j]
+        lo, hi = float(values.min()), float(values.max())
+        if hi - lo < 1e-6:  # (nearly) constant over the selection: one bar around the value
+            lo, hi = lo - 1e-3, hi + 1e-3
+        counts, edges = np.histogram(values, bins=10, range=(lo, hi))  # 10 equal sub-intervals (Figure 6.4)
+        ax.stairs(y0 + cell_h * counts / max(int(counts.max()), 1), x0 + cell_w * (edges - lo) / (hi - lo),
+                  baseline=y0, fill=True, color="tab:blue", lw=0)
+        ax.plot([x0, x0 + cell_w], [y0, y0], color="0.4", lw=0.6)
+        v = float(xn[j])
+        if lo <= v <= hi:
+            x_test = x0 + cell_w * (v - lo) / (hi - lo)
+            ax.plot([x_test, x_test], [y0, y0 + cell_h], color="r", lw=1.2)
+        else:  # outside the selection's range: an arrow at the edge it lies beyond, and its value
+            right = v > hi
+            ax.plot(x0 + cell_w if right else x0, y0 + 0.5 * cell_h, ">" if right else "<", color="r", ms=6)
+            ax.text(x0 + 0.5 * cell_w, y0 - 0.04, f"test {v:.3g}", color="r", fontsize=6, va="top", ha="center")
+        ax.text(x0, y0 + cell_h + 0.05, f"{name}  (max {int(counts.max())})", fontsize=7, va="bottom")
+        ax.text(x0, y0 - 0.04, f"{lo:.4g}", fontsize=6, va="top", ha="left")
+        ax.text(x0 + cell_w, y0 - 0.04, f"{hi:.4g}", fontsize=6, va="top", ha="right")
+    rows = -(-len(names) // cols)
+    ax.set_xlim(-0.02, cols * (cell_w + gap_x) - gap_x + 0.02)
+    ax.set_ylim(-(rows - 1) * (cell_h + gap_y) - 0.2, cell_h + 0.25)
+    ax.set_axis_off()
 
 
 def plot_importances(names: Sequence[str], scores: np.ndarray, *, title: str = "", ylabel: str = "|rho|",

@@ -77,6 +77,11 @@ def test_worst_point_distribution_stays_inside_the_figure_and_apart(store, held_
     worst_point_distribution(SimpleNamespace(frame=df), SimpleNamespace(frame=frame, target="vy"), est, store, v,
                              tmp_path / "w.png")
     fig = drawn[-1]
-    assert len(fig.axes) == 1 + len(est.feature_set.columns)  # the box plot and one histogram per feature
+    names = list(est.feature_set.columns)
+    assert len(fig.axes) == 2  # the box plot, and the histograms' cells in one axes
+    hist = [p for p in fig.axes[1].patches if type(p).__name__ == "StepPatch"]
+    assert len(hist) == len(names)  # one histogram per feature
+    texts = " ".join(t.get_text() for t in fig.axes[1].texts)
+    assert all(f"{n}  (max " in texts for n in names)
     _assert_clear_layout(fig)
     assert np.isfinite([b.width for b in _boxes(fig)]).all()
