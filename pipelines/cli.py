@@ -199,16 +199,24 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     if out.exists() and out.is_dir():
         raise UsageError(f"{out}: --out must be a file path, a folder is in the way")
     _outside_stores(out)
-    _not_an_input([out], [Path(args.log), *([Path(args.reference)] if args.reference else [])])
+    healed_paths = [Path(p) for p in args.healed or ()]
+    _not_an_input([out], [Path(args.log), *([Path(args.reference)] if args.reference else []), *healed_paths])
+    if healed_paths and (args.method not in ("nw", "gpr") or args.target != "vy"):
+        raise UsageError(f"--healed: healed stores are arbitrated for --method nw/gpr --target vy, not "
+                         f"--method {args.method} --target {args.target}")
     test = read_log(Path(args.log), require=ESTIMATION_COLUMNS, trust_log=args.trust_log)
     estimator = None
     if args.method != "kf":
         if not args.reference:
             raise UsageError(f"--method {args.method} needs --reference STORE")
         estimator = fitted_estimator(ReferenceStore.load(args.reference), args.target, args.method, args.config,
-                                     kernel=args.kernel)
+                                     kernel=args.kernel, healed=tuple(ReferenceStore.load(p) for p in healed_paths))
     est = run_estimation(test, args.target, args.method, estimator)
     write_estimate(out, est)
+    if healed_paths:
+        share = est.frame.attrs["store_share"]
+        print("samples estimated on each store (the base store unless a healed one follows the kinematics "
+              "better): " + ", ".join(f"{Path(name).name} {s:.1%}" for name, s in share.items()))
     label = f"fused ({args.kernel})" if args.method == "fused" else args.method
     if args.method == "fused":
         print(f"fused noise settings (fitted on simulator data): {est.frame.attrs['noise']}")
@@ -443,6 +451,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--method fused: the kernel estimator whose vy the filter takes (default nw)")
     e.add_argument("--config", choices=("default", "thesis"), default="default",
                    help="estimator configuration: ours (default) or the thesis's as published")
+    e.add_argument("--healed", action="append", metavar="STORE",
+                   help="healed store (repeat; --method nw/gpr, --target vy): --reference is the base store, and "
+                        "a sample takes a healed store's estimate only where that follows the IMU kinematics "
+                        "(vy' = ay - r vx, vx from the wheels; no truth read) clearly better than the base's")
     e.add_argument("--out", required=True, help="output Parquet file")
     e.add_argument("--trust-log", action="store_true",
                    help="accept logs whose channels disagree (vx vs wheel speeds, ay vs vx*r) with a warning")

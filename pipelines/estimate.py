@@ -17,6 +17,7 @@ import pandas as pd
 
 from velheal.atomic import replacing
 from velheal.estimator import KernelEstimator, ReferenceStore, evaluate
+from velheal.estimator.arbiter import ARBITER_COLUMNS, StoreArbiter
 from velheal.estimator.core import OUTPUT_COLUMNS
 from velheal.estimator.fused import FUSED_COLUMNS, FusedEstimator
 from velheal.healing.constants import vehicle_constants
@@ -40,16 +41,22 @@ class Estimation:
         return 1e3 * self.total_s / max(len(self.frame), 1)
 
 
-def fitted_estimator(store: ReferenceStore, target: str, method: str, config: str = "default", kernel: str = "nw"
-                     ) -> KernelEstimator | FusedEstimator:
-    """A fitted estimator for nw/gpr (``target``'s kernel) or fused (the vy ``kernel`` inside the filter)."""
+def fitted_estimator(store: ReferenceStore, target: str, method: str, config: str = "default", kernel: str = "nw",
+                     healed: tuple[ReferenceStore, ...] = ()) -> KernelEstimator | FusedEstimator | StoreArbiter:
+    """A fitted estimator for nw/gpr (``target``'s kernel) or fused (the vy ``kernel`` inside the filter).
+    ``healed`` stores (nw/gpr, vy): ``store`` is the base store, and the estimate is a healed store's only where it
+    follows the kinematics better (:class:`~velheal.estimator.arbiter.StoreArbiter`)."""
+    if healed:
+        if method not in KERNELS or target != "vy":
+            raise ValueError(f"healed stores are arbitrated for nw/gpr vy estimates, not {method} {target}")
+        return StoreArbiter(target, method, config).fit(store, list(healed))
     if method == "fused":
         return FusedEstimator(kernel, config).fit(store)
     return KernelEstimator(target, method, config).fit(store)
 
 
 def run_estimation(test: LoggedTest, target: str, method: str,
-                   estimator: KernelEstimator | FusedEstimator | None = None) -> Estimation:
+                   estimator: KernelEstimator | FusedEstimator | StoreArbiter | None = None) -> Estimation:
     """Estimate ``target`` on every sample of ``test`` with ``method`` (``estimator`` fitted for nw/gpr/fused)."""
     if target not in TARGETS:
         raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
@@ -96,7 +103,8 @@ def metrics_of(test: LoggedTest, estimation: Estimation) -> dict:
 
 def write_estimate(path: Path, estimation: Estimation) -> Path:
     """Atomic Parquet write of the contract's estimate file."""
-    cols = list(OUTPUT_COLUMNS) + [c for c in FUSED_COLUMNS if c in estimation.frame.columns]
+    extra = [c for c in (*FUSED_COLUMNS, *ARBITER_COLUMNS) if c not in OUTPUT_COLUMNS]
+    cols = list(OUTPUT_COLUMNS) + [c for c in dict.fromkeys(extra) if c in estimation.frame.columns]
     with replacing(path) as fh:
         estimation.frame[cols].to_parquet(fh, index=False)
     return path

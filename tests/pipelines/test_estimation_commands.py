@@ -243,3 +243,33 @@ def test_compare_in_parallel_processes_writes_what_one_process_writes(world, tmp
         assert a.attrs.get("failures") == b.attrs.get("failures")
     read = {w: pd.read_csv(tmp_path / f"w{w}" / "metrics.csv") for w in (1, 2)}
     pd.testing.assert_frame_equal(read[1].drop(columns=TIMED), read[2].drop(columns=TIMED))
+
+
+def test_estimate_with_healed_stores_tells_which_store_each_sample_used(world, tmp_path, capsys):
+    root, store, logs = world
+    base = ReferenceStore.load(store)
+    rows = base.table.copy()
+    rows["vy"] *= 2.5  # a "healed" store whose rows say false vy: never the better one for the kinematics
+    ReferenceStore.from_rows(rows).write(root / "false_healed")
+    out = tmp_path / "est.parquet"
+    args = ["estimate", str(logs[0]), "--reference", str(store), "--target", "vy", "--method", "nw",
+            "--out", str(out)]
+    assert main([*args, "--healed", str(root / "false_healed")]) == 0
+    assert "samples estimated on each store" in capsys.readouterr().out
+    f = pd.read_parquet(out)
+    assert {"store", "kinematic_ms_base", "kinematic_ms_chosen"} <= set(f.columns)
+    assert main(args[:-1] + [str(tmp_path / "base.parquet")]) == 0
+    alone = pd.read_parquet(tmp_path / "base.parquet")
+    truth = pd.read_parquet(logs[0])["vy"].to_numpy()
+    assert evaluate(truth, f)["rmse"] <= 1.01 * evaluate(truth, alone)["rmse"]
+
+
+@pytest.mark.parametrize(("method", "target"), [("kf", "vy"), ("fused", "vy"), ("nw", "vx")])
+def test_healed_stores_are_refused_where_there_is_no_kinematic_choice(world, tmp_path, capsys, method, target):
+    _, store, logs = world
+    out = tmp_path / "est.parquet"
+    code = main(["estimate", str(logs[0]), "--reference", str(store), "--healed", str(store), "--target", target,
+                 "--method", method, "--out", str(out)])
+    assert code == 2
+    assert "--healed" in capsys.readouterr().err
+    assert not out.exists()

@@ -1,0 +1,170 @@
+"""Healing that does no harm (issue 11): the base store's estimate unless a healed store's agrees better with the
+car's kinematics (``velheal.estimator.arbiter``). Settings chosen on development logs only, then reported on the
+shipped logs and the held-out CommonRoad logs with those settings.
+
+    python -m benchmarks.heal_arbiter --demo out/demo --dev DEV_LOGS_DIR --out benchmarks/results/heal_arbiter.md
+
+``--demo``: a ``velheal demo`` folder (its stores, and the held-back step steer in ``eval_logs``); ``--dev``: the
+logs of ``python -m tools.dev_logs DIR`` (other cars, maneuvers and frictions). Each candidate store's estimate is
+computed once per log and method (it does not depend on the choice); the settings grid applies the batch rule
+(``arbitrate``) to them; the reported table runs :class:`StoreArbiter` itself with every healed store at once,
+and checks that its choices equal the batch rule's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from velheal.estimator import KernelEstimator, ReferenceStore
+from velheal.estimator.arbiter import ArbiterSettings, StoreArbiter, arbitrate, kinematic_rate
+from velheal.healing.constants import vehicle_constants
+from velheal.models.logio import data_root, read_log
+
+HEALED = ("healed_regen", "healed_regen_thesis", "healed_manifold", "healed_calibrated", "healed_calibrated_regen")
+METHODS = ("nw", "gpr")
+SHIPPED = ("lat1_dlc_85kph_dry", "lat2_step_steer_70kph", "lat3_low_speed_step_steer_wet",
+           "lat4_harsh_steer_ice_lt20kph", "lat5_low_speed_harsh_steer_wet", "lat6_flick_80kph",
+           "lon1_wide_speed_range", "lon2_dlc_mu06", "lon3_accel_brake_steer_mu06")
+GRID = {"window_s": (0.5, 1.0), "tau_s": (2.0, 5.0, 10.0, 20.0), "ratio": (1.0, 0.8, 0.6, 0.5)}
+HARM = 1.10  # a row is harmed when its estimate is more than 10 % worse than the base store's
+
+
+def rmse(e: np.ndarray, truth: np.ndarray) -> float:
+    ok = np.isfinite(e) & np.isfinite(truth)
+    return float(np.sqrt(np.mean((e[ok] - truth[ok]) ** 2)))
+
+
+def candidates(tests, stores: dict[str, ReferenceStore]) -> dict:
+    """(log, method) -> (estimates (n, c), valid (n, c), rate (n,), truth (n,)), column 0 the base store."""
+    out = {}
+    for method in METHODS:
+        fitted = {name: KernelEstimator("vy", method).fit(s) for name, s in stores.items()}
+        for test in tests:
+            v = vehicle_constants(test.vehicle)
+            frames = [est.predict(test.frame, v) for est in fitted.values()]
+            out[(test.name, method)] = (np.column_stack([f["estimate"].to_numpy(float) for f in frames]),
+                                        np.column_stack([f["valid"].to_numpy(bool) for f in frames]),
+                                        kinematic_rate(test.frame, v.wheel_radius_m),
+                                        test.frame["vy"].to_numpy(float))
+        print(f"candidates: {method} done", flush=True)
+    return out
+
+
+def pair_rows(cands: dict, names: list[str], settings: ArbiterSettings) -> pd.DataFrame:
+    """Per log, method and healed store: base, healed and arbitrated (base against that store alone) RMSE."""
+    rows = []
+    for (log, method), (E, V, rate, truth) in cands.items():
+        for j, name in enumerate(names[1:], start=1):
+            chosen, _ = arbitrate(E[:, [0, j]], V[:, [0, j]], rate, settings)
+            arb = np.where(chosen == 1, E[:, j], E[:, 0])
+            rows.append({"log": log, "method": method, "store": name, "base": rmse(E[:, 0], truth),
+                         "healed": rmse(E[:, j], truth), "arbitrated": rmse(arb, truth),
+                         "healed_share": float(np.mean(chosen == 1))})
+    t = pd.DataFrame(rows)
+    t["best"] = t[["base", "healed"]].min(axis=1)
+    return t
+
+
+def objective(t: pd.DataFrame) -> tuple[int, float]:
+    """Rows harmed (arbitrated > 1.1 x base) first, then the mean log-ratio to the better of base and healed."""
+    return int((t["arbitrated"] > HARM * t["base"]).sum()), float(np.mean(np.log(t["arbitrated"] / t["best"])))
+
+
+def summary(t: pd.DataFrame) -> str:
+    harmed_h = int((t["healed"] > HARM * t["base"]).sum())
+    harmed_a = int((t["arbitrated"] > HARM * t["base"]).sum())
+    healed = t[t["healed"] <= 0.5 * t["base"]]
+    kept = healed["arbitrated"] / healed["base"]
+    return (f"rows more than 10 % worse than the base store: healed {harmed_h} of {len(t)}, arbitrated {harmed_a}; "
+            f"rows that healing at least halves ({len(healed)}): arbitrated / base median "
+            f"{kept.median():.2f}, worst {kept.max():.2f} (healed alone: median "
+            f"{(healed['healed'] / healed['base']).median():.2f})")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--demo", required=True, type=Path)
+    p.add_argument("--dev", required=True, type=Path)
+    p.add_argument("--out", required=True, type=Path)
+    args = p.parse_args(argv)
+    stores = {"base": ReferenceStore.load(args.demo / "stores" / "base")}
+    stores |= {n: ReferenceStore.load(args.demo / "stores" / n) for n in HEALED}
+    names = list(stores)
+    dev = [read_log(f) for f in sorted(args.dev.glob("dev_*_noisy.parquet"))]
+    from benchmarks.calibration import generated_logs
+
+    held_paths = [data_root() / "logs" / f"{n}_noisy.parquet" for n in SHIPPED]
+    held_paths += sorted((args.demo / "eval_logs").glob("*_after*s.parquet")) + generated_logs()
+    held = [read_log(f) for f in held_paths]
+    dev_c = candidates(dev, stores)
+    held_c = candidates(held, stores)
+
+    grid = []
+    for w, tau, ratio in itertools.product(*GRID.values()):
+        s = ArbiterSettings(window_s=w, tau_s=tau, ratio=ratio)
+        harmed, score = objective(pair_rows(dev_c, names, s))
+        grid.append({"window_s": w, "tau_s": tau, "ratio": ratio, "harmed": harmed, "mean_log_ratio": score})
+    grid = pd.DataFrame(grid).sort_values(["harmed", "mean_log_ratio"], kind="stable").reset_index(drop=True)
+    best = grid.iloc[0]
+    chosen = ArbiterSettings(window_s=float(best.window_s), tau_s=float(best.tau_s), ratio=float(best.ratio))
+    shipped = ArbiterSettings()
+    dev_t = pair_rows(dev_c, names, shipped)
+    held_t = pair_rows(held_c, names, shipped)
+
+    # the product path, every healed store at once, against the batch rule on the same candidates
+    all_rows, agree = [], True
+    for method in METHODS:
+        arbiter = StoreArbiter("vy", method, settings=shipped).fit(stores["base"], [stores[n] for n in HEALED])
+        for test in held:
+            out = arbiter.predict(test.frame, vehicle_constants(test.vehicle))
+            E, V, rate, truth = held_c[(test.name, method)]
+            batch, _ = arbitrate(E, V, rate, shipped)
+            agree &= bool(np.array_equal(batch, out["store"].to_numpy()))
+            share = np.bincount(out["store"].to_numpy(), minlength=len(names)) / len(out)
+            all_rows.append({"log": test.name, "method": method, "base": rmse(E[:, 0], truth),
+                             "best healed": min(rmse(E[:, j], truth) for j in range(1, len(names))),
+                             "worst healed": max(rmse(E[:, j], truth) for j in range(1, len(names))),
+                             "arbitrated": rmse(out["estimate"].to_numpy(float), truth),
+                             "base share": float(share[0]),
+                             "stores used": ", ".join(f"{names[j]} {share[j]:.2f}" for j in range(1, len(names))
+                                                      if share[j] > 0)})
+    all_t = pd.DataFrame(all_rows)
+
+    def md(t: pd.DataFrame) -> str:
+        cell = lambda v: f"{v:.4f}" if isinstance(v, float) else str(v)  # noqa: E731
+        return "\n".join(["| " + " | ".join(map(str, t.columns)) + " |", "|" + "---|" * len(t.columns)]
+                         + ["| " + " | ".join(cell(v) for v in row) + " |" for row in t.itertuples(index=False)])
+
+    lines = ["# Healing that does no harm: the kinematic arbiter (`velheal.estimator.arbiter`, issue 11)", "",
+             f"Made by `python -m benchmarks.heal_arbiter --demo {args.demo} --dev {args.dev}`. Stores: the demo's "
+             f"base and healed stores ({', '.join(HEALED)}). Candidates' vy estimates with the default NW and GPR "
+             "settings, each store alone; the arbiter outputs the base store's estimate unless a healed store's "
+             "running kinematic residual is below `ratio` x the base store's (v_x from the wheel speeds; no truth "
+             "read).", "",
+             "## Settings, chosen on the development logs only", "",
+             f"Development logs ({len(dev)}): {', '.join(t.name for t in dev)}. Objective: fewest (log, method, "
+             "healed store) rows more than 10 % worse than base, then the mean log of arbitrated / the better of "
+             "base and healed. Grid (best first):", "", md(grid.head(10)), "",
+             f"Best on the development logs: window_s {chosen.window_s:g}, tau_s {chosen.tau_s:g}, ratio "
+             f"{chosen.ratio:g}; shipped defaults: window_s {shipped.window_s:g}, tau_s {shipped.tau_s:g}, ratio "
+             f"{shipped.ratio:g}" + (" (the same)." if chosen == shipped else
+                                     " (differ: the defaults were not updated to this run's choice)."), "",
+             "Development logs, shipped settings: " + summary(dev_t), "",
+             "## Held out: the shipped logs, the demo's held-back step steer, the CommonRoad `ho_*` logs", "",
+             "Shipped settings, base against each healed store alone: " + summary(held_t), "",
+             md(held_t.drop(columns=["best"])), "",
+             "## Every healed store at once (`StoreArbiter`, the product path), held-out logs", "",
+             f"Its choices equal the batch rule's on every log: {agree}.", "", md(all_t), ""]
+    args.out.write_text("\n".join(lines))
+    print("\n".join(lines[-8:]))
+    return 0 if agree else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
