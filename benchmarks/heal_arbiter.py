@@ -71,6 +71,32 @@ def pair_rows(cands: dict, names: list[str], settings: ArbiterSettings) -> pd.Da
     return t
 
 
+def density_rows(tests, cands: dict, base: ReferenceStore, names: list[str], k: int = 20, q: float = 0.9,
+                 seed: int = 0) -> pd.DataFrame:
+    """Where the harm is: per log, the share of samples in a dense part of the base store (their k-th nearest base
+    row, in the base NW space's measured axes, nearer than the q-quantile of the base rows' own k-th nearest
+    distance, :mod:`velheal.healing.admission`), and per method and healed store the largest |healed - base| there
+    and the RMSE with the base estimate put back on those samples."""
+    from velheal.healing.admission import DensitySpace, kth_distance
+
+    space = DensitySpace.of(base, "vy")
+    probe = np.random.default_rng(seed).choice(len(space.Z), size=min(20000, len(space.Z)), replace=False)
+    threshold = float(np.quantile(kth_distance(space.tree, space.Z[np.sort(probe)], k, exclude_self=True), q))
+    rows = []
+    for test in tests:
+        r = ReferenceStore.rows_of(test.frame, vehicle_constants(test.vehicle), test=test.name)
+        dense = kth_distance(space.tree, space.scaled(r), k, exclude_self=False) <= threshold
+        for method in METHODS:
+            E, _, _, truth = cands[(test.name, method)]
+            for j, name in enumerate(names[1:], start=1):
+                diff = np.abs(E[dense, j] - E[dense, 0])
+                rows.append({"log": test.name, "method": method, "store": name, "dense share": float(dense.mean()),
+                             "max |healed - base| dense": float(diff.max()) if diff.size else math.nan,
+                             "healed": rmse(E[:, j], truth),
+                             "healed, base on dense": rmse(np.where(dense, E[:, 0], E[:, j]), truth)})
+    return pd.DataFrame(rows)
+
+
 def objective(t: pd.DataFrame) -> tuple[int, float]:
     """Rows harmed (arbitrated > 1.1 x base) first, then the mean log-ratio to the better of base and healed."""
     return int((t["arbitrated"] > HARM * t["base"]).sum()), float(np.mean(np.log(t["arbitrated"] / t["best"])))
@@ -135,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
                              "stores used": ", ".join(f"{names[j]} {share[j]:.2f}" for j in range(1, len(names))
                                                       if share[j] > 0)})
     all_t = pd.DataFrame(all_rows)
+    dens = density_rows(held, held_c, stores["base"], names)
+    moved = (dens["healed, base on dense"] - dens["healed"]).abs()
 
     def md(t: pd.DataFrame) -> str:
         cell = lambda v: f"{v:.4f}" if isinstance(v, float) else str(v)  # noqa: E731
@@ -159,6 +187,15 @@ def main(argv: list[str] | None = None) -> int:
              "## Held out: the shipped logs, the demo's held-back step steer, the CommonRoad `ho_*` logs", "",
              "Shipped settings, base against each healed store alone: " + summary(held_t), "",
              md(held_t.drop(columns=["best"])), "",
+             "## Where the harm is: dense and thin parts of the base store (held-out logs)", "",
+             "A sample is in a dense part when its 20th-nearest base row is nearer than the 90 % quantile of the "
+             "base rows' own 20th-nearest distance (the admission's density space). Putting the base estimate "
+             f"back on those samples moves a healed store's RMSE by at most {moved.max():.4f} m/s (median "
+             f"{moved.median():.5f}); the largest |healed - base| there is "
+             f"{dens['max |healed - base| dense'].max():.3f} m/s (median "
+             f"{dens['max |healed - base| dense'].median():.4f}). The harm and the gain of healing are both where "
+             "the base store is thin.", "",
+             md(dens), "",
              "## Every healed store at once (`StoreArbiter`, the product path), held-out logs", "",
              f"Its choices equal the batch rule's on every log: {agree}.", "", md(all_t), ""]
     args.out.write_text("\n".join(lines))

@@ -253,8 +253,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
             raise
         raise UsageError(str(exc)) from None
     kernels = list(dict.fromkeys(args.kernel or ["nw"]))
+    if args.arbitrate and (args.target != "vy" or len(inputs.stores) < 2 or not {"nw", "gpr"} & set(methods)):
+        raise UsageError("--arbitrate needs --target vy, --method nw or gpr and two or more --reference stores "
+                         "(the first the base store)")
     table = compare(inputs, methods, args.target, out, config=args.config, progress=not args.quiet, kernels=kernels,
-                    workers=args.workers)
+                    workers=args.workers, arbitrated=args.arbitrate)
     print(format_table(table))
     print(f"wrote {out / 'metrics.csv'}, {out / 'metrics.json'}, {out / 'report.html'}")
     return 0
@@ -467,6 +470,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--method fused: the kernel inside the filter (repeat for both; default nw)")
     c.add_argument("--target", choices=("vx", "vy"), required=True)
     c.add_argument("--config", choices=("default", "thesis"), default="default")
+    c.add_argument("--arbitrate", action="store_true",
+                   help="--target vy: the first --reference is the base store; each other store also gets an "
+                        "nw-arb / gpr-arb row, the base store's estimate unless that store's follows the IMU "
+                        "kinematics better (estimate --healed)")
     c.add_argument("--out", required=True, help="output folder: metrics.csv/json, figures/, report.html")
     c.add_argument("--quiet", action="store_true")
     c.add_argument("--workers", type=int, default=1,

@@ -29,7 +29,7 @@ from velheal.estimator.metrics import kinematic_residual_rms
 from velheal.healing.constants import vehicle_constants
 from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
 
-from .estimate import failure_summary, fitted_estimator, metrics_of, run_estimation, write_estimate
+from .estimate import Estimation, failure_summary, fitted_estimator, metrics_of, run_estimation, write_estimate
 
 METRIC_COLUMNS = ("log", "method", "reference", "target", "n_points", "total_s", "per_point_ms", "rmse", "r2",
                   "max_abs_err", "coverage", "beta_rmse_deg", "kernel", "setup_s", "kinematic_residual_mps",
@@ -159,6 +159,66 @@ def _store_ref(store: ReferenceStore | StoreHandle | None):
     return store
 
 
+def _written(test: LoggedTest, res: Estimation, path: Path, ref_name: str, kernel: str, setup_s: float
+             ) -> tuple[dict, str]:
+    """Write ``res`` as ``path`` and read it back (``res.frame`` becomes the file a user gets, whose numbers the
+    metrics are); returns the metrics row and the invalid-sample summary."""
+    write_estimate(path, res)
+    res.frame = pd.read_parquet(path)
+    m = metrics_of(test, res)
+    beta = kin = math.nan
+    if res.target == "vy":
+        vy, valid = res.frame["estimate"].to_numpy(float), res.frame["valid"].to_numpy(bool)
+        beta = _beta_rmse_deg(test, vy, valid)
+        f = test.frame  # vy-blind: how far the estimate is from the IMU's kinematics (no truth read)
+        kin = kinematic_residual_rms(np.where(valid, vy, np.nan), f["ay"], f["yaw_rate"], f["vx"])
+    row = {"log": test.name, "method": res.method, "reference": ref_name, "target": res.target,
+           "n_points": m["n_points"], "total_s": res.total_s, "per_point_ms": res.per_point_ms,
+           "rmse": m["rmse"], "r2": m["r2"], "max_abs_err": m["max_abs_err"],
+           "coverage": m["coverage"], "beta_rmse_deg": beta, "kernel": kernel,
+           "setup_s": setup_s, "kinematic_residual_mps": kin,
+           "model_weight_mean": (float(res.frame["model_weight"].mean()) if "model_weight" in res.frame
+                                 else math.nan)}
+    return row, failure_summary(res.frame)
+
+
+def _arbitrated(inputs: CompareInputs, jobs: list[tuple], results: list[dict], target: str, out: Path
+                ) -> list[dict]:
+    """For each nw/gpr method, the first store taken as the base and each other store as a healed one: the
+    arbiter's estimate (:func:`~velheal.estimator.arbiter.arbitrate`, the same choice as ``estimate --healed``)
+    from the two estimates already made, as one more job result (kernel ``arb``, reference the healed store)."""
+    from velheal.estimator.arbiter import ArbiterSettings, arbitrate, kinematic_rate
+
+    settings = ArbiterSettings()
+    base_name = inputs.stores[0][0]
+    frames = {(job[0], job[2], name): (fr, total) for job, r in zip(jobs, results) if not job[1]
+              for (name, _, fr), total in zip(r["frames"], r["totals"])}
+    extra = []
+    for method in dict.fromkeys(job[0] for job in jobs if job[0] in ("nw", "gpr")):
+        for healed_name, _ in inputs.stores[1:]:
+            rows, invalid, kept = [], [], []
+            for test in inputs.tests:
+                (fb, tb), (fh, th) = frames[(method, base_name, test.name)], frames[(method, healed_name, test.name)]
+                started = time.perf_counter()
+                chosen, ms = arbitrate(np.column_stack([fb["estimate"], fh["estimate"]]),
+                                       np.column_stack([fb["valid"], fh["valid"]]),
+                                       kinematic_rate(test.frame, vehicle_constants(test.vehicle).wheel_radius_m),
+                                       settings)
+                frame = fb.where(pd.Series(chosen == 0, index=fb.index), fh, axis=0).astype(fb.dtypes)
+                frame = frame.assign(store=chosen, kinematic_ms_base=ms[:, 0],
+                                     kinematic_ms_chosen=ms[np.arange(len(ms)), chosen])
+                res = Estimation(frame, tb + th + time.perf_counter() - started, method, target)
+                tag = f"{test.name}__{method}-arb__{healed_name}"
+                row, failures = _written(test, res, out / "estimates" / f"{tag}.parquet", healed_name, "arb",
+                                         math.nan)
+                if failures:
+                    invalid.append(f"{tag}: {failures}")
+                rows.append(row)
+                kept.append((test.name, f"{method}-arb / {healed_name}", res.frame))
+            extra.append({"rows": rows, "figures": [], "invalid": invalid, "frames": kept, "totals": []})
+    return extra
+
+
 def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, config: str) -> dict:
     """One estimator (``job`` from :func:`_jobs`, its store given or as a :func:`_store_ref`) on every test:
     estimate files, figures; returns the metric rows, figures, estimate frames and invalid-sample lines."""
@@ -177,25 +237,10 @@ def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, co
     for test in tests:
         res = run_estimation(test, target, method, est)
         tag = f"{test.name}__{label}__{ref_name if store is not None else 'none'}"
-        path = write_estimate(out / "estimates" / f"{tag}.parquet", res)
-        res.frame = pd.read_parquet(path)  # the metrics are those of the file a user gets
-        m = metrics_of(test, res)
-        failures = failure_summary(res.frame)
+        row, failures = _written(test, res, out / "estimates" / f"{tag}.parquet", ref_name, kernel, setup_s)
         if failures:
             invalid.append(f"{tag}: {failures}")
-        beta = kin = math.nan
-        if target == "vy":
-            vy, valid = res.frame["estimate"].to_numpy(float), res.frame["valid"].to_numpy(bool)
-            beta = _beta_rmse_deg(test, vy, valid)
-            f = test.frame  # vy-blind: how far the estimate is from the IMU's kinematics (no truth read)
-            kin = kinematic_residual_rms(np.where(valid, vy, np.nan), f["ay"], f["yaw_rate"], f["vx"])
-        rows.append({"log": test.name, "method": method, "reference": ref_name, "target": target,
-                     "n_points": m["n_points"], "total_s": res.total_s, "per_point_ms": res.per_point_ms,
-                     "rmse": m["rmse"], "r2": m["r2"], "max_abs_err": m["max_abs_err"],
-                     "coverage": m["coverage"], "beta_rmse_deg": beta, "kernel": kernel,
-                     "setup_s": setup_s, "kinematic_residual_mps": kin,
-                     "model_weight_mean": (float(res.frame["model_weight"].mean()) if "model_weight" in res.frame
-                                           else math.nan)})
+        rows.append(row)
         frames.append((test.name, f"{label} / {ref_name}", res.frame))
         fig = estimation_panels(test, res, out / "figures" / f"{tag}.png",
                                 title=f"{test.name}: {label.upper()} on {ref_name}, {target}")
@@ -208,7 +253,8 @@ def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, co
                                 str(worst.relative_to(out))))
     del est
     release_memory()  # a job's estimator, trees aside, and its figures' heap
-    return {"rows": rows, "figures": figures, "invalid": invalid, "frames": frames}
+    return {"rows": rows, "figures": figures, "invalid": invalid, "frames": frames,
+            "totals": [row["total_s"] for row in rows]}
 
 
 def _overlay(test: LoggedTest, curves: list[tuple[str, pd.DataFrame]], target: str, out: Path) -> str:
@@ -219,8 +265,12 @@ def _overlay(test: LoggedTest, curves: list[tuple[str, pd.DataFrame]], target: s
 
 def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Path, config: str = "default",
             progress: bool = True, kernels: Sequence[str] = ("nw",), *, workers: int = 1,
-            executor: cf.Executor | None = None) -> pd.DataFrame:
+            executor: cf.Executor | None = None, arbitrated: bool = False) -> pd.DataFrame:
     """Run every (log, method, reference); write estimates, metrics.csv/json, figures and report.html.
+
+    ``arbitrated`` (vy, two or more stores): the first store is the base, and for nw and gpr each other store
+    also gets a row ``<method>-arb`` (kernel ``arb``): the base store's estimate unless that store's follows the
+    IMU kinematics better (``velheal estimate --healed``), made from the two estimates (no estimator more).
 
     ``kernels``: the kernel(s) inside ``fused`` (one fused row per kernel, its name in the ``kernel`` column).
     ``workers`` > 1 (or an ``executor``, e.g. a :func:`~velheal.healing.executor.process_pool` kept open over
@@ -230,6 +280,9 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
     from tqdm import tqdm
 
     jobs = _jobs(inputs, methods, kernels)
+    if arbitrated and (target != "vy" or len(inputs.stores) < 2 or not {"nw", "gpr"} & set(methods)):
+        raise ValueError("arbitrated: needs --target vy, --method nw or gpr and two or more stores (the first "
+                         "the base store)")
     bar = tqdm(total=len(jobs) * len(inputs.tests), desc="compare", unit="estimate", disable=not progress)
     results: list[dict | None] = [None] * len(jobs)
     if executor is None and workers <= 1:
@@ -238,6 +291,8 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
         for i, job in enumerate(jobs):
             results[i] = _run_job(job, inputs.tests, target, out, config)
             bar.update(len(inputs.tests))
+        if arbitrated:
+            results += _arbitrated(inputs, jobs, results, target, out)
         overlays = [_overlay(test, [(lab, fr) for r in results for name, lab, fr in r["frames"]
                                     if name == test.name], target, out) for test in inputs.tests]
     else:
@@ -252,6 +307,8 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
             for fut in cf.as_completed(futures):
                 results[futures[fut]] = fut.result()
                 bar.update(len(inputs.tests))
+            if arbitrated:
+                results += _arbitrated(inputs, jobs, results, target, out)
             drawn = [ex.submit(_overlay, test, [(lab, fr) for r in results for name, lab, fr in r["frames"]
                                                 if name == test.name], target, out) for test in inputs.tests]
             overlays = [f.result() for f in drawn]

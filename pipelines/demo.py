@@ -213,12 +213,12 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
         refs = [stores / s for s in ("base", "healed_regen", "healed_regen_thesis", "healed_manifold")]
         keep = pool is None  # with workers the parent keeps only handles of the stores (memory)
         vy = compare(load_inputs(lateral, refs, "vy", keep_stores=keep), ("nw", "gpr", "kf", "fused"), "vy",
-                     out / "compare_vy", kernels=("nw", "gpr"), executor=pool)
+                     out / "compare_vy", kernels=("nw", "gpr"), executor=pool, arbitrated=True)
         print(format_table(vy))
         real = compare(load_inputs([stanford], [stores / "base", stores / "healed_stanford"], "vy",
                                    keep_stores=keep),
                        ("nw", "gpr", "kf", "fused"), "vy", out / "compare_stanford", kernels=("nw", "gpr"),
-                       executor=pool)
+                       executor=pool, arbitrated=True)
         print(format_table(real))
         _done(t0)
 
@@ -227,7 +227,7 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
         held = [logs / "lat6_flick_80kph_noisy.parquet", held_back, logs / "lat1_dlc_85kph_dry_noisy.parquet"]
         cal_refs = [stores / s for s in ("base", "healed_manifold", "healed_calibrated", "healed_calibrated_regen")]
         calibrated = compare(load_inputs(held, cal_refs, "vy", keep_stores=keep), ("nw", "gpr", "kf", "fused"),
-                             "vy", out / "compare_calibrated", kernels=("nw",), executor=pool)
+                             "vy", out / "compare_calibrated", kernels=("nw",), executor=pool, arbitrated=True)
         print(format_table(calibrated))
         _done(t0)
 

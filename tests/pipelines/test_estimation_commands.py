@@ -273,3 +273,35 @@ def test_healed_stores_are_refused_where_there_is_no_kinematic_choice(world, tmp
     assert code == 2
     assert "--healed" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_compare_arbitrated_rows_equal_estimate_with_healed(world, tmp_path):
+    """compare --arbitrate makes its rows from the two stores' estimates; estimate --healed runs the arbiter's
+    stream: the same numbers by two paths."""
+    root, store, logs = world
+    false_healed = root / "false_healed_cmp"
+    if not false_healed.exists():
+        rows = ReferenceStore.load(store).table.copy()
+        rows["vy"] *= 2.5
+        ReferenceStore.from_rows(rows).write(false_healed)
+    out = tmp_path / "cmp"
+    assert main(["compare", *map(str, logs), "--reference", str(store), "--reference", str(false_healed),
+                 "--method", "nw", "--target", "vy", "--arbitrate", "--quiet", "--out", str(out)]) == 0
+    table = pd.read_csv(out / "metrics.csv")
+    arb = table[table["kernel"] == "arb"]
+    assert len(arb) == len(logs) and set(arb["reference"]) == {false_healed.name}
+    for log in logs:
+        est = tmp_path / f"{log.stem}.parquet"
+        assert main(["estimate", str(log), "--reference", str(store), "--healed", str(false_healed),
+                     "--method", "nw", "--target", "vy", "--out", str(est)]) == 0
+        a = pd.read_parquet(out / "estimates" / f"{log.stem}__nw-arb__{false_healed.name}.parquet")
+        pd.testing.assert_frame_equal(a, pd.read_parquet(est))
+        base = table[(table["log"] == log.stem) & (table["reference"] == store.name) & (table["method"] == "nw")]
+        assert float(arb.loc[arb["log"] == log.stem, "rmse"].iloc[0]) <= 1.01 * float(base["rmse"].iloc[0])
+
+
+def test_compare_arbitrate_needs_a_base_and_a_healed_store(world, tmp_path, capsys):
+    _, store, logs = world
+    assert main(["compare", str(logs[0]), "--reference", str(store), "--method", "nw", "--target", "vy",
+                 "--arbitrate", "--quiet", "--out", str(tmp_path / "cmp")]) == 2
+    assert "--arbitrate" in capsys.readouterr().err
