@@ -2,11 +2,11 @@
 kinematics.
 
 Generated rows are believed as truth where they are selected, and they are wrong wherever the simulator's car is
-not the test car. Measured on the demo's stores (``benchmarks/heal_arbiter.py``): where the query lies in a
-part of the base store as dense as its own rows are, healed and base estimates differ by under 0.01 m/s; the
-whole harm of a healed store (a lane change 0.067 -> 0.109 m/s) is where the base store is thin, which is also
-where healing helps (a flick 0.79 -> 0.07). No density rule can tell the two apart there; the car can. The vy
-an estimate gives must change as the accelerometer and yaw rate say:
+not the test car. Measured on the demo's stores (``benchmarks/heal_arbiter.py``): putting the base store's
+estimate back where the query lies in a part of the base store as dense as its own rows are moves a healed
+store's RMSE by at most 0.005 m/s; the whole harm of a healed store (a lane change 0.067 -> 0.109 m/s) is where
+the base store is thin, which is also where healing helps (a flick 0.79 -> 0.07). No density rule can tell the
+two apart there; the car can. The vy an estimate gives must change as the accelerometer and yaw rate say:
 
     vy(t) - vy(t - W) = integral over (t - W, t] of (a_y - r v_x) dt     (kinematics, as in the fused filter)
 
