@@ -23,7 +23,6 @@ so every candidate's estimate is what it would be alone; only the choice is adde
 from __future__ import annotations
 
 import math
-import time
 from collections import Counter, deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -31,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from .core import OUTPUT_COLUMNS, SAMPLE_COLUMNS, KernelEstimator, StepResult
+from .core import OUTPUT_COLUMNS, KernelEstimator, StepResult, stream_rows
 from .features import DT_S, VehicleConstants
 from .store import ReferenceStore
 
@@ -85,22 +84,12 @@ class StoreArbiter:
         the row gives (0: the base store), ``kinematic_ms_*`` the running mean squares (m/s)^2 behind the choice.
         ``attrs['elapsed_s']``, ``attrs['failures']`` (invalid samples by reason, of the chosen estimates) and
         ``attrs['store_share']`` (share of rows per store name) describe the run."""
-        need = ["t", *SAMPLE_COLUMNS]
-        for est in self.estimators_:
-            if est.feature_set.uses_u and est.settings.speed == "log":
-                need.append("vx")
-        missing = [c for c in dict.fromkeys(need) if c not in df.columns]
-        if missing:
-            raise ValueError(f"predict: missing column(s) {', '.join(missing)}")
-        cols = list(dict.fromkeys(need))
         stream = self.stream(vehicle)
-        arrays = [df[c].to_numpy(dtype=float).tolist() for c in cols]
-        started = time.perf_counter()
-        rows = [stream.step(dict(zip(cols, values))) for values in zip(*arrays)]
+        rows, elapsed = stream_rows(stream, df, [c for est in self.estimators_ for c in est.required_columns()])
         out = pd.DataFrame(rows, columns=list(ARBITER_COLUMNS))
         out = out.astype({"n_ellipsoid": np.int64, "n_used": np.int64, "valid": bool, "extrapolating": bool,
                           "store": np.int64})
-        out.attrs["elapsed_s"] = time.perf_counter() - started
+        out.attrs["elapsed_s"] = elapsed
         out.attrs["failures"] = dict(stream.failures)
         counts = np.bincount(out["store"].to_numpy(), minlength=len(self.store_names_))
         out.attrs["store_share"] = {n: float(c) / max(len(out), 1) for n, c in zip(self.store_names_, counts)}

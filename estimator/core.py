@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import NamedTuple
@@ -215,20 +215,8 @@ class KernelEstimator:
         invalid samples by reason (:attr:`EstimatorStream.failures`).
         """
         self._check_fitted()
-        need = ["t", *SAMPLE_COLUMNS]
-        if self.feature_set.uses_u and self.settings.speed == "log":
-            need.append("vx")
-        if self.settings.prev_mode == "teacher" and self.feature_set.uses_prev:
-            need.append(self.target)
-        missing = [c for c in need if c not in df.columns]
-        if missing:
-            raise ValueError(f"predict: missing column(s) {', '.join(missing)}")
-        cols = list(dict.fromkeys(need))
         stream = self.stream(vehicle)
-        arrays = [df[c].to_numpy(dtype=float).tolist() for c in cols]
-        started = time.perf_counter()
-        rows = [stream.step(dict(zip(cols, values))) for values in zip(*arrays)]
-        elapsed = time.perf_counter() - started
+        rows, elapsed = stream_rows(stream, df, self.required_columns())
         out = pd.DataFrame(rows, columns=list(OUTPUT_COLUMNS))
         out = out.astype({"n_ellipsoid": np.int64, "n_used": np.int64, "valid": bool, "extrapolating": bool})
         out.attrs["elapsed_s"] = elapsed
@@ -236,12 +224,34 @@ class KernelEstimator:
         return out
 
 
+    def required_columns(self) -> list[str]:
+        """The columns of a logged test that :meth:`predict` and a stream read."""
+        need = ["t", *SAMPLE_COLUMNS]
+        if self.feature_set.uses_u and self.settings.speed == "log":
+            need.append("vx")
+        if self.settings.prev_mode == "teacher" and self.feature_set.uses_prev:
+            need.append(self.target)
+        return need
+
     def estimate_features(self, X: np.ndarray) -> pd.DataFrame:
         """Estimates for ready feature rows X (shape (n, d), store column order), e.g. teacher-forced store rows."""
         self._check_fitted()
         stream = EstimatorStream(self, None)
         rows = [stream._estimate(np.asarray(x, dtype=float), math.nan) for x in np.asarray(X, dtype=float)]
         return pd.DataFrame(rows, columns=list(OUTPUT_COLUMNS))
+
+
+def stream_rows(stream, df: pd.DataFrame, need: Sequence[str]) -> tuple[list, float]:
+    """Step ``stream`` through every row of ``df`` (its columns ``need``, refused by name when missing): the
+    stream's results and the seconds the steps took (the batch path of every streaming estimator)."""
+    cols = list(dict.fromkeys(need))
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        raise ValueError(f"predict: missing column(s) {', '.join(missing)}")
+    arrays = [df[c].to_numpy(dtype=float).tolist() for c in cols]
+    started = time.perf_counter()
+    rows = [stream.step(dict(zip(cols, values))) for values in zip(*arrays)]
+    return rows, time.perf_counter() - started
 
 
 class EstimatorStream:
