@@ -90,6 +90,10 @@ from .selection import MODE_NEIGHBOURS, _tree_query
 from .store import ReferenceStore
 
 KERNELS = ("nw", "gpr")
+# the kernel inside the filter unless one is named: GPR, whose variance says where it is unsure (measured on the
+# simulator fit set, within 5 % of the best single method on 71 of 71 rows against 69 for NW, and on the real
+# Stanford development split 0.390 m/s against 0.525 with the base store; README, "Fused estimator")
+DEFAULT_KERNEL = "gpr"
 FUSED_COLUMNS = ("vx_est", "vx_lower", "vx_upper", "vy_est", "vy_lower", "vy_upper", "kernel_vy", "model_weight")
 AX_BAND_MPS2 = 0.5  # |a_x| below this counts as free rolling
 BICYCLE_FORMS = ("auto", "both", "rear", "axles")
@@ -521,7 +525,7 @@ class FusedEstimator:
     """``--method fused``: the filter above with a kernel vy estimator (``kernel`` ``nw`` or ``gpr``) fitted on a
     reference store. Keyword ``kernel_overrides`` go to :class:`~estimator.core.KernelEstimator`."""
 
-    def __init__(self, kernel: str = "nw", config: str = "default", noise: FusedNoise = FusedNoise(),
+    def __init__(self, kernel: str = DEFAULT_KERNEL, config: str = "default", noise: FusedNoise = FusedNoise(),
                  **kernel_overrides) -> None:
         if kernel not in KERNELS:
             raise ValueError(f"FusedEstimator: kernel must be one of {KERNELS}, got {kernel!r}")

@@ -20,6 +20,8 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
+FUSED_KERNEL = "gpr"  # estimator.fused.DEFAULT_KERNEL, literal: the parser imports no estimator (a test keeps
+                      # them equal)
 
 _QUICK_EXIT: list = []
 
@@ -252,7 +254,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         if isinstance(exc, _bad_input_types()):
             raise
         raise UsageError(str(exc)) from None
-    kernels = list(dict.fromkeys(args.kernel or ["nw"]))
+    kernels = list(dict.fromkeys(args.kernel or [FUSED_KERNEL]))
     if args.arbitrate and (args.target != "vy" or len(inputs.stores) < 2 or not {"nw", "gpr"} & set(methods)):
         raise UsageError("--arbitrate needs --target vy, --method nw or gpr and two or more --reference stores "
                          "(the first the base store)")
@@ -450,8 +452,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--reference", help="reference store (not needed for --method kf)")
     e.add_argument("--target", choices=("vx", "vy"), required=True)
     e.add_argument("--method", choices=("nw", "gpr", "kf", "fused"), required=True)
-    e.add_argument("--kernel", choices=("nw", "gpr"), default="nw",
-                   help="--method fused: the kernel estimator whose vy the filter takes (default nw)")
+    e.add_argument("--kernel", choices=("nw", "gpr"), default=FUSED_KERNEL,
+                   help=f"--method fused: the kernel estimator whose vy the filter takes (default {FUSED_KERNEL})")
     e.add_argument("--config", choices=("default", "thesis"), default="default",
                    help="estimator configuration: ours (default) or the thesis's as published")
     e.add_argument("--healed", action="append", metavar="STORE",
@@ -467,7 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--reference", action="append", help="reference store (repeat)")
     c.add_argument("--method", action="append", choices=("nw", "gpr", "kf", "fused"), required=True, help="repeat")
     c.add_argument("--kernel", action="append", choices=("nw", "gpr"),
-                   help="--method fused: the kernel inside the filter (repeat for both; default nw)")
+                   help=f"--method fused: the kernel inside the filter (repeat for both; default {FUSED_KERNEL})")
     c.add_argument("--target", choices=("vx", "vy"), required=True)
     c.add_argument("--config", choices=("default", "thesis"), default="default")
     c.add_argument("--arbitrate", action="store_true",

@@ -25,6 +25,7 @@ from velheal.estimator import ReferenceStore
 from velheal.estimator.selection import clear_tree_cache
 from velheal.estimator.store import MANIFEST_HASH, StoreError
 from velheal.estimator.figures import estimation_panels, methods_overlay, worst_point_distribution
+from velheal.estimator.fused import DEFAULT_KERNEL
 from velheal.estimator.metrics import kinematic_residual_rms
 from velheal.healing.constants import vehicle_constants
 from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
@@ -226,7 +227,7 @@ def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, co
     if isinstance(store, tuple):
         store = _worker_store(*store)
     started = time.perf_counter()
-    est = fitted_estimator(store, target, method, config, kernel=kernel or "nw") if store is not None else None
+    est = fitted_estimator(store, target, method, config, kernel=kernel or DEFAULT_KERNEL) if store is not None else None
     if tests:  # what a user pays once per (method, store): fit, tree build, compilation, first calls
         first = tests[0]
         run_estimation(replace(first, frame=first.frame.iloc[:WARM_UP_SAMPLES].reset_index(drop=True)),
@@ -264,7 +265,7 @@ def _overlay(test: LoggedTest, curves: list[tuple[str, pd.DataFrame]], target: s
 
 
 def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Path, config: str = "default",
-            progress: bool = True, kernels: Sequence[str] = ("nw",), *, workers: int = 1,
+            progress: bool = True, kernels: Sequence[str] = (DEFAULT_KERNEL,), *, workers: int = 1,
             executor: cf.Executor | None = None, arbitrated: bool = False) -> pd.DataFrame:
     """Run every (log, method, reference); write estimates, metrics.csv/json, figures and report.html.
 

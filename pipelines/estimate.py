@@ -19,7 +19,7 @@ from velheal.atomic import replacing
 from velheal.estimator import KernelEstimator, ReferenceStore, evaluate
 from velheal.estimator.arbiter import ARBITER_COLUMNS, StoreArbiter
 from velheal.estimator.core import OUTPUT_COLUMNS
-from velheal.estimator.fused import FUSED_COLUMNS, FusedEstimator
+from velheal.estimator.fused import DEFAULT_KERNEL, FUSED_COLUMNS, FusedEstimator
 from velheal.healing.constants import vehicle_constants
 from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest
 from velheal.models.observers import BicycleKalmanFilter, WheelSpeedVx
@@ -41,7 +41,8 @@ class Estimation:
         return 1e3 * self.total_s / max(len(self.frame), 1)
 
 
-def fitted_estimator(store: ReferenceStore, target: str, method: str, config: str = "default", kernel: str = "nw",
+def fitted_estimator(store: ReferenceStore, target: str, method: str, config: str = "default",
+                     kernel: str = DEFAULT_KERNEL,
                      healed: tuple[ReferenceStore, ...] = ()) -> KernelEstimator | FusedEstimator | StoreArbiter:
     """A fitted estimator for nw/gpr (``target``'s kernel) or fused (the vy ``kernel`` inside the filter).
     ``healed`` stores (nw/gpr, vy): ``store`` is the base store, and the estimate is a healed store's only where it

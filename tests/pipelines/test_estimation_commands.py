@@ -38,8 +38,8 @@ def test_compare_rmse_equals_rmse_of_estimate_output(world, tmp_path):
     table = pd.read_csv(out / "metrics.csv")
     assert set(table.columns) >= {"log", "method", "reference", "n_points", "total_s", "per_point_ms", "rmse",
                                   "r2", "max_abs_err"}
-    assert len(table) == 6  # 2 logs x (nw and fused-nw on one store + kf)
-    assert (table[table["method"] == "fused"]["kernel"] == "nw").all()
+    assert len(table) == 6  # 2 logs x (nw and fused on one store + kf)
+    assert (table[table["method"] == "fused"]["kernel"] == "gpr").all()  # the default kernel, as estimate's
     assert json.loads((out / "metrics.json").read_text())[0]["log"] == table["log"][0]
     # what a user pays once per (method, store) is apart from the cost per estimate, the same on every log
     assert (table["setup_s"] > 0).all() and np.isfinite(table["setup_s"]).all()
@@ -305,3 +305,13 @@ def test_compare_arbitrate_needs_a_base_and_a_healed_store(world, tmp_path, caps
     assert main(["compare", str(logs[0]), "--reference", str(store), "--method", "nw", "--target", "vy",
                  "--arbitrate", "--quiet", "--out", str(tmp_path / "cmp")]) == 2
     assert "--arbitrate" in capsys.readouterr().err
+
+
+def test_the_command_line_default_fused_kernel_is_the_librarys():
+    """The parser names the fused filter's default kernel literally (it imports no estimator)."""
+    from velheal.estimator.fused import DEFAULT_KERNEL, FusedEstimator
+    from velheal.pipelines.cli import FUSED_KERNEL, build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command").choices["estimate"]
+    assert next(a.default for a in sub._actions if a.dest == "kernel") == FUSED_KERNEL == DEFAULT_KERNEL
+    assert FusedEstimator().kernel == DEFAULT_KERNEL
