@@ -90,9 +90,9 @@ from .selection import MODE_NEIGHBOURS, _tree_query
 from .store import ReferenceStore
 
 KERNELS = ("nw", "gpr")
-# the kernel inside the filter unless one is named: GPR, whose variance says where it is unsure (measured on the
-# simulator fit set, within 5 % of the best single method on 71 of 71 rows against 69 for NW, and on the real
-# Stanford development split 0.390 m/s against 0.525 with the base store; README, "Fused estimator")
+# the kernel inside the filter unless one is named: GPR, whose variance says where it is unsure (chosen on the
+# development logs, where fused-NW once exceeds the best single method by 2.37x and fused-GPR never, and on the
+# real Stanford development split, 0.390 m/s against 0.525 with the base store; README, "Fused estimator")
 DEFAULT_KERNEL = "gpr"
 FUSED_COLUMNS = ("vx_est", "vx_lower", "vx_upper", "vy_est", "vy_lower", "vy_upper", "kernel_vy", "model_weight")
 AX_BAND_MPS2 = 0.5  # |a_x| below this counts as free rolling
