@@ -234,7 +234,7 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
         t0 = _step(8, n, "compare: longitudinal velocity, NW / GPR / wheel speeds, base store")
         lon = [logs / f"{name}_noisy.parquet" for name in (LONGITUDINAL[:1] if quick else LONGITUDINAL)]
         vx = compare(load_inputs(lon, [stores / "base"], "vx", keep_stores=keep), ("nw", "gpr", "kf", "fused"),
-                     "vx", out / "compare_vx", executor=pool)
+                     "vx", out / "compare_vx", kernels=("nw",), executor=pool)
         print(format_table(vx))
         _done(t0)
 
