@@ -113,6 +113,13 @@ def summary(t: pd.DataFrame) -> str:
             f"{(healed['healed'] / healed['base']).median():.2f})")
 
 
+def per_store(t: pd.DataFrame) -> pd.DataFrame:
+    """Per healed store: its rows, how many of them it harms alone and arbitrated (> 1.1 x base)."""
+    return pd.DataFrame([{"store": name, "rows": len(g), "harmed alone": int((g["healed"] > HARM * g["base"]).sum()),
+                          "harmed arbitrated": int((g["arbitrated"] > HARM * g["base"]).sum())}
+                         for name, g in t.groupby("store", sort=False)])
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--demo", required=True, type=Path)
@@ -183,10 +190,11 @@ def main(argv: list[str] | None = None) -> int:
              f"{chosen.ratio:g}; shipped defaults: window_s {shipped.window_s:g}, tau_s {shipped.tau_s:g}, ratio "
              f"{shipped.ratio:g}" + (" (the same)." if chosen == shipped else
                                      " (differ: the defaults were not updated to this run's choice)."), "",
-             "Development logs, shipped settings: " + summary(dev_t), "",
+             "Development logs, shipped settings: " + summary(dev_t), "", md(per_store(dev_t)), "",
+             md(dev_t.drop(columns=["best"])), "",
              "## Held out: the shipped logs, the demo's held-back step steer, the CommonRoad `ho_*` logs", "",
              "Shipped settings, base against each healed store alone: " + summary(held_t), "",
-             md(held_t.drop(columns=["best"])), "",
+             md(per_store(held_t)), "", md(held_t.drop(columns=["best"])), "",
              "## Where the harm is: dense and thin parts of the base store (held-out logs)", "",
              "A sample is in a dense part when its 20th-nearest base row is nearer than the 90 % quantile of the "
              "base rows' own 20th-nearest distance (the admission's density space). Putting the base estimate "
