@@ -178,7 +178,7 @@ class ArbiterStream:
         try:
             vx = self.radius_m * sum(float(sample[w]) for w in WHEELS) / 4.0
             return float(sample["ay"]) - float(sample["yaw_rate"]) * vx
-        except (KeyError, TypeError, ValueError):
+        except (KeyError, TypeError, ValueError):  # every candidate's stream refuses that sample too, and counts it
             return math.nan
 
 
