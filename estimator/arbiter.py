@@ -148,14 +148,20 @@ class ArbiterStream:
         n = len(self.streams)
         self.ms = [0.0] * n  # running mean square of each candidate's residual, (m/s)^2
         self.history = [deque(maxlen=self.k + 1) for _ in range(n)]  # each candidate's last vy (NaN: invalid)
-        self.increments = deque(maxlen=self.k)  # (a_y - r v_x) dt of the window's samples, m/s
+        self.total = 0.0  # running integral of a_y - r v_x (m/s), non-finite samples counted as 0
+        self.totals = deque([0.0], maxlen=self.k + 1)  # its values after the window's samples and the one before
+        self.gaps = deque(maxlen=self.k)  # whether each of the window's samples had no finite rate
         self.failures: Counter[str] = Counter()
 
     def step(self, sample: Mapping[str, float]) -> tuple:
         """One row of :data:`ARBITER_COLUMNS` for ``sample`` (the channels a kernel stream takes)."""
         results: list[StepResult] = [st.step(sample) for st in self.streams]
-        self.increments.append(self._rate(sample) * DT_S)
-        change = sum(self.increments)  # NaN while a non-finite sample is in the window
+        rate = self._rate(sample)
+        finite = math.isfinite(rate)
+        self.total += rate * DT_S if finite else 0.0  # the additions of arbitrate's cumulative sum, in its order
+        self.totals.append(self.total)
+        self.gaps.append(not finite)
+        change = self.totals[-1] - self.totals[0] if not any(self.gaps) else math.nan
         for c, res in enumerate(results):
             h = self.history[c]
             h.append(res.estimate if res.valid else math.nan)

@@ -69,7 +69,7 @@ def test_the_stream_chooses_as_the_batch_rule(store, wrong, held_out_logs, windo
     V = np.column_stack([c["valid"] for c in cands])
     chosen, ms = arbitrate(E, V, kinematic_rate(log, v.wheel_radius_m), settings)
     np.testing.assert_array_equal(chosen, out["store"].to_numpy())
-    np.testing.assert_allclose(ms[:, 0], out["kinematic_ms_base"], rtol=1e-9, atol=1e-15)
+    np.testing.assert_array_equal(ms[:, 0], out["kinematic_ms_base"])  # the same additions: the same bits
     np.testing.assert_array_equal(out["estimate"].to_numpy(), E[np.arange(len(E)), chosen])
 
 
