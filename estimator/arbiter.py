@@ -26,6 +26,7 @@ import math
 from collections import Counter, deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -36,6 +37,24 @@ from .store import ReferenceStore
 
 WHEELS = ("omega_fl", "omega_fr", "omega_rl", "omega_rr")
 ARBITER_COLUMNS = (*OUTPUT_COLUMNS, "store", "kinematic_ms_base", "kinematic_ms_chosen")
+
+
+class ArbiterResult(NamedTuple):
+    """One arbitrated estimate: the chosen store's :class:`~velheal.estimator.core.StepResult` fields, the chosen
+    store's index (0: the base store) and the running mean squares (m/s)^2 behind the choice."""
+
+    t: float
+    estimate: float
+    lower: float
+    upper: float
+    n_ellipsoid: int
+    n_used: int
+    valid: bool
+    extrapolating: bool
+    reason: str
+    store: int
+    kinematic_ms_base: float
+    kinematic_ms_chosen: float
 
 
 @dataclass(frozen=True)
@@ -61,16 +80,18 @@ class StoreArbiter:
     :meth:`fit` the stores, :meth:`predict` a log or :meth:`stream` it sample by sample (the same numbers)."""
 
     def __init__(self, target: str = "vy", method: str = "nw", config: str = "default", *,
-                 settings: ArbiterSettings = ArbiterSettings()) -> None:
+                 settings: ArbiterSettings = ArbiterSettings(), **overrides) -> None:
         if target != "vy":
             raise ValueError(f"StoreArbiter: the kinematic check is that of vy, got target {target!r}")
         self.target, self.method, self.config, self.settings = target, method, config, settings
+        self.overrides = dict(overrides)  # to every store's KernelEstimator (e.g. speed="log" in the fused filter)
 
     def fit(self, base: ReferenceStore, healed: Sequence[ReferenceStore]) -> StoreArbiter:
         """One estimator per store: ``base`` first (index 0 of the output's ``store``), then ``healed``."""
         if not healed:
             raise ValueError("StoreArbiter.fit: give at least one healed store")
-        self.estimators_ = [KernelEstimator(self.target, self.method, self.config).fit(s) for s in (base, *healed)]
+        self.estimators_ = [KernelEstimator(self.target, self.method, self.config, **self.overrides).fit(s)
+                            for s in (base, *healed)]
         self.store_names_ = [s.name for s in (base, *healed)]
         return self
 
@@ -145,6 +166,8 @@ class ArbiterStream:
         self.alpha = min(DT_S / s.tau_s, 1.0)
         self.ratio = s.ratio
         self.radius_m = vehicle.wheel_radius_m
+        self.estimators = arbiter.estimators_
+        self.chosen = 0  # the store of the last estimate
         n = len(self.streams)
         self.ms = [0.0] * n  # running mean square of each candidate's residual, (m/s)^2
         self.history = [deque(maxlen=self.k + 1) for _ in range(n)]  # each candidate's last vy (NaN: invalid)
@@ -153,7 +176,22 @@ class ArbiterStream:
         self.gaps = deque(maxlen=self.k)  # whether each of the window's samples had no finite rate
         self.failures: Counter[str] = Counter()
 
-    def step(self, sample: Mapping[str, float]) -> tuple:
+    @property
+    def chosen_estimator(self) -> KernelEstimator:
+        """The estimator of the store the last estimate came from."""
+        return self.estimators[self.chosen]
+
+    @property
+    def last_features(self) -> np.ndarray | None:
+        """The features of the last sample, in the chosen store's estimator (its stream's)."""
+        return self.streams[self.chosen].last_features
+
+    def set_previous(self, value: float) -> None:
+        """The previous-vy value fed to every store's next step (the fused filter feeds its own estimate)."""
+        for st in self.streams:
+            st.set_previous(value)
+
+    def step(self, sample: Mapping[str, float]) -> ArbiterResult:
         """One row of :data:`ARBITER_COLUMNS` for ``sample`` (the channels a kernel stream takes)."""
         results: list[StepResult] = [st.step(sample) for st in self.streams]
         rate = self._rate(sample)
@@ -177,7 +215,8 @@ class ArbiterStream:
         res = results[chosen]
         if not res.valid:
             self.failures[res.reason] += 1
-        return (*res, chosen, self.ms[0], self.ms[chosen])
+        self.chosen = chosen
+        return ArbiterResult(*res, chosen, self.ms[0], self.ms[chosen])
 
     def _rate(self, sample: Mapping[str, float]) -> float:
         """a_y - r v_x (m/s^2), v_x from the mean wheel speed; NaN when a channel is missing or not a number."""
@@ -188,4 +227,4 @@ class ArbiterStream:
             return math.nan
 
 
-__all__ = ["ARBITER_COLUMNS", "ArbiterSettings", "ArbiterStream", "StoreArbiter", "arbitrate", "kinematic_rate"]
+__all__ = ["ARBITER_COLUMNS", "ArbiterResult", "ArbiterSettings", "ArbiterStream", "StoreArbiter", "arbitrate", "kinematic_rate"]

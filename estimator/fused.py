@@ -75,7 +75,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from typing import NamedTuple
 
@@ -83,7 +83,8 @@ import numba
 import numpy as np
 import pandas as pd
 
-from .core import SAMPLE_COLUMNS, KernelEstimator
+from .arbiter import StoreArbiter
+from .core import SAMPLE_COLUMNS, KernelEstimator, stream_rows
 from .features import DT_S, VehicleConstants
 from .gpr import Z95
 from .selection import MODE_NEIGHBOURS, _tree_query
@@ -540,9 +541,18 @@ class FusedEstimator:
     def get_params(self) -> dict:
         return {"kernel": self.kernel, "config": self.config, "noise": self.noise, **self.kernel_overrides}
 
-    def fit(self, store: ReferenceStore) -> FusedEstimator:
-        """Fit the kernel vy estimator; its speed feature u is the filter's vx (``speed='log'`` fed by us)."""
-        self.kernel_ = KernelEstimator("vy", self.kernel, self.config, speed="log", **self.kernel_overrides).fit(store)
+    def fit(self, store: ReferenceStore, healed: Sequence[ReferenceStore] = ()) -> FusedEstimator:
+        """Fit the kernel vy estimator; its speed feature u is the filter's vx (``speed='log'`` fed by us).
+        ``healed`` stores: the kernel's vy is ``store``'s unless a healed store's follows the IMU kinematics better
+        (:class:`~velheal.estimator.arbiter.StoreArbiter`; ``kernel_`` is then the base store's estimator)."""
+        self.arbiter_ = None
+        if healed:
+            self.arbiter_ = StoreArbiter("vy", self.kernel, self.config, speed="log",
+                                         **self.kernel_overrides).fit(store, list(healed))
+            self.kernel_ = self.arbiter_.estimators_[0]
+        else:
+            self.kernel_ = KernelEstimator("vy", self.kernel, self.config, speed="log",
+                                           **self.kernel_overrides).fit(store)
         _predict(np.zeros(6), np.eye(6), np.zeros(6), 0.0, 0.0, 0.0, DT_S)  # compile here, not in the timed loop
         _update(np.zeros(6), np.eye(6), np.ones(6), 0.0, 1.0, -1.0)
         self._fitted = True
@@ -562,15 +572,8 @@ class FusedEstimator:
         (corrections refused by the gates), ``noise`` (the settings used)."""
         if target not in ("vx", "vy"):
             raise ValueError(f"predict: target must be 'vx' or 'vy', got {target!r}")
-        cols = ["t", *SAMPLE_COLUMNS]
-        missing = [c for c in cols if c not in df.columns]
-        if missing:
-            raise ValueError(f"predict: missing column(s) {', '.join(missing)}")
         stream = self.stream(vehicle, axle_stiffness_n_per_rad=axle_stiffness_n_per_rad)
-        arrays = [df[c].to_numpy(dtype=float).tolist() for c in cols]
-        started = time.perf_counter()
-        rows = [stream.step(dict(zip(cols, values))) for values in zip(*arrays)]
-        elapsed = time.perf_counter() - started
+        rows, elapsed = stream_rows(stream, df, ["t", *SAMPLE_COLUMNS])
         out = results_frame(rows, target)
         out.attrs.update(elapsed_s=elapsed, rejected=stream.filter.rejected, noise=self.noise.describe())
         return out
@@ -606,13 +609,14 @@ class FusedStream:
                     if tau > 0.0 else None)  # the second model (module docstring)
         self._forget = math.exp(-DT_S / tau) if tau > 0.0 else 1.0
         self.alt_weight = 0.5 if tau > 0.0 else 0.0  # the second model's weight after the last sample
-        self.kernel = est.kernel_.stream(vehicle)
+        self._arbiter = getattr(est, "arbiter_", None)  # healed stores arbitrated in the kernel (fit's ``healed``)
+        self.kernel = (est.kernel_ if self._arbiter is None else self._arbiter).stream(vehicle)
         self._gpr = est.kernel == "gpr"
         self._lo, self._hi = est.kernel_.y_range_
         n = est.noise
         self._neighbourhood = not self._gpr and (n.kernel_spread_gain > 0.0 or n.kernel_distance_mps > 0.0)
-        self._tree = est.kernel_.selector_.rotated().arrays if self._neighbourhood else None
-        self._confidence = (0, 0.0, 0.0)  # (calls until the next neighbour search, NW's spread and distance terms)
+        self._confidence = (0, 0.0, 0.0, -1)  # (calls until the next neighbour search, NW's spread and distance
+        #                                    terms, the store they were searched in)
         self.disagreement2 = 0.0  # running mean square (m/s)^2 of kernel vy - filter vy over interval_tau_s
         self._smooth = min(DT_S / n.interval_tau_s, 1.0)
         self.failures = 0  # numerical failures caught in step (counted, shown by the caller)
@@ -649,16 +653,19 @@ class FusedStream:
     def _neighbourhood_terms(self) -> tuple[float, float]:
         """NW's spread and distance terms (m/s), from its ``kernel_neighbours`` nearest store rows, searched every
         ``kernel_confidence_every`` calls (the exact k-nearest search in the kernel's own tree; held between)."""
-        left, spread, distance = self._confidence
-        if left <= 0:
-            n, kern = self.est.noise, self.est.kernel_
+        left, spread, distance, searched = self._confidence
+        arbitrated = self._arbiter is not None
+        store = self.kernel.chosen if arbitrated else 0
+        if left <= 0 or store != searched:  # in the store the kernel's vy came from
+            n = self.est.noise
+            kern = self.kernel.chosen_estimator if arbitrated else self.est.kernel_
             z = np.ascontiguousarray(kern.selector_.scaled(self.kernel.last_features), dtype=float)
-            idx, d2, _n, _cap = _tree_query(self._tree, z, MODE_NEIGHBOURS, n.kernel_neighbours, n.kernel_neighbours,
-                                            math.inf)
+            idx, d2, _n, _cap = _tree_query(kern.selector_.rotated().arrays, z, MODE_NEIGHBOURS, n.kernel_neighbours,
+                                            n.kernel_neighbours, math.inf)
             spread = n.kernel_spread_gain * float(kern.y_[idx].std())
             distance = n.kernel_distance_mps * float(np.sqrt(d2).mean()) ** n.kernel_distance_power
             left = n.kernel_confidence_every
-        self._confidence = (left - 1, spread, distance)
+        self._confidence = (left - 1, spread, distance, store)
         return spread, distance
 
     def step(self, sample: Mapping[str, float]) -> FusedResult:

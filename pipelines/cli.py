@@ -203,9 +203,9 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     _outside_stores(out)
     healed_paths = [Path(p) for p in args.healed or ()]
     _not_an_input([out], [Path(args.log), *([Path(args.reference)] if args.reference else []), *healed_paths])
-    if healed_paths and (args.method not in ("nw", "gpr") or args.target != "vy"):
-        raise UsageError(f"--healed: healed stores are arbitrated for --method nw/gpr --target vy, not "
-                         f"--method {args.method} --target {args.target}")
+    if healed_paths and (args.method == "kf" or (args.method != "fused" and args.target != "vy")):
+        raise UsageError(f"--healed: healed stores are arbitrated for --method nw/gpr --target vy and for --method "
+                         f"fused, not --method {args.method} --target {args.target}")
     test = read_log(Path(args.log), require=ESTIMATION_COLUMNS, trust_log=args.trust_log)
     estimator = None
     if args.method != "kf":
@@ -215,7 +215,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
                                      kernel=args.kernel, healed=tuple(ReferenceStore.load(p) for p in healed_paths))
     est = run_estimation(test, args.target, args.method, estimator)
     write_estimate(out, est)
-    if healed_paths:
+    if healed_paths and args.method != "fused":
         share = est.frame.attrs["store_share"]
         print("samples estimated on each store (the base store unless a healed one follows the kinematics "
               "better): " + ", ".join(f"{Path(name).name} {s:.1%}" for name, s in share.items()))
@@ -457,9 +457,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--config", choices=("default", "thesis"), default="default",
                    help="estimator configuration: ours (default) or the thesis's as published")
     e.add_argument("--healed", action="append", metavar="STORE",
-                   help="healed store (repeat; --method nw/gpr, --target vy): --reference is the base store, and "
-                        "a sample takes a healed store's estimate only where that follows the IMU kinematics "
-                        "(vy' = ay - r vx, vx from the wheels; no truth read) clearly better than the base's")
+                   help="healed store (repeat; --method nw/gpr --target vy, or --method fused for its kernel): "
+                        "--reference is the base store, and a sample takes a healed store's vy only where that "
+                        "follows the IMU kinematics (vy' = ay - r vx, vx from the wheels; no truth read) clearly "
+                        "better than the base's")
     e.add_argument("--out", required=True, help="output Parquet file")
     e.add_argument("--trust-log", action="store_true",
                    help="accept logs whose channels disagree (vx vs wheel speeds, ay vs vx*r) with a warning")

@@ -45,14 +45,14 @@ def fitted_estimator(store: ReferenceStore, target: str, method: str, config: st
                      kernel: str = DEFAULT_KERNEL,
                      healed: tuple[ReferenceStore, ...] = ()) -> KernelEstimator | FusedEstimator | StoreArbiter:
     """A fitted estimator for nw/gpr (``target``'s kernel) or fused (the vy ``kernel`` inside the filter).
-    ``healed`` stores (nw/gpr, vy): ``store`` is the base store, and the estimate is a healed store's only where it
-    follows the kinematics better (:class:`~velheal.estimator.arbiter.StoreArbiter`)."""
+    ``healed`` stores (nw/gpr vy, or fused): ``store`` is the base store, and the (kernel's) vy is a healed store's
+    only where it follows the kinematics better (:class:`~velheal.estimator.arbiter.StoreArbiter`)."""
+    if method == "fused":
+        return FusedEstimator(kernel, config).fit(store, healed)
     if healed:
         if method not in KERNELS or target != "vy":
-            raise ValueError(f"healed stores are arbitrated for nw/gpr vy estimates, not {method} {target}")
+            raise ValueError(f"healed stores are arbitrated for nw/gpr vy estimates or fused, not {method} {target}")
         return StoreArbiter(target, method, config).fit(store, list(healed))
-    if method == "fused":
-        return FusedEstimator(kernel, config).fit(store)
     return KernelEstimator(target, method, config).fit(store)
 
 

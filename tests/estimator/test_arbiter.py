@@ -91,3 +91,16 @@ def test_settings_out_of_range_are_refused_by_name(field, value):
 def test_only_vy_has_a_kinematic_check():
     with pytest.raises(ValueError, match="vy"):
         StoreArbiter("vx")
+
+
+def test_the_fused_filter_with_healed_stores_does_not_believe_false_rows(store, wrong, held_out_logs):
+    from velheal.estimator.fused import FusedEstimator
+
+    arbitrated = FusedEstimator("nw").fit(store, [wrong])
+    base = FusedEstimator("nw").fit(store)
+    alone = FusedEstimator("nw").fit(wrong)
+    assert arbitrated.kernel_ is arbitrated.arbiter_.estimators_[0]
+    for _, log, v in held_out_logs:
+        a, b, w = (e.predict(log, v, axle_stiffness_n_per_rad=(9e4, 1e5)) for e in (arbitrated, base, alone))
+        assert _rmse(w, log) > 1.2 * _rmse(b, log)  # the false rows, believed alone, move the filter
+        assert _rmse(a, log) <= 1.05 * _rmse(b, log)

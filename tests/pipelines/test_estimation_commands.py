@@ -264,7 +264,7 @@ def test_estimate_with_healed_stores_tells_which_store_each_sample_used(world, t
     assert evaluate(truth, f)["rmse"] <= 1.01 * evaluate(truth, alone)["rmse"]
 
 
-@pytest.mark.parametrize(("method", "target"), [("kf", "vy"), ("fused", "vy"), ("nw", "vx")])
+@pytest.mark.parametrize(("method", "target"), [("kf", "vy"), ("kf", "vx"), ("nw", "vx")])
 def test_healed_stores_are_refused_where_there_is_no_kinematic_choice(world, tmp_path, capsys, method, target):
     _, store, logs = world
     out = tmp_path / "est.parquet"
@@ -315,3 +315,18 @@ def test_the_command_line_default_fused_kernel_is_the_librarys():
     sub = next(a for a in build_parser()._actions if a.dest == "command").choices["estimate"]
     assert next(a.default for a in sub._actions if a.dest == "kernel") == FUSED_KERNEL == DEFAULT_KERNEL
     assert FusedEstimator().kernel == DEFAULT_KERNEL
+
+
+def test_estimate_fused_with_a_healed_store_of_false_rows_stays_with_the_base(world, tmp_path):
+    root, store, logs = world
+    false_healed = root / "false_healed_fused"
+    if not false_healed.exists():
+        rows = ReferenceStore.load(store).table.copy()
+        rows["vy"] *= 2.5
+        ReferenceStore.from_rows(rows).write(false_healed)
+    args = ["estimate", str(logs[0]), "--reference", str(store), "--target", "vy", "--method", "fused"]
+    assert main([*args, "--healed", str(false_healed), "--out", str(tmp_path / "arb.parquet")]) == 0
+    assert main([*args, "--out", str(tmp_path / "base.parquet")]) == 0
+    truth = pd.read_parquet(logs[0])["vy"].to_numpy()
+    arb, base = (evaluate(truth, pd.read_parquet(tmp_path / f))["rmse"] for f in ("arb.parquet", "base.parquet"))
+    assert arb <= 1.05 * base
