@@ -97,6 +97,22 @@ def density_rows(tests, cands: dict, base: ReferenceStore, names: list[str], k: 
     return pd.DataFrame(rows)
 
 
+def fused_section(t: pd.DataFrame, md) -> list[str]:
+    """The report's lines for :func:`fused_rows`: harm and kept healing per group and kernel, then the rows."""
+    lines = ["## The fused filter with the arbiter inside (`FusedEstimator.fit(base, [healed])`)", "",
+             "The same settings, not refitted: the kernel's vy that the filter takes is the base store's unless the "
+             "healed store's follows the kinematics better. Against the fused filter on the base store:", ""]
+    for (group, kernel), g in t.groupby(["logs", "kernel"], sort=False):
+        big = g[g["healed"] <= 0.5 * g["base"]]
+        lines.append(f"- {group}, fused-{kernel}: rows more than 10 % worse than on base: healed alone "
+                     f"{int((g['healed'] > HARM * g['base']).sum())} of {len(g)}, arbitrated "
+                     f"{int((g['arbitrated'] > HARM * g['base']).sum())} (arbitrated / base: worst "
+                     f"{(g['arbitrated'] / g['base']).max():.3f}); rows that healing at least halves: {len(big)}"
+                     + (f", arbitrated / base there median {(big['arbitrated'] / big['base']).median():.2f} "
+                        f"(alone {(big['healed'] / big['base']).median():.2f})" if len(big) else ""))
+    return [*lines, "", md(t), ""]
+
+
 def objective(t: pd.DataFrame) -> tuple[int, float]:
     """Rows harmed (arbitrated > 1.1 x base) first, then the mean log-ratio to the better of base and healed."""
     return int((t["arbitrated"] > HARM * t["base"]).sum()), float(np.mean(np.log(t["arbitrated"] / t["best"])))
@@ -120,11 +136,38 @@ def per_store(t: pd.DataFrame) -> pd.DataFrame:
                          for name, g in t.groupby("store", sort=False)])
 
 
+def fused_rows(groups: dict, stores: dict[str, ReferenceStore]) -> pd.DataFrame:
+    """The fused filter (each kernel) on the base store, on each healed store alone, and with the base and that
+    store arbitrated inside it (``FusedEstimator.fit(base, [healed])``), per group of logs."""
+    from velheal.estimator.fused import FusedEstimator
+
+    rows = []
+    for kernel in METHODS:
+        on_base = FusedEstimator(kernel).fit(stores["base"])
+        alone = {n: FusedEstimator(kernel).fit(stores[n]) for n in HEALED}
+        arbitrated = {n: FusedEstimator(kernel).fit(stores["base"], [stores[n]]) for n in HEALED}
+        for group, tests in groups.items():
+            for test in tests:
+                v, axle = vehicle_constants(test.vehicle), test.vehicle.axle_cornering_stiffness
+                truth = test.frame["vy"].to_numpy(float)
+
+                def err(est):
+                    return rmse(est.predict(test.frame, v, axle_stiffness_n_per_rad=axle)["estimate"].to_numpy(float),
+                                truth)
+
+                b = err(on_base)
+                rows += [{"logs": group, "kernel": kernel, "log": test.name, "store": n, "base": b,
+                          "healed": err(alone[n]), "arbitrated": err(arbitrated[n])} for n in HEALED]
+        print(f"fused: {kernel} done", flush=True)
+    return pd.DataFrame(rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--demo", required=True, type=Path)
     p.add_argument("--dev", required=True, type=Path)
     p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--fused", action="store_true", help="also the fused filter with the arbiter inside (4 min)")
     args = p.parse_args(argv)
     stores = {"base": ReferenceStore.load(args.demo / "stores" / "base")}
     stores |= {n: ReferenceStore.load(args.demo / "stores" / n) for n in HEALED}
@@ -177,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
                          + ["| " + " | ".join(cell(v) for v in row) + " |" for row in t.itertuples(index=False)])
 
     lines = ["# Healing that does no harm: the kinematic arbiter (`velheal.estimator.arbiter`, issue 11)", "",
-             f"Made by `python -m benchmarks.heal_arbiter --demo {args.demo} --dev {args.dev}`. Stores: the demo's "
+             f"Made by `python -m benchmarks.heal_arbiter --demo {args.demo} --dev {args.dev}"
+             f"{' --fused' if args.fused else ''}`. Stores: the demo's "
              f"base and healed stores ({', '.join(HEALED)}). Candidates' vy estimates with the default NW and GPR "
              "settings, each store alone; the arbiter outputs the base store's estimate unless a healed store's "
              "running kinematic residual is below `ratio` x the base store's (v_x from the wheel speeds; no truth "
@@ -204,6 +248,7 @@ def main(argv: list[str] | None = None) -> int:
              f"{dens['max |healed - base| dense'].median():.4f}). The harm and the gain of healing are both where "
              "the base store is thin.", "",
              md(dens), "",
+             *(fused_section(fused_rows({"development": dev, "held out": held}, stores), md) if args.fused else []),
              "## Every healed store at once (`StoreArbiter`, the product path), held-out logs", "",
              f"Its choices equal the batch rule's on every log: {agree}.", "", md(all_t), ""]
     args.out.write_text("\n".join(lines))
