@@ -39,22 +39,10 @@ WHEELS = ("omega_fl", "omega_fr", "omega_rl", "omega_rr")
 ARBITER_COLUMNS = (*OUTPUT_COLUMNS, "store", "kinematic_ms_base", "kinematic_ms_chosen")
 
 
-class ArbiterResult(NamedTuple):
-    """One arbitrated estimate: the chosen store's :class:`~velheal.estimator.core.StepResult` fields, the chosen
-    store's index (0: the base store) and the running mean squares (m/s)^2 behind the choice."""
-
-    t: float
-    estimate: float
-    lower: float
-    upper: float
-    n_ellipsoid: int
-    n_used: int
-    valid: bool
-    extrapolating: bool
-    reason: str
-    store: int
-    kinematic_ms_base: float
-    kinematic_ms_chosen: float
+ArbiterResult = NamedTuple("ArbiterResult", [*StepResult.__annotations__.items(), ("store", int),
+                                              ("kinematic_ms_base", float), ("kinematic_ms_chosen", float)])
+ArbiterResult.__doc__ = """One arbitrated estimate: the chosen store's :class:`~velheal.estimator.core.StepResult`
+fields, the chosen store's index (0: the base store) and the running mean squares (m/s)^2 behind the choice."""
 
 
 @dataclass(frozen=True)

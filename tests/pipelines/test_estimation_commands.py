@@ -245,16 +245,24 @@ def test_compare_in_parallel_processes_writes_what_one_process_writes(world, tmp
     pd.testing.assert_frame_equal(read[1].drop(columns=TIMED), read[2].drop(columns=TIMED))
 
 
-def test_estimate_with_healed_stores_tells_which_store_each_sample_used(world, tmp_path, capsys):
-    root, store, logs = world
-    base = ReferenceStore.load(store)
-    rows = base.table.copy()
-    rows["vy"] *= 2.5  # a "healed" store whose rows say false vy: never the better one for the kinematics
-    ReferenceStore.from_rows(rows).write(root / "false_healed")
+@pytest.fixture(scope="module")
+def false_healed(world):
+    """A "healed" store whose rows say 2.5x the vy: never the better one for the kinematics."""
+    root, store, _ = world
+    path = root / "false_healed"
+    if not path.exists():
+        rows = ReferenceStore.load(store).table.copy()
+        rows["vy"] *= 2.5
+        ReferenceStore.from_rows(rows).write(path)
+    return path
+
+
+def test_estimate_with_healed_stores_tells_which_store_each_sample_used(world, false_healed, tmp_path, capsys):
+    _, store, logs = world
     out = tmp_path / "est.parquet"
     args = ["estimate", str(logs[0]), "--reference", str(store), "--target", "vy", "--method", "nw",
             "--out", str(out)]
-    assert main([*args, "--healed", str(root / "false_healed")]) == 0
+    assert main([*args, "--healed", str(false_healed)]) == 0
     assert "samples estimated on each store" in capsys.readouterr().out
     f = pd.read_parquet(out)
     assert {"store", "kinematic_ms_base", "kinematic_ms_chosen"} <= set(f.columns)
@@ -275,15 +283,10 @@ def test_healed_stores_are_refused_where_there_is_no_kinematic_choice(world, tmp
     assert not out.exists()
 
 
-def test_compare_arbitrated_rows_equal_estimate_with_healed(world, tmp_path):
+def test_compare_arbitrated_rows_equal_estimate_with_healed(world, false_healed, tmp_path):
     """compare --arbitrate makes its rows from the two stores' estimates; estimate --healed runs the arbiter's
     stream: the same numbers by two paths."""
-    root, store, logs = world
-    false_healed = root / "false_healed_cmp"
-    if not false_healed.exists():
-        rows = ReferenceStore.load(store).table.copy()
-        rows["vy"] *= 2.5
-        ReferenceStore.from_rows(rows).write(false_healed)
+    _, store, logs = world
     out = tmp_path / "cmp"
     assert main(["compare", *map(str, logs), "--reference", str(store), "--reference", str(false_healed),
                  "--method", "nw", "--target", "vy", "--arbitrate", "--quiet", "--out", str(out)]) == 0
@@ -317,13 +320,8 @@ def test_the_command_line_default_fused_kernel_is_the_librarys():
     assert FusedEstimator().kernel == DEFAULT_KERNEL
 
 
-def test_estimate_fused_with_a_healed_store_of_false_rows_stays_with_the_base(world, tmp_path):
-    root, store, logs = world
-    false_healed = root / "false_healed_fused"
-    if not false_healed.exists():
-        rows = ReferenceStore.load(store).table.copy()
-        rows["vy"] *= 2.5
-        ReferenceStore.from_rows(rows).write(false_healed)
+def test_estimate_fused_with_a_healed_store_of_false_rows_stays_with_the_base(world, false_healed, tmp_path):
+    _, store, logs = world
     args = ["estimate", str(logs[0]), "--reference", str(store), "--target", "vy", "--method", "fused"]
     assert main([*args, "--healed", str(false_healed), "--out", str(tmp_path / "arb.parquet")]) == 0
     assert main([*args, "--out", str(tmp_path / "base.parquet")]) == 0
