@@ -2,7 +2,8 @@
 car's kinematics (``velheal.estimator.arbiter``). Settings chosen on development logs only, then reported on the
 shipped logs and the held-out CommonRoad logs with those settings.
 
-    python -m benchmarks.heal_arbiter --demo out/demo --dev DEV_LOGS_DIR --out benchmarks/results/heal_arbiter.md
+    python -m benchmarks.heal_arbiter --demo out/demo --dev DEV_LOGS_DIR --out benchmarks/results/heal_arbiter.md \
+        [--fused]   # also the fused filter with the arbiter inside, against fused on the base store
 
 ``--demo``: a ``velheal demo`` folder (its stores, and the held-back step steer in ``eval_logs``); ``--dev``: the
 logs of ``python -m tools.dev_logs DIR`` (other cars, maneuvers and frictions). Each candidate store's estimate is
