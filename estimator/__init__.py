@@ -3,6 +3,7 @@
 Stands alone: depends on no other velheal package. See :class:`KernelEstimator` and :class:`ReferenceStore`.
 """
 
+from .arbiter import ArbiterSettings, StoreArbiter
 from .core import (
     EstimatorSettings,
     EstimatorStream,
@@ -22,6 +23,7 @@ from .store import ReferenceStore, StoreError
 
 __all__ = [
     "FEATURE_SETS",
+    "ArbiterSettings",
     "EstimatorSettings",
     "EstimatorStream",
     "FeatureSet",
@@ -33,6 +35,7 @@ __all__ = [
     "ReferenceStore",
     "SelectionSettings",
     "StepResult",
+    "StoreArbiter",
     "StoreError",
     "VehicleConstants",
     "compute_features",
