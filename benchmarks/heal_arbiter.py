@@ -137,6 +137,13 @@ def per_store(t: pd.DataFrame) -> pd.DataFrame:
                          for name, g in t.groupby("store", sort=False)])
 
 
+def fused_rmse(est, test) -> float:
+    """vy RMSE of a fitted fused estimator on a logged test (its axle stiffnesses from the sidecar)."""
+    out = est.predict(test.frame, vehicle_constants(test.vehicle),
+                      axle_stiffness_n_per_rad=test.vehicle.axle_cornering_stiffness)
+    return rmse(out["estimate"].to_numpy(float), test.frame["vy"].to_numpy(float))
+
+
 def fused_rows(groups: dict, stores: dict[str, ReferenceStore]) -> pd.DataFrame:
     """The fused filter (each kernel) on the base store, on each healed store alone, and with the base and that
     store arbitrated inside it (``FusedEstimator.fit(base, [healed])``), per group of logs."""
@@ -149,16 +156,10 @@ def fused_rows(groups: dict, stores: dict[str, ReferenceStore]) -> pd.DataFrame:
         arbitrated = {n: FusedEstimator(kernel).fit(stores["base"], [stores[n]]) for n in HEALED}
         for group, tests in groups.items():
             for test in tests:
-                v, axle = vehicle_constants(test.vehicle), test.vehicle.axle_cornering_stiffness
-                truth = test.frame["vy"].to_numpy(float)
-
-                def err(est):
-                    return rmse(est.predict(test.frame, v, axle_stiffness_n_per_rad=axle)["estimate"].to_numpy(float),
-                                truth)
-
-                b = err(on_base)
+                b = fused_rmse(on_base, test)
                 rows += [{"logs": group, "kernel": kernel, "log": test.name, "store": n, "base": b,
-                          "healed": err(alone[n]), "arbitrated": err(arbitrated[n])} for n in HEALED]
+                          "healed": fused_rmse(alone[n], test), "arbitrated": fused_rmse(arbitrated[n], test)}
+                         for n in HEALED]
         print(f"fused: {kernel} done", flush=True)
     return pd.DataFrame(rows)
 
@@ -216,7 +217,9 @@ def main(argv: list[str] | None = None) -> int:
     moved = (dens["healed, base on dense"] - dens["healed"]).abs()
 
     def md(t: pd.DataFrame) -> str:
-        cell = lambda v: f"{v:.4f}" if isinstance(v, float) else str(v)  # noqa: E731
+        def cell(v) -> str:
+            return f"{v:.4f}" if isinstance(v, float) else str(v)
+
         return "\n".join(["| " + " | ".join(map(str, t.columns)) + " |", "|" + "---|" * len(t.columns)]
                          + ["| " + " | ".join(cell(v) for v in row) + " |" for row in t.itertuples(index=False)])
 

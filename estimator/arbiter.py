@@ -118,7 +118,7 @@ def arbitrate(estimates: np.ndarray, valid: np.ndarray, rate: np.ndarray,
     chosen column per row (n,) and the running mean squares (n, c). For choosing settings on many candidate
     estimates at once (each candidate's estimate does not depend on the choice)."""
     n, c = estimates.shape
-    k = max(1, int(round(settings.window_s / DT_S)))
+    k = max(1, round(settings.window_s / DT_S))
     alpha = min(DT_S / settings.tau_s, 1.0)
     v = np.where(valid, estimates, np.nan)
     inc = np.concatenate(([0.0], np.cumsum(np.where(np.isfinite(rate), rate, 0.0) * DT_S)))
@@ -150,7 +150,7 @@ class ArbiterStream:
     def __init__(self, arbiter: StoreArbiter, vehicle: VehicleConstants) -> None:
         s = arbiter.settings
         self.streams = [est.stream(vehicle) for est in arbiter.estimators_]
-        self.k = max(1, int(round(s.window_s / DT_S)))
+        self.k = max(1, round(s.window_s / DT_S))
         self.alpha = min(DT_S / s.tau_s, 1.0)
         self.ratio = s.ratio
         self.radius_m = vehicle.wheel_radius_m

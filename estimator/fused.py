@@ -74,7 +74,6 @@ healed from its 0-100 s), never on the seconds it is scored on (README).
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from typing import NamedTuple

@@ -22,11 +22,11 @@ import pandas as pd
 
 from velheal.atomic import write_text
 from velheal.estimator import ReferenceStore
-from velheal.estimator.selection import clear_tree_cache
-from velheal.estimator.store import MANIFEST_HASH, StoreError
 from velheal.estimator.figures import estimation_panels, methods_overlay, worst_point_distribution
 from velheal.estimator.fused import DEFAULT_KERNEL
 from velheal.estimator.metrics import kinematic_residual_rms
+from velheal.estimator.selection import clear_tree_cache
+from velheal.estimator.store import MANIFEST_HASH, StoreError
 from velheal.healing.constants import vehicle_constants
 from velheal.models.logio import ESTIMATION_COLUMNS, LoggedTest, read_log
 
