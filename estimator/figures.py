@@ -11,12 +11,16 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from velheal.plotting import plt, save_figure
 
 from .features import VehicleConstants
+
+if TYPE_CHECKING:  # annotations only: pandas is not needed to draw
+    import pandas as pd
 
 
 def _margins(fig, *, title: bool, hspace: float, left_in: float = 0.85, right_in: float = 0.2,
