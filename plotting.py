@@ -21,7 +21,7 @@ def save_figure(fig, path: str | Path) -> Path:
     path = Path(path)
     try:
         with replacing(path) as fh:
-            fig.savefig(fh, format="png", dpi=110, metadata={"Software": None})
+            fig.savefig(fh, format="png", dpi=110, metadata={"Software": None}, pil_kwargs={"compress_level": 1})
     finally:
         plt.close(fig)
     return path

@@ -208,14 +208,18 @@ class KernelEstimator:
         self._check_fitted()
         return EstimatorStream(self, vehicle)
 
-    def predict(self, df: pd.DataFrame, vehicle: VehicleConstants) -> pd.DataFrame:
+    def predict(self, df: pd.DataFrame, vehicle: VehicleConstants, *,
+                features: dict[int, np.ndarray] | None = None) -> pd.DataFrame:
         """Estimate every row of a logged test: DataFrame with :data:`OUTPUT_COLUMNS` (one row per sample).
 
         ``frame.attrs['elapsed_s']`` holds the total estimation time, ``frame.attrs['failures']`` the count of
-        invalid samples by reason (:attr:`EstimatorStream.failures`).
+        invalid samples by reason (:attr:`EstimatorStream.failures`). ``features``: a dict that receives the
+        query's feature vector (shape (d,)) of every sample that got one, by its row number (so that a figure of
+        one estimate need not step the estimator again).
         """
         self._check_fitted()
         stream = self.stream(vehicle)
+        stream.feature_log = features
         rows, elapsed = stream_rows(stream, df, self.required_columns())
         out = pd.DataFrame(rows, columns=list(OUTPUT_COLUMNS))
         out = out.astype({"n_ellipsoid": np.int64, "n_used": np.int64, "valid": bool, "extrapolating": bool})
@@ -301,9 +305,12 @@ class EstimatorStream:
         self._last_true: float | None = None
         self._last = StepResult(math.nan, math.nan, math.nan, math.nan, 0, 0, False, False)
         self.last_features: np.ndarray | None = None
+        self.feature_log: dict[int, np.ndarray] | None = None  # row number -> features, when a caller asks
+        self._row = -1
         self.failures: Counter[str] = Counter()
 
     def step(self, sample: Mapping[str, float]) -> StepResult:
+        self._row += 1
         t = math.nan
         try:
             t = float(sample.get("t", math.nan))
@@ -349,6 +356,8 @@ class EstimatorStream:
             prev = self._fed
         x = self.features.push(*raw, u, prev)
         self.last_features = x
+        if self.feature_log is not None:
+            self.feature_log[self._row] = x
         result = self._estimate(x, t)
         self._feed(result.estimate)
         self._last_true = truth

@@ -328,19 +328,38 @@ def compute_features(
     missing = [c for c in RAW_COLUMNS if c not in df.columns]
     if missing:
         raise ValueError(f"compute_features: missing column(s) {', '.join(missing)}")
-    n = len(df)
-    s = {c: df[c].to_numpy(dtype=float) for c in RAW_COLUMNS if c != "yaw_rate"}
-    s["r"] = df["yaw_rate"].to_numpy(dtype=float)
+    return pd.DataFrame(feature_columns(log_arrays(df), vehicle, fs, u, prev_target), index=df.index)
+
+
+def log_arrays(df: pd.DataFrame) -> dict[str, np.ndarray]:
+    """The columns features are made of (:data:`RAW_COLUMNS`, and ``vx``/``vy`` where the log has them) as float
+    arrays, taken from ``df`` once for every feature set of a store."""
+    return {c: df[c].to_numpy(dtype=float) for c in (*RAW_COLUMNS, "vx", "vy") if c in df.columns}
+
+
+def feature_columns(
+    arrays: Mapping[str, np.ndarray],
+    vehicle: VehicleConstants,
+    feature_set: str | FeatureSet,
+    u: np.ndarray | pd.Series | None = None,
+    prev_target: np.ndarray | pd.Series | None = None,
+) -> dict[str, np.ndarray]:
+    """:func:`compute_features` on the log's columns as arrays (``arrays``: :func:`log_arrays`, each shape (n,)):
+    one array per column of ``feature_set``."""
+    fs = get_feature_set(feature_set)
+    n = len(arrays["swa"])
+    s = {c: arrays[c] for c in RAW_COLUMNS if c != "yaw_rate"}
+    s["r"] = arrays["yaw_rate"]
     if u is None and fs.uses_u:
-        if "vx" not in df.columns:
+        if "vx" not in arrays:
             raise ValueError(f"compute_features: feature set {fs.name!r} needs u: pass u or a 'vx' column")
-        u = df["vx"].to_numpy(dtype=float)
+        u = arrays["vx"]
     s["u"] = np.zeros(n) if u is None else np.asarray(u, dtype=float)
     if prev_target is None and fs.uses_prev:
-        if fs.target not in df.columns:
+        if fs.target not in arrays:
             raise ValueError(f"compute_features: feature set {fs.name!r} needs the true {fs.target} column "
                              "or prev_target")
-        prev_target = _lagged(df[fs.target].to_numpy(dtype=float), 1)
+        prev_target = _lagged(arrays[fs.target], 1)
     s["prev"] = np.zeros(n) if prev_target is None else np.asarray(prev_target, dtype=float)
     if len(s["u"]) != n or len(s["prev"]) != n:
         raise ValueError("compute_features: u and prev_target must have one value per row")
@@ -352,7 +371,7 @@ def compute_features(
         if quantity not in cache:
             cache[quantity] = np.asarray(QUANTITIES[quantity].fn(s, vehicle, fs), dtype=float) * np.ones(n)
         out[col] = _lagged(cache[quantity], lag) if n else cache[quantity]
-    return pd.DataFrame(out, index=df.index)
+    return out
 
 
 class FeatureStream:
@@ -434,6 +453,8 @@ __all__ = [
     "FeatureStream",
     "VehicleConstants",
     "compute_features",
+    "feature_columns",
+    "log_arrays",
     "get_feature_set",
     "rdot_weights",
     "register",

@@ -118,8 +118,9 @@ def worst_point_distribution(test, estimation, estimator, store, vehicle: Vehicl
                              path: Path) -> Path | None:
     """Box plots and histograms of the normalised features of the reference points selected for the estimate
     with the largest error (Figures 6.3 and 6.4); the test point is marked in red. ``test``: a logged test
-    (``.frame`` with the target), ``estimation``: its estimate (``.frame``, ``.target``), ``vehicle``: the
-    constants the estimate was run with."""
+    (``.frame`` with the target), ``estimation``: its estimate (``.frame``, ``.target``; ``.features``, the
+    query features by row, where the estimate kept them), ``vehicle``: the constants the estimate was run
+    with."""
     if estimation.target not in test.frame:
         return None
     err = np.abs(estimation.frame["estimate"].to_numpy(float) - test.frame[estimation.target].to_numpy(float))
@@ -127,11 +128,13 @@ def worst_point_distribution(test, estimation, estimator, store, vehicle: Vehicl
     if not np.isfinite(err).any():
         return None
     k = int(np.nanargmax(err))
-    stream = estimator.stream(vehicle)
     frame = test.frame
-    for row in frame.iloc[:k + 1].to_dict("records"):
-        stream.step(row)
-    x = stream.last_features
+    x = (getattr(estimation, "features", None) or {}).get(k)
+    if x is None:  # the estimate kept no features: the estimator steps to the worst sample again
+        stream = estimator.stream(vehicle)
+        for row in frame.iloc[:k + 1].to_dict("records"):
+            stream.step(row)
+        x = stream.last_features
     if x is None:
         return None
     sel = estimator.selector_

@@ -27,7 +27,8 @@ import pandas as pd
 
 from velheal.atomic import OutputConflict, file_sha256, new_folder
 
-from .features import FeatureSet, VehicleConstants, compute_features, get_feature_set, store_columns
+from .features import (RAW_COLUMNS, FeatureSet, VehicleConstants, feature_columns, get_feature_set, log_arrays,
+                       store_columns)
 from .importance import VARIANTS, correlation, importance, normalised_importance, spearman_ranks
 
 SCHEMA_VERSION = 1
@@ -128,14 +129,16 @@ class ReferenceStore:
         for target in TARGETS:
             if target not in df.columns:
                 raise ValueError(f"test {test!r}: reference data needs the true {target!r} column")
+        missing = [c for c in RAW_COLUMNS if c not in df.columns]
+        if missing:
+            raise ValueError(f"compute_features: missing column(s) {', '.join(missing)}")
+        arrays = log_arrays(df)  # the log's columns taken once for every feature set
         cols: dict[str, np.ndarray] = {}
         for f in feature_sets:
-            feats = compute_features(df, vehicle, f)
-            for c in feats.columns:
-                cols.setdefault(c, feats[c].to_numpy())
+            for c, values in feature_columns(arrays, vehicle, f).items():
+                cols.setdefault(c, values)
+        cols.update(vx=arrays["vx"], vy=arrays["vy"])
         out = pd.DataFrame(cols)
-        out["vx"] = df["vx"].to_numpy(dtype=float)
-        out["vy"] = df["vy"].to_numpy(dtype=float)
         out["source"] = source
         out["vehicle"] = vehicle.name
         out["test"] = str(test)

@@ -36,10 +36,12 @@ def reduction_figure(original: pd.DataFrame, reduced: pd.DataFrame, path: str | 
     zo = (np.abs(xo) < 1.0) & (np.abs(yo) < 1.0)
     zr = (np.abs(xr) < 1.0) & (np.abs(yr) < 1.0)
     for ax, sel_o, sel_r, lim in ((axes[0], slice(None), slice(None), None), (axes[1], zo, zr, 1.0)):
-        ax.scatter(xo[sel_o], yo[sel_o], s=18, facecolors="none", edgecolors="tab:red", linewidths=0.5,
-                   label=f"original ({np.count_nonzero(np.ones_like(xo)[sel_o]):,} points)")
-        ax.scatter(xr[sel_r], yr[sel_r], s=2, color="tab:blue",
-                   label=f"reduced ({np.count_nonzero(np.ones_like(xr)[sel_r]):,} points)")
+        # markers of a line, not a scatter: Agg rasterises the marker once and stamps it per point (the scatter
+        # of 200 000 circles was 7 s of the demo's first step); ms is the diameter of scatter's area s
+        ax.plot(xo[sel_o], yo[sel_o], ls="none", marker="o", ms=math.sqrt(18), mfc="none", mec="tab:red",
+                mew=0.5, label=f"original ({np.count_nonzero(np.ones_like(xo)[sel_o]):,} points)")
+        ax.plot(xr[sel_r], yr[sel_r], ls="none", marker="o", ms=math.sqrt(2), mew=0, color="tab:blue",
+                label=f"reduced ({np.count_nonzero(np.ones_like(xr)[sel_r]):,} points)")
         ax.set_xlabel("road-wheel angle (deg)")
         ax.set_ylabel("vy (kph)")
         ax.grid(alpha=0.3)

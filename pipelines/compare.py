@@ -236,7 +236,7 @@ def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, co
     label = f"{method}-{kernel}" if kernel else method
     rows, figures, invalid, frames = [], [], [], []
     for test in tests:
-        res = run_estimation(test, target, method, est)
+        res = run_estimation(test, target, method, est, keep_features=store is not None and method != "fused")
         tag = f"{test.name}__{label}__{ref_name if store is not None else 'none'}"
         row, failures = _written(test, res, out / "estimates" / f"{tag}.parquet", ref_name, kernel, setup_s)
         if failures:

@@ -35,6 +35,7 @@ class Estimation:
     total_s: float
     method: str
     target: str
+    features: dict[int, np.ndarray] | None = None  # nw/gpr with keep_features: the query features by row
 
     @property
     def per_point_ms(self) -> float:
@@ -57,8 +58,10 @@ def fitted_estimator(store: ReferenceStore, target: str, method: str, config: st
 
 
 def run_estimation(test: LoggedTest, target: str, method: str,
-                   estimator: KernelEstimator | FusedEstimator | StoreArbiter | None = None) -> Estimation:
-    """Estimate ``target`` on every sample of ``test`` with ``method`` (``estimator`` fitted for nw/gpr/fused)."""
+                   estimator: KernelEstimator | FusedEstimator | StoreArbiter | None = None, *,
+                   keep_features: bool = False) -> Estimation:
+    """Estimate ``target`` on every sample of ``test`` with ``method`` (``estimator`` fitted for nw/gpr/fused).
+    ``keep_features`` (a :class:`KernelEstimator`): the result also holds each sample's query features."""
     if target not in TARGETS:
         raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
     if method not in METHODS:
@@ -80,8 +83,10 @@ def run_estimation(test: LoggedTest, target: str, method: str,
         out = estimator.predict(frame, vehicle_constants(test.vehicle), target=target,
                                 axle_stiffness_n_per_rad=test.vehicle.axle_cornering_stiffness)
         return Estimation(out, float(out.attrs["elapsed_s"]), method, target)
-    out = estimator.predict(frame, vehicle_constants(test.vehicle))
-    return Estimation(out, float(out.attrs.get("elapsed_s", math.nan)), method, target)
+    features = {} if keep_features and isinstance(estimator, KernelEstimator) else None
+    out = (estimator.predict(frame, vehicle_constants(test.vehicle), features=features) if features is not None
+           else estimator.predict(frame, vehicle_constants(test.vehicle)))
+    return Estimation(out, float(out.attrs.get("elapsed_s", math.nan)), method, target, features)
 
 
 def failure_summary(frame: pd.DataFrame) -> str:

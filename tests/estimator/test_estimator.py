@@ -33,6 +33,25 @@ def test_streaming_equals_batch_bit_for_bit(fitted, held_out_logs, case):
         assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f"), col
 
 
+def test_predicts_feature_log_is_each_rows_query_and_leaves_out_a_sample_it_could_not_read(fitted, held_out_logs):
+    _, df, v = held_out_logs[0]
+    df = df.iloc[:40].copy()
+    df.loc[df.index[7], "ay"] = math.nan
+    kept: dict = {}
+    batch = fitted[0].predict(df, v, features=kept)
+    stream = fitted[0].stream(v)
+    expected = {}
+    for k, row in enumerate(df.to_dict("records")):
+        before = stream.last_features
+        stream.step(row)
+        if stream.last_features is not before:
+            expected[k] = stream.last_features
+    assert sorted(kept) == sorted(expected) == [k for k in range(40) if k != 7]
+    for k, x in expected.items():
+        np.testing.assert_array_equal(kept[k], x)
+    np.testing.assert_array_equal(batch["estimate"], fitted[0].predict(df, v)["estimate"])
+
+
 def test_gpr_returns_an_interval_around_its_estimate_and_nw_none(fitted, held_out_logs):
     _, df, v = held_out_logs[1]
     gpr = fitted[1].predict(df.iloc[:40], v)

@@ -85,3 +85,22 @@ def test_worst_point_distribution_stays_inside_the_figure_and_apart(store, held_
     assert all(f"{n}  (max " in texts for n in names)
     _assert_clear_layout(fig)
     assert np.isfinite([b.width for b in _boxes(fig)]).all()
+
+
+@pytest.mark.parametrize("method", ["nw", "gpr"])
+def test_worst_point_figure_from_kept_features_equals_stepping_again(store, held_out_logs, drawn, tmp_path, method):
+    """compare keeps each estimate's query features so that the worst-point figure need not step the estimator
+    to the worst sample again: both ways draw the same test point and the same selected reference points."""
+    _, df, v = held_out_logs[0]
+    est = KernelEstimator("vy", method).fit(store)
+    kept: dict = {}
+    frame = est.predict(df, v, features=kept)
+    test, plain = SimpleNamespace(frame=df), SimpleNamespace(frame=frame, target="vy")
+    worst_point_distribution(test, plain, est, store, v, tmp_path / "a.png")
+    worst_point_distribution(test, SimpleNamespace(frame=frame, target="vy", features=kept), est, store, v,
+                             tmp_path / "b.png")
+    a, b = drawn[-2], drawn[-1]
+    star_a, star_b = (np.asarray(f.axes[0].lines[-1].get_ydata()) for f in (a, b))
+    np.testing.assert_array_equal(star_a, star_b)
+    assert a.axes[0].get_title() == b.axes[0].get_title()  # the count of points, t and |error|
+    np.testing.assert_array_equal(np.asarray(a.canvas.buffer_rgba()), np.asarray(b.canvas.buffer_rgba()))
