@@ -77,19 +77,41 @@ def generated_logs() -> list[Path]:
     return out
 
 
-def replay_metrics(test: LoggedTest, vehicle, mu: float | None = None) -> dict:
-    """Replay ``test`` on ``vehicle`` at ``mu`` (default: the log's own friction); relative RMS of r and ay, vy
-    agreement."""
+def replay_metrics(test: LoggedTest, vehicle, mu: float | None = None, truth: LoggedTest | None = None) -> dict:
+    """Replay ``test`` on ``vehicle`` at ``mu`` (default: the log's own friction), its swa and speed as the inputs;
+    relative RMS of r and ay against ``truth`` (the clean log: what the car did; default ``test``) and against
+    ``test``'s measured channels (``*_meas``: sensor noise included), vy agreement with the truth."""
     t = LoggedTest(test.frame, vehicle, test.test, test.metadata, test.path)
     mu = mu if mu is not None else (test.mu if test.mu is not None else 1.0)
     res = regenerate(t, [mu], StopConditions.none())[0]
-    n = min(len(res.frame), len(test.frame))
-    sim, log = res.frame.iloc[:n], test.frame.iloc[:n]
-    rel = lambda c: float(np.sqrt(np.mean((sim[c].to_numpy() - log[c].to_numpy()) ** 2))
-                          / np.sqrt(np.mean(log[c].to_numpy() ** 2)))
+    ref = truth if truth is not None else test
+    n = min(len(res.frame), len(test.frame), len(ref.frame))
+    sim, log, meas = res.frame.iloc[:n], ref.frame.iloc[:n], test.frame.iloc[:n]
+
+    def rel(c, against):
+        return float(np.sqrt(np.mean((sim[c].to_numpy() - against[c].to_numpy()) ** 2))
+                     / np.sqrt(np.mean(against[c].to_numpy() ** 2)))
+
     vy_s, vy_l = sim["vy"].to_numpy(), log["vy"].to_numpy()
-    return {"yaw_rel": rel("yaw_rate"), "ay_rel": rel("ay"), "vy_corr": float(np.corrcoef(vy_s, vy_l)[0, 1]),
+    return {"yaw_rel": rel("yaw_rate", log), "ay_rel": rel("ay", log), "yaw_rel_meas": rel("yaw_rate", meas),
+            "ay_rel_meas": rel("ay", meas), "vy_corr": float(np.corrcoef(vy_s, vy_l)[0, 1]),
             "vy_std": float(np.std(vy_s) / np.std(vy_l)), "status": res.status, "n": n, "n_log": len(test.frame)}
+
+
+def clean_twin(noisy: Path) -> LoggedTest | None:
+    """The clean log beside a ``*_noisy`` one (the same run without sensor noise), if it is there."""
+    clean = noisy.with_name(noisy.name.replace("_noisy.parquet", ".parquet"))
+    return read_log(clean, require=["vx", "vy"]) if clean.exists() else None
+
+
+def noise_floor(test: LoggedTest, truth: LoggedTest | None, channel: str) -> float:
+    """The relative RMS of the sensor noise alone on ``channel`` (measured against clean): what even a perfect
+    simulator scores against the measured channel."""
+    if truth is None:
+        return float("nan")
+    n = min(len(test.frame), len(truth.frame))
+    a, b = test.frame[channel].to_numpy()[:n], truth.frame[channel].to_numpy()[:n]
+    return float(np.sqrt(np.mean((a - b) ** 2)) / np.sqrt(np.mean(b ** 2)))
 
 
 def main() -> None:
@@ -107,6 +129,7 @@ def main() -> None:
     shipped = sorted(p for p in (data_root() / "logs").glob("*_noisy.parquet"))
     logs = shipped + generated_logs()
     tests = {p.name.removesuffix("_noisy.parquet"): read_log(p, require=["vx", "vy"]) for p in logs}
+    truths = {p.name.removesuffix("_noisy.parquet"): clean_twin(p) for p in logs}
     rows, params, per_log_car = [], [], {}
     t_all = time.perf_counter()
     for name, test in tests.items():
@@ -115,11 +138,14 @@ def main() -> None:
         cal = calibrate([test], prior)
         wall = time.perf_counter() - t0
         per_log_car[name] = cal.vehicle
-        before, after = replay_metrics(test, prior), replay_metrics(test, cal.vehicle, cal.mu)
+        truth = truths[name]
+        before, after = replay_metrics(test, prior, truth=truth), replay_metrics(test, cal.vehicle, cal.mu, truth)
         rows.append({"log": name, "car": prior.name.removeprefix("CommonRoad "), "mu": test.mu, "mu_after": cal.mu,
                      "held_out": name.startswith("ho_"),
                      **{f"{k}_before": before[k] for k in ("yaw_rel", "ay_rel", "vy_corr", "vy_std")},
                      **{f"{k}_after": after[k] for k in ("yaw_rel", "ay_rel", "vy_corr", "vy_std")},
+                     "yaw_rel_meas_after": after["yaw_rel_meas"], "ay_rel_meas_after": after["ay_rel_meas"],
+                     "yaw_noise": noise_floor(test, truth, "yaw_rate"), "ay_noise": noise_floor(test, truth, "ay"),
                      "fitted": ", ".join(cal.fitted) or "-",
                      "held_by_fit": (cal.fits[0].held.removeprefix("c_alpha_").removesuffix("_n_per_rad") or "-")
                      if cal.fits else "-", "calib_s": wall})
@@ -153,7 +179,7 @@ def main() -> None:
         for other, test in tests.items():
             if other in names or test.vehicle.name.removeprefix("CommonRoad ") != car:
                 continue
-            m = replay_metrics(test, cal.vehicle)
+            m = replay_metrics(test, cal.vehicle, truth=truths[other])
             own = table.set_index("log").loc[other]
             cross_rows.append({"car": car, "calibrated_on": " + ".join(names), "replayed": other, "mu": test.mu,
                                "yaw_rel": m["yaw_rel"], "yaw_rel_own_fit": own["yaw_rel_after"],
@@ -210,6 +236,10 @@ def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame,
         "calibrated friction `mu_after` (after: the sidecar's `mu` unless the calibration identified friction, "
         "or raised it to what the log proves). "
         "vy columns compare the replay's lateral velocity with the log's ground truth, which the fit never saw. "
+        "`yaw_rel` and `ay_rel` compare the replay with the clean twin of the log (the same run without sensor "
+        "noise: what the car did); `*_meas_after` with the measured (noisy) channels the fit saw, and "
+        "`yaw_noise`, `ay_noise` are the sensor noise alone relative to the clean signal, which no simulator can "
+        "go below on the measured channels (lat5's ay 0.106 and lon3's 0.162 lie above the 0.10 target). "
         "Logs `ho_*` are held out: generated with the CommonRoad multi-body model for this check only. "
         "The simulator has issue 10's form (roll centres, reference point, a 2 ms steering lag, Fiala shape and "
         "load sensitivity); the CommonRoad sidecars state their reference point (the sprung-mass CG), and the "

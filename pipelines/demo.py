@@ -5,12 +5,13 @@
    upward (``regen --mu-from-log``) and heal with sparse admission; and at the thesis's mu 0.3, 0.5, 0.7, 0.9
    healed by the thesis's merged reduction, for comparison;
 3. sweep the harsh-maneuver manifolds (flick, acceleration in turn) on the Chevrolet Equinox and heal;
-4. calibrate the BMW 320i (the car of tests 2 and 6) on the first 10 s of its noisy step steer (measured channels
-   only), sweep the flick and acceleration-in-turn manifolds of that calibrated car and heal with sparse
-   admission, and regenerate those 10 s with the calibrated car (around its calibrated friction) into a second
-   healed store; compare base, the Equinox manifold and the calibrated car's two on held-back logs (the flick,
-   the step steer's last 10 s, the lane change of another car);
-5. regenerate the real Stanford run (evaluation only: it is never put into a store) at mu 0.9, 1.0, 1.1 and heal;
+4. regenerate the real Stanford run (evaluation only: it is never put into a store) at mu 0.9, 1.0, 1.1 and heal;
+5. (in a process of its own, beside steps 2-4: it needs only the base store) calibrate the BMW 320i (the car of
+   tests 2 and 6) on the first 10 s of its noisy step steer (measured channels only), sweep the flick and
+   acceleration-in-turn manifolds of that calibrated car and heal with sparse admission, and regenerate those
+   10 s with the calibrated car (around its calibrated friction) into a second healed store; compare base, the
+   Equinox manifold and the calibrated car's two on held-back logs (the flick, the step steer's last 10 s, the
+   lane change of another car);
 6. compare base and healed stores with NW, GPR, the Kalman-filter baseline and the fused filter (NW and GPR inside)
    on the shipped noisy logs and the Stanford run's last 90 s; print the tables; write figures and one HTML report.
 
@@ -123,8 +124,6 @@ def split_log(path: Path, out: Path, t_split_s: float) -> tuple[Path, Path]:
 
 
 def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
-    from velheal.healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
-
     t_all = time.perf_counter(), cpu_s()
     prepare_out(out)
     logs = data_root() / "logs"
@@ -139,71 +138,22 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     print(f"      {rep.runs} runs, {rep.rows_before} rows -> {rep.rows_after} after K-means reduction")
     _done(t0)
 
-    t0 = _step(2, n, "regenerate lateral tests 3 and 4 from the friction each log proves and at the thesis's "
-                     "mu 0.3 0.5 0.7 0.9, heal")
-    for name in REGEN_TESTS:
-        log = logs / f"{name}_noisy.parquet"
-        logged = read_log(log).frame
-        proven_mus, why = regen_frictions(None, proven_mu=friction_lower_bound(logged))
-        print(f"      {name}: mu {', '.join(f'{m:g}' for m in proven_mus)}, {why}")
-        regenerate(log, proven_mus, out / "regen", progress=True)
-        paths = regenerate(log, DEFAULT_MUS, out / "regen_thesis", progress=True)
-        regen_overlay(logged,
-                      {p.name.rsplit("_", 1)[-1].removesuffix(".parquet"): read_log(p).frame for p in paths},
-                      figures / f"regen_{name}.png", f"{name}: logged (noisy) and regenerated (Figure 6.10)")
-    heal(stores / "base", [out / "regen"], stores / "healed_regen")
-    # the published protocol: the thesis's frictions, its merged reduction
-    heal(stores / "base", [out / "regen_thesis"], stores / "healed_regen_thesis", mode="thesis")
-    _done(t0)
-
-    t0 = _step(3, n, "harsh-maneuver manifolds (flick, acceleration in turn) on the Chevrolet Equinox, heal")
-    spec = (SweepSpec(flick_limit_ratios=(0.8, 1.0, 1.3, 1.6), ait_cross_kph=(40.0, 75.0, 105.0),
-                      ait_slopes_mps2=(1.0, 2.0)) if quick else SweepSpec())
-    runs = run_sweep(spec, out / "sweep", workers=workers, progress=True)
-    print(f"      {len(runs)} runs; status: {runs['status'].value_counts().to_dict()}")
-    print("      share of runs that left the envelope, per (vx, mu):")
-    print("      " + envelope_share_table(runs).to_string().replace("\n", "\n      "))
-    print("      acceleration-in-turn runs that lost control, per mu:")
-    print("      " + lost_control_table(runs).to_string().replace("\n", "\n      "))
-    sweep_figures(out / "sweep", runs, spec, figures)
-    heal(stores / "base", [out / "sweep"], stores / "healed_manifold")
-    _done(t0)
-
-    t0 = _step(4, n, f"calibrate the BMW 320i on the first {CALIBRATION_S:g} s of its step steer, sweep and "
-                     "regenerate it, heal")
-    from .calibrate import run_calibration
-
-    eval_dir = out / "eval_logs"
-    calib_log, held_back = split_log(logs / f"{CALIBRATION_LOG}_noisy.parquet", eval_dir, CALIBRATION_S)
-    car = out / "calibrated" / "bmw_320i.vehicle.toml"
-    cal = run_calibration([calib_log], str(calib_log.with_name(calib_log.name.removesuffix(".parquet")
-                                                                + ".vehicle.toml")), car, progress=False,
-                          threads=workers)
-    print("      " + cal.table().replace("\n", "\n      "))
-    cspec = (SweepSpec(vehicle=str(car), flick_limit_ratios=(0.8, 1.0, 1.3, 1.6), ait_cross_kph=(40.0, 75.0, 105.0),
-                       ait_slopes_mps2=(1.0, 2.0)) if quick else SweepSpec(vehicle=str(car)))
-    cruns = run_sweep(cspec, out / "sweep_calibrated", workers=workers, progress=True)
-    print(f"      {len(cruns)} runs of the calibrated car; status: {cruns['status'].value_counts().to_dict()}")
-    admission = heal(stores / "base", [out / "sweep_calibrated"], stores / "healed_calibrated").admission
-    for line in admission.lines():
-        print("      " + line)
-    # the calibration log itself regenerated with the calibrated car (`velheal regen --vehicle CAR`)
-    cal_mus, why = regen_frictions(read_sidecar(car)[2].get("calibration"))
-    print(f"      regenerate the calibration log with the calibrated car: mu {', '.join(f'{m:g}' for m in cal_mus)}, "
-          f"{why}")
-    regenerate(calib_log, cal_mus, out / "regen_calibrated", progress=True, vehicle=load_vehicle(str(car)))
-    admission = heal(stores / "base", [out / "regen_calibrated"], stores / "healed_calibrated_regen").admission
-    for line in admission.lines():
-        print("      " + line)
-    _done(t0)
-
-    t0 = _step(5, n, f"regenerate the real Stanford run at mu {' '.join(map(str, STANFORD_MUS))}, heal")
-    # a race car beyond 150 kph and at 1 g: the thesis's stop conditions would end it early; none apply here
-    regenerate(data_root() / "real" / f"{STANFORD}.parquet", STANFORD_MUS, out / "regen_stanford", stops=False,
-               progress=True)
-    heal(stores / "base", [out / "regen_stanford"], stores / "healed_stanford")
-    stanford = stanford_eval_log(eval_dir)
-    _done(t0)
+    # step 5 (the calibrated test car: calibration, its sweep, its regeneration, two heals) needs only the base
+    # store: it runs in a process of its own beside steps 2-4 (their simulations and heals leave a core idle
+    # much of the time), and its printout follows step 4
+    side = process_pool(1)
+    try:
+        calibrated_step = side.submit(calibrated_car_step, out, workers, quick)
+        stanford = _steps_2_to_4(out, figures, workers, quick, n)
+        print(f"\n[5/{n}] calibrate the BMW 320i on the first {CALIBRATION_S:g} s of its step steer, sweep and "
+              "regenerate it, heal (in a process of its own, beside steps 2-4)", flush=True)
+        text, held_back, wall_s, cpu = calibrated_step.result()
+    except BaseException:
+        side.shutdown(wait=False, cancel_futures=True)  # its worker ends with this process
+        raise
+    side.shutdown()
+    print(text, end="")
+    print(f"      done in {wall_s:.1f} s (CPU {cpu:.1f} s) beside steps 2-4", flush=True)
 
     # the comparisons' estimators in parallel processes, one pool for all four (each worker loads a store once)
     release_memory(full=True)  # what the steps above freed, before the workers start
@@ -242,6 +192,95 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
                       "healing with the calibrated test car": calibrated, "longitudinal velocity": vx})
     print(f"\nreport: {out / 'index.html'}  (total {time.perf_counter() - t_all[0]:.0f} s, "
           f"CPU {cpu_s() - t_all[1]:.0f} s)", flush=True)
+
+
+def _steps_2_to_4(out: Path, figures: Path, workers: int, quick: bool, n: int) -> Path:
+    """Steps 2-4 of the demo (tests 3 and 4 regenerated, the Equinox's manifolds, the Stanford run regenerated,
+    each healed into a store of its own); returns the Stanford run's evaluation log."""
+    from velheal.healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
+
+    logs = data_root() / "logs"
+    stores = out / "stores"
+    t0 = _step(2, n, "regenerate lateral tests 3 and 4 from the friction each log proves and at the thesis's "
+                     "mu 0.3 0.5 0.7 0.9, heal")
+    for name in REGEN_TESTS:
+        log = logs / f"{name}_noisy.parquet"
+        logged = read_log(log).frame
+        proven_mus, why = regen_frictions(None, proven_mu=friction_lower_bound(logged))
+        print(f"      {name}: mu {', '.join(f'{m:g}' for m in proven_mus)}, {why}")
+        regenerate(log, proven_mus, out / "regen", progress=True)
+        paths = regenerate(log, DEFAULT_MUS, out / "regen_thesis", progress=True)
+        regen_overlay(logged,
+                      {p.name.rsplit("_", 1)[-1].removesuffix(".parquet"): read_log(p).frame for p in paths},
+                      figures / f"regen_{name}.png", f"{name}: logged (noisy) and regenerated (Figure 6.10)")
+    heal(stores / "base", [out / "regen"], stores / "healed_regen")
+    # the published protocol: the thesis's frictions, its merged reduction
+    heal(stores / "base", [out / "regen_thesis"], stores / "healed_regen_thesis", mode="thesis")
+    _done(t0)
+
+    t0 = _step(3, n, "harsh-maneuver manifolds (flick, acceleration in turn) on the Chevrolet Equinox, heal")
+    spec = (SweepSpec(flick_limit_ratios=(0.8, 1.0, 1.3, 1.6), ait_cross_kph=(40.0, 75.0, 105.0),
+                      ait_slopes_mps2=(1.0, 2.0)) if quick else SweepSpec())
+    runs = run_sweep(spec, out / "sweep", workers=workers, progress=True)
+    print(f"      {len(runs)} runs; status: {runs['status'].value_counts().to_dict()}")
+    print("      share of runs that left the envelope, per (vx, mu):")
+    print("      " + envelope_share_table(runs).to_string().replace("\n", "\n      "))
+    print("      acceleration-in-turn runs that lost control, per mu:")
+    print("      " + lost_control_table(runs).to_string().replace("\n", "\n      "))
+    sweep_figures(out / "sweep", runs, spec, figures)
+    heal(stores / "base", [out / "sweep"], stores / "healed_manifold")
+    _done(t0)
+
+    t0 = _step(4, n, f"regenerate the real Stanford run at mu {' '.join(map(str, STANFORD_MUS))}, heal")
+    # a race car beyond 150 kph and at 1 g: the thesis's stop conditions would end it early; none apply here
+    regenerate(data_root() / "real" / f"{STANFORD}.parquet", STANFORD_MUS, out / "regen_stanford", stops=False,
+               progress=True)
+    heal(stores / "base", [out / "regen_stanford"], stores / "healed_stanford")
+    stanford = stanford_eval_log(out / "eval_logs")
+    _done(t0)
+
+    return stanford
+
+
+def calibrated_car_step(out: Path, workers: int, quick: bool) -> tuple[str, Path, float, float]:
+    """The demo's step 5, in a process of its own: calibrate the BMW 320i on the first CALIBRATION_S of its noisy
+    step steer, sweep that car's manifolds and heal with them, regenerate the calibration log with that car and
+    heal with it. Returns what it printed, the held-back rest of the log, and its wall and CPU seconds."""
+    import io
+
+    from velheal.healing.sweep import SweepSpec, run_sweep
+
+    started, cpu0 = time.perf_counter(), cpu_s()
+    logs = data_root() / "logs"
+    stores = out / "stores"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from .calibrate import run_calibration
+
+        eval_dir = out / "eval_logs"
+        calib_log, held_back = split_log(logs / f"{CALIBRATION_LOG}_noisy.parquet", eval_dir, CALIBRATION_S)
+        car = out / "calibrated" / "bmw_320i.vehicle.toml"
+        cal = run_calibration([calib_log], str(calib_log.with_name(calib_log.name.removesuffix(".parquet")
+                                                                    + ".vehicle.toml")), car, progress=False,
+                              threads=workers)
+        print("      " + cal.table().replace("\n", "\n      "))
+        cspec = (SweepSpec(vehicle=str(car), flick_limit_ratios=(0.8, 1.0, 1.3, 1.6), ait_cross_kph=(40.0, 75.0, 105.0),
+                           ait_slopes_mps2=(1.0, 2.0)) if quick else SweepSpec(vehicle=str(car)))
+        cruns = run_sweep(cspec, out / "sweep_calibrated", workers=workers, progress=False)
+        print(f"      {len(cruns)} runs of the calibrated car; status: {cruns['status'].value_counts().to_dict()}")
+        admission = heal(stores / "base", [out / "sweep_calibrated"], stores / "healed_calibrated").admission
+        for line in admission.lines():
+            print("      " + line)
+        # the calibration log itself regenerated with the calibrated car (`velheal regen --vehicle CAR`)
+        cal_mus, why = regen_frictions(read_sidecar(car)[2].get("calibration"))
+        print(f"      regenerate the calibration log with the calibrated car: mu {', '.join(f'{m:g}' for m in cal_mus)}, "
+              f"{why}")
+        regenerate(calib_log, cal_mus, out / "regen_calibrated", progress=False, vehicle=load_vehicle(str(car)))
+        admission = heal(stores / "base", [out / "regen_calibrated"], stores / "healed_calibrated_regen").admission
+        for line in admission.lines():
+            print("      " + line)
+
+    return buf.getvalue(), held_back, time.perf_counter() - started, cpu_s() - cpu0
 
 
 def importance_figures(store_path: Path, figures: Path) -> None:
