@@ -259,7 +259,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError("--arbitrate needs --target vy, --method nw or gpr and two or more --reference stores "
                          "(the first the base store)")
     table = compare(inputs, methods, args.target, out, config=args.config, progress=not args.quiet, kernels=kernels,
-                    workers=args.workers, arbitrated=args.arbitrate)
+                    workers=args.workers, arbitrated=args.arbitrate, figures=args.figures)
     print(format_table(table))
     print(f"wrote {out / 'metrics.csv'}, {out / 'metrics.json'}, {out / 'report.html'}")
     return 0
@@ -483,6 +483,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="processes for the estimators (default 1; the same files but the measured times)")
     c.add_argument("--trust-log", action="store_true",
                    help="accept logs whose channels disagree (vx vs wheel speeds, ay vs vx*r) with a warning")
+    c.add_argument("--figures", choices=("all", "overlay", "none"), default="all",
+                   help="all (default): per log the overlay of every method and store, per estimate its panels "
+                        "and worst-point figure; overlay: the overlays only; none: estimates and metrics only "
+                        "(the figures are most of a comparison's time; the metrics are the same)")
 
     k = sub.add_parser("calibrate", help="identify the simulator's parameters of one car from its logged tests "
                                          "(measured channels only, never vy)")

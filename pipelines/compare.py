@@ -220,9 +220,14 @@ def _arbitrated(inputs: CompareInputs, jobs: list[tuple], results: list[dict], t
     return extra
 
 
-def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, config: str) -> dict:
+FIGURES = ("all", "overlay", "none")  # compare's figures: every kind, one overlay per log, or none
+
+
+def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, config: str,
+             figures_kind: str = "all") -> dict:
     """One estimator (``job`` from :func:`_jobs`, its store given or as a :func:`_store_ref`) on every test:
-    estimate files, figures; returns the metric rows, figures, estimate frames and invalid-sample lines."""
+    estimate files, figures (``figures_kind`` "all": its panels and worst-point figure per test); returns the
+    metric rows, figures, estimate frames and invalid-sample lines."""
     method, kernel, ref_name, store = job
     if isinstance(store, tuple):
         store = _worker_store(*store)
@@ -236,13 +241,17 @@ def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, co
     label = f"{method}-{kernel}" if kernel else method
     rows, figures, invalid, frames = [], [], [], []
     for test in tests:
-        res = run_estimation(test, target, method, est, keep_features=store is not None and method != "fused")
+        draw = figures_kind == "all"
+        res = run_estimation(test, target, method, est,
+                             keep_features=draw and store is not None and method != "fused")
         tag = f"{test.name}__{label}__{ref_name if store is not None else 'none'}"
         row, failures = _written(test, res, out / "estimates" / f"{tag}.parquet", ref_name, kernel, setup_s)
         if failures:
             invalid.append(f"{tag}: {failures}")
         rows.append(row)
         frames.append((test.name, f"{label} / {ref_name}", res.frame))
+        if not draw:
+            continue
         fig = estimation_panels(test, res, out / "figures" / f"{tag}.png",
                                 title=f"{test.name}: {label.upper()} on {ref_name}, {target}")
         figures.append((f"{test.name} — {label} — {ref_name}", str(fig.relative_to(out))))
@@ -266,8 +275,12 @@ def _overlay(test: LoggedTest, curves: list[tuple[str, pd.DataFrame]], target: s
 
 def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Path, config: str = "default",
             progress: bool = True, kernels: Sequence[str] = (DEFAULT_KERNEL,), *, workers: int = 1,
-            executor: cf.Executor | None = None, arbitrated: bool = False) -> pd.DataFrame:
+            executor: cf.Executor | None = None, arbitrated: bool = False, figures: str = "all") -> pd.DataFrame:
     """Run every (log, method, reference); write estimates, metrics.csv/json, figures and report.html.
+
+    ``figures``: "all" (per log the overlay of every method and store; per estimate the thesis's panels and,
+    for nw/gpr, the reference points at the worst estimate), "overlay" (the overlays only) or "none" (estimates
+    and metrics only: the figures cost most of a comparison's time). The metrics do not depend on it.
 
     ``arbitrated`` (vy, two or more stores): the first store is the base, and for nw and gpr each other store
     also gets a row ``<method>-arb`` (kernel ``arb``): the base store's estimate unless that store's follows the
@@ -280,6 +293,8 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
     it runs), except the measured times."""
     from tqdm import tqdm
 
+    if figures not in FIGURES:
+        raise ValueError(f"figures must be one of {', '.join(FIGURES)}, got {figures!r}")
     jobs = _jobs(inputs, methods, kernels)
     if arbitrated and (target != "vy" or len(inputs.stores) < 2 or not {"nw", "gpr"} & set(methods)):
         raise ValueError("arbitrated: needs --target vy, --method nw or gpr and two or more stores (the first "
@@ -290,12 +305,13 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
         if any(isinstance(s, StoreHandle) for _, s in inputs.stores):
             raise ValueError("a comparison in one process needs the stores loaded (load_inputs keep_stores=True)")
         for i, job in enumerate(jobs):
-            results[i] = _run_job(job, inputs.tests, target, out, config)
+            results[i] = _run_job(job, inputs.tests, target, out, config, figures)
             bar.update(len(inputs.tests))
         if arbitrated:
             results += _arbitrated(inputs, jobs, results, target, out)
         overlays = [_overlay(test, [(lab, fr) for r in results for name, lab, fr in r["frames"]
-                                    if name == test.name], target, out) for test in inputs.tests]
+                                    if name == test.name], target, out) for test in inputs.tests
+                    if figures != "none"]
     else:
         from velheal.healing.executor import process_pool
 
@@ -304,26 +320,27 @@ def compare(inputs: CompareInputs, methods: Sequence[str], target: str, out: Pat
             # store by store (a worker loads each store once), the store-less jobs last
             order = sorted(range(len(jobs)), key=lambda i: (jobs[i][3] is None, _store_rank(inputs, jobs[i][3]), i))
             futures = {ex.submit(_run_job, (*jobs[i][:3], _store_ref(jobs[i][3])), inputs.tests, target, out,
-                                 config): i for i in order}
+                                 config, figures): i for i in order}
             for fut in cf.as_completed(futures):
                 results[futures[fut]] = fut.result()
                 bar.update(len(inputs.tests))
             if arbitrated:
                 results += _arbitrated(inputs, jobs, results, target, out)
             drawn = [ex.submit(_overlay, test, [(lab, fr) for r in results for name, lab, fr in r["frames"]
-                                                if name == test.name], target, out) for test in inputs.tests]
+                                                if name == test.name], target, out) for test in inputs.tests
+                     if figures != "none"]
             overlays = [f.result() for f in drawn]
     bar.close()
     rows = [row for r in results for row in r["rows"]]
     for line in (line for r in results for line in r["invalid"]):  # the end-of-run summary of invalid samples
         print(line, file=sys.stderr)
-    figures = [(f"{test.name} — every method", src) for test, src in zip(inputs.tests, overlays)]
-    figures += [f for r in results for f in r["figures"]]
+    drawn_figures = [(f"{test.name} — every method", src) for test, src in zip(inputs.tests, overlays)]
+    drawn_figures += [f for r in results for f in r["figures"]]
     table = pd.DataFrame(rows, columns=list(METRIC_COLUMNS))
     write_text(out / "metrics.csv", table.to_csv(index=False))
     write_text(out / "metrics.json", json.dumps(_json_rows(table), indent=1))
     stores = {name: store.manifest.get("inputs", []) for name, store in inputs.stores}
-    write_text(out / "report.html", report_html(table, figures, target, stores))
+    write_text(out / "report.html", report_html(table, drawn_figures, target, stores))
     return table
 
 

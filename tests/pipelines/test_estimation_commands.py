@@ -328,3 +328,28 @@ def test_estimate_fused_with_a_healed_store_of_false_rows_stays_with_the_base(wo
     truth = pd.read_parquet(logs[0])["vy"].to_numpy()
     arb, base = (evaluate(truth, pd.read_parquet(tmp_path / f))["rmse"] for f in ("arb.parquet", "base.parquet"))
     assert arb <= 1.05 * base
+
+
+@pytest.mark.parametrize(("figures", "pngs"), [("overlay", "one per log"), ("none", "none")])
+def test_compare_figures_option_draws_less_and_changes_no_metric(world, tmp_path, figures, pngs):
+    """``--figures overlay`` draws one overlay per log and ``none`` no figure at all; the metrics and the estimate
+    files are those of the full comparison."""
+    _, store, logs = world
+    runs = {}
+    for kind in ("all", figures):
+        out = tmp_path / kind
+        assert main(["compare", *map(str, logs), "--reference", str(store), "--method", "nw", "--method", "kf",
+                     "--target", "vy", "--out", str(out), "--quiet", "--figures", kind]) == 0
+        runs[kind] = out
+    drawn = sorted(p.name for p in (runs[figures] / "figures").glob("*.png"))
+    if pngs == "none":
+        assert drawn == []
+    else:
+        assert drawn == sorted(f"{name}__all.png" for name in pd.read_csv(runs["all"] / "metrics.csv")["log"].unique())
+    assert len(list((runs["all"] / "figures").glob("*.png"))) > len(drawn)
+    a, b = (pd.read_csv(runs[k] / "metrics.csv").drop(columns=TIMED) for k in ("all", figures))
+    pd.testing.assert_frame_equal(a, b)
+    for f in (runs["all"] / "estimates").glob("*.parquet"):
+        pd.testing.assert_frame_equal(pd.read_parquet(f), pd.read_parquet(runs[figures] / "estimates" / f.name))
+    html = (runs[figures] / "report.html").read_text()
+    assert all(name in html for name in drawn)
