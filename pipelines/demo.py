@@ -139,21 +139,27 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
     _done(t0)
 
     # step 5 (the calibrated test car: calibration, its sweep, its regeneration, two heals) needs only the base
-    # store: it runs in a process of its own beside steps 2-4 (their simulations and heals leave a core idle
-    # much of the time), and its printout follows step 4
-    side = process_pool(1)
-    try:
-        calibrated_step = side.submit(calibrated_car_step, out, workers, quick)
+    # store: with workers it runs in a process of its own beside steps 2-4 (their simulations and heals leave a
+    # core idle much of the time), and its printout follows step 4; with one worker, after step 4
+    title = (f"calibrate the BMW 320i on the first {CALIBRATION_S:g} s of its step steer, sweep and regenerate "
+             "it, heal")
+    if workers > 1:
+        side = process_pool(1)
+        try:
+            calibrated_step = side.submit(calibrated_car_step, out, workers, quick)
+            stanford = _steps_2_to_4(out, figures, workers, quick, n)
+            print(f"\n[5/{n}] {title} (in a process of its own, beside steps 2-4)", flush=True)
+            text, held_back, wall_s, cpu = calibrated_step.result()
+        except BaseException:
+            side.shutdown(wait=False, cancel_futures=True)  # its worker ends with this process
+            raise
+        side.shutdown()
+    else:
         stanford = _steps_2_to_4(out, figures, workers, quick, n)
-        print(f"\n[5/{n}] calibrate the BMW 320i on the first {CALIBRATION_S:g} s of its step steer, sweep and "
-              "regenerate it, heal (in a process of its own, beside steps 2-4)", flush=True)
-        text, held_back, wall_s, cpu = calibrated_step.result()
-    except BaseException:
-        side.shutdown(wait=False, cancel_futures=True)  # its worker ends with this process
-        raise
-    side.shutdown()
+        print(f"\n[5/{n}] {title}", flush=True)
+        text, held_back, wall_s, cpu = calibrated_car_step(out, workers, quick)
     print(text, end="")
-    print(f"      done in {wall_s:.1f} s (CPU {cpu:.1f} s) beside steps 2-4", flush=True)
+    print(f"      done in {wall_s:.1f} s (CPU {cpu:.1f} s){' beside steps 2-4' if workers > 1 else ''}", flush=True)
 
     # the comparisons' estimators in parallel processes, one pool for all four (each worker loads a store once)
     release_memory(full=True)  # what the steps above freed, before the workers start
