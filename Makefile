@@ -14,7 +14,7 @@ $(BIN)/python:
 
 # Installs into the venv with uv (from PyPI, bytecode compiled on both cores: 33 s against pip's 69 s for the
 # runtime set, measured), or with pip where uv cannot be had; the same pyproject.toml and lower bounds either way.
-VENV_INSTALL = { $(BIN)/python -m pip install --quiet --disable-pip-version-check uv >/dev/null 2>&1 \
+VENV_INSTALL = { $(BIN)/python -m pip install --quiet --disable-pip-version-check "uv>=0.5" >/dev/null 2>&1 \
 	&& $(BIN)/python -m uv pip install --quiet --compile-bytecode --python $(BIN)/python $(1); } \
 	|| { echo "installing with pip (uv not available)"; $(BIN)/pip install --quiet --upgrade pip \
 	&& $(BIN)/pip install --quiet $(1); }
