@@ -253,6 +253,7 @@ def calibrated_car_step(out: Path, workers: int, quick: bool) -> tuple[str, Path
     step steer, sweep that car's manifolds and heal with them, regenerate the calibration log with that car and
     heal with it. Returns what it printed, the held-back rest of the log, and its wall and CPU seconds."""
     import io
+    from concurrent.futures import ThreadPoolExecutor
 
     from velheal.healing.sweep import SweepSpec, run_sweep
 
@@ -272,7 +273,10 @@ def calibrated_car_step(out: Path, workers: int, quick: bool) -> tuple[str, Path
         print("      " + cal.table().replace("\n", "\n      "))
         cspec = (SweepSpec(vehicle=str(car), flick_limit_ratios=(0.8, 1.0, 1.3, 1.6), ait_cross_kph=(40.0, 75.0, 105.0),
                            ait_slopes_mps2=(1.0, 2.0)) if quick else SweepSpec(vehicle=str(car)))
-        cruns = run_sweep(cspec, out / "sweep_calibrated", workers=workers, progress=False)
+        # the sweep in a thread of this process, not in worker processes of its own: beside steps 2-4 (whose
+        # sweep has its two workers) these would put the demo's process tree above 2 GB (2.3 GB measured)
+        with ThreadPoolExecutor(1, thread_name_prefix="velheal-sweep") as in_process:
+            cruns = run_sweep(cspec, out / "sweep_calibrated", workers=1, progress=False, executor=in_process)
         print(f"      {len(cruns)} runs of the calibrated car; status: {cruns['status'].value_counts().to_dict()}")
         admission = heal(stores / "base", [out / "sweep_calibrated"], stores / "healed_calibrated").admission
         for line in admission.lines():
