@@ -12,12 +12,18 @@ $(BIN)/python:
 	@test -n "$(PY)" || { echo "velheal needs Python >= 3.11: none found as python3, python3.14 ... python3.11 (set PY=...)" >&2; exit 1; }
 	$(PY) -m venv $(VENV)
 
-# Installs into the venv with uv (from PyPI, bytecode compiled on both cores: 33 s against pip's 69 s for the
+# Installs into the venv with uv (from PyPI, bytecode compiled on both cores: 23-33 s against pip's 69 s for the
 # runtime set, measured), or with pip where uv cannot be had; the same pyproject.toml and lower bounds either way.
+# uv does not read pip's configuration: behind a private index, `make INSTALLER=pip ...` installs with pip only.
+INSTALLER ?= uv
+PIP_INSTALL = $(BIN)/pip install --quiet --upgrade pip && $(BIN)/pip install --quiet $(1)
+ifeq ($(INSTALLER),pip)
+VENV_INSTALL = $(PIP_INSTALL)
+else
 VENV_INSTALL = { $(BIN)/python -m pip install --quiet --disable-pip-version-check "uv>=0.5" >/dev/null 2>&1 \
 	&& $(BIN)/python -m uv pip install --quiet --compile-bytecode --python $(BIN)/python $(1); } \
-	|| { echo "installing with pip (uv not available)"; $(BIN)/pip install --quiet --upgrade pip \
-	&& $(BIN)/pip install --quiet $(1); }
+	|| { echo "installing with pip (uv not available)"; $(PIP_INSTALL); }
+endif
 
 # `make install`: the package and the test tools; the demo needs the package alone (`.runtime`).
 $(VENV)/.installed: $(BIN)/python pyproject.toml
