@@ -240,8 +240,8 @@ def _run_job(job: tuple, tests: Sequence[LoggedTest], target: str, out: Path, co
     setup_s = time.perf_counter() - started
     label = f"{method}-{kernel}" if kernel else method
     rows, figures, invalid, frames = [], [], [], []
+    draw = figures_kind == "all"
     for test in tests:
-        draw = figures_kind == "all"
         res = run_estimation(test, target, method, est,
                              keep_features=draw and store is not None and method != "fused")
         tag = f"{test.name}__{label}__{ref_name if store is not None else 'none'}"

@@ -29,20 +29,18 @@ def _rmse(frame, log):
 
 def test_a_store_of_false_rows_is_not_believed(store, wrong, held_out_logs):
     arbiter = StoreArbiter("vy", "nw").fit(store, [wrong])
+    on_base, on_wrong = KernelEstimator("vy", "nw").fit(store), KernelEstimator("vy", "nw").fit(wrong)
     for _, log, v in held_out_logs:
-        base = KernelEstimator("vy", "nw").fit(store).predict(log, v)
-        alone = KernelEstimator("vy", "nw").fit(wrong).predict(log, v)
-        out = arbiter.predict(log, v)
+        base, alone, out = on_base.predict(log, v), on_wrong.predict(log, v), arbiter.predict(log, v)
         assert _rmse(alone, log) > 1.5 * _rmse(base, log)  # the planted store is much worse alone
         assert _rmse(out, log) <= 1.01 * _rmse(base, log)
 
 
 def test_a_right_store_is_taken_where_the_base_store_is_wrong(store, wrong, held_out_logs):
     arbiter = StoreArbiter("vy", "nw").fit(wrong, [store])
+    on_right, on_wrong = KernelEstimator("vy", "nw").fit(store), KernelEstimator("vy", "nw").fit(wrong)
     for _, log, v in held_out_logs:
-        right = KernelEstimator("vy", "nw").fit(store).predict(log, v)
-        base = KernelEstimator("vy", "nw").fit(wrong).predict(log, v)
-        out = arbiter.predict(log, v)
+        right, base, out = on_right.predict(log, v), on_wrong.predict(log, v), arbiter.predict(log, v)
         assert _rmse(out, log) < 0.7 * _rmse(base, log)
         assert _rmse(out, log) < 1.5 * _rmse(right, log)
         assert out.attrs["store_share"][store.name] > 0.5
