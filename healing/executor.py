@@ -93,30 +93,38 @@ def estimators_cached() -> bool | None:
         return None
 
 
-def warm_estimators() -> None:
-    """Compile (and cache on disk) every kernel a comparison runs: NW, GPR and the fused filter with either
-    kernel, for vx and vy, and the selection queries of its figures, on a small store of a shipped log. Run
-    in one worker of a pool that has other work, a later comparison's processes load them instead of each
-    compiling the same (measured in the demo: 46 s, paid by the first estimate)."""
+KERNELS = ("nw", "gpr")  # the estimators' kernels, each warmed by its own task (:func:`warm_estimators`)
+
+
+def warm_estimators(kernels: Sequence[str] = KERNELS) -> None:
+    """Compile (and cache on disk) every kernel a comparison runs with ``kernels``: the kernel estimator and the
+    fused filter on it, for vx and vy, and (with NW) the selection queries of the figures, on a small store of
+    a shipped log. Run in a worker of a pool that has other work, a later comparison's processes load them
+    instead of each compiling the same (measured in the demo: 46 s, paid by the first estimate). One task per
+    kernel lets two workers share the compiling (GPR's 21 s of it, NW's and the filter's 14 s), instead of one
+    compiling while the other waits (measured: the base library's step 47 -> 36 s on a fresh install)."""
     from velheal.estimator import KernelEstimator, ReferenceStore
     from velheal.estimator.fused import FusedEstimator
     from velheal.models.logio import LOG_COLUMNS, data_root, read_log
 
     from .constants import vehicle_constants
 
+    unknown = sorted(set(kernels) - set(KERNELS))
+    if unknown:
+        raise ValueError(f"kernels must be among {', '.join(KERNELS)}, got {', '.join(unknown)}")
     test = read_log(data_root() / "logs" / f"{WARM_LOG}.parquet", require=LOG_COLUMNS)
     vehicle = vehicle_constants(test.vehicle)
     store = ReferenceStore.build([test.frame], vehicle)
     probe = test.frame.iloc[:8].reset_index(drop=True)
     for target in ("vx", "vy"):
-        for method in ("nw", "gpr"):
+        for method in kernels:
             est = KernelEstimator(target, method).fit(store)
             est.predict(probe, vehicle)
-            z = est.selector_.Z[0]
-            est.selector_.select(z, est.selection.k_min, est.selection.k_max)
-            est.selector_.neighbours(z, est.gpr.n_neighbours, est.selection.k_max)
-        for kernel in ("nw", "gpr"):
-            FusedEstimator(kernel).fit(store).predict(probe, vehicle, target=target,
+            if method == "nw":  # the figures' queries from Python: one build, whichever kernel drew them
+                z = est.selector_.Z[0]
+                est.selector_.select(z, est.selection.k_min, est.selection.k_max)
+                est.selector_.neighbours(z, est.gpr.n_neighbours, est.selection.k_max)
+            FusedEstimator(method).fit(store).predict(probe, vehicle, target=target,
                                                       axle_stiffness_n_per_rad=test.vehicle.axle_cornering_stiffness)
 
 
@@ -124,7 +132,8 @@ def start_workers(ex: cf.Executor, workers: int, *, estimators: bool = False) ->
     """Start-up work for a fresh local pool of ``workers`` processes while the parent prepares the batches:
     with a compiled step loop on disk every worker imports the simulator; without, one worker compiles it (and
     says so, once) and the others wait to load it rather than compile the same. ``estimators``: with no
-    compiled estimator kernels on disk, another worker compiles those meanwhile (:func:`warm_estimators`).
+    compiled estimator kernels on disk, the other workers compile those meanwhile, one task per kernel
+    (:func:`warm_estimators`; with two workers the one that compiled the step loop takes NW's next).
     Returns the futures to wait for before submitting simulations, and those that may finish later."""
     from velheal.sim.simulator import kernel_cached
 
@@ -132,7 +141,8 @@ def start_workers(ex: cf.Executor, workers: int, *, estimators: bool = False) ->
         first = [ex.submit(warm_simulator) for _ in range(max(1, workers))]
     else:
         first = [ex.submit(warm_simulator, True)]
-    later = [ex.submit(warm_estimators)] if estimators and workers > 1 and estimators_cached() is False else []
+    later = ([ex.submit(warm_estimators, (kernel,)) for kernel in ("gpr", "nw")]  # the longer first
+             if estimators and workers > 1 and estimators_cached() is False else [])
     return first, later
 
 

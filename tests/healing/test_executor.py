@@ -62,3 +62,49 @@ def test_an_unreachable_scheduler_fails_in_seconds_with_one_line_and_leaves_noth
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "tcp://127.0.0.1:9" in err[0] and "cannot connect" in err[0]
     assert not out.exists()
+
+
+class _Recorder:
+    """An executor that records what is submitted and runs nothing."""
+
+    def __init__(self):
+        self.calls = []
+
+    def submit(self, fn, *args):
+        import concurrent.futures as cf
+
+        self.calls.append((fn.__name__, args))
+        return cf.Future()
+
+
+def test_fresh_install_compiles_the_step_loop_once_and_each_kernel_in_its_own_task(monkeypatch):
+    from velheal.healing import executor
+    from velheal.sim import simulator
+
+    monkeypatch.setattr(simulator, "kernel_cached", lambda: False)
+    monkeypatch.setattr(executor, "estimators_cached", lambda: False)
+    ex = _Recorder()
+    first, later = executor.start_workers(ex, 2, estimators=True)
+    assert ex.calls == [("warm_simulator", (True,)), ("warm_estimators", (("gpr",),)),
+                        ("warm_estimators", (("nw",),))]
+    assert (len(first), len(later)) == (1, 2)
+
+
+def test_cached_kernels_are_not_warmed_again(monkeypatch):
+    from velheal.healing import executor
+    from velheal.sim import simulator
+
+    monkeypatch.setattr(simulator, "kernel_cached", lambda: True)
+    monkeypatch.setattr(executor, "estimators_cached", lambda: True)
+    ex = _Recorder()
+    first, later = executor.start_workers(ex, 2, estimators=True)
+    assert [name for name, _ in ex.calls] == ["warm_simulator", "warm_simulator"] and later == []
+
+
+def test_warming_an_unknown_kernel_is_refused():
+    import pytest
+
+    from velheal.healing.executor import warm_estimators
+
+    with pytest.raises(ValueError, match="kernels must be among nw, gpr, got svr"):
+        warm_estimators(("svr",))
