@@ -97,7 +97,7 @@ def test_cached_kernels_are_not_warmed_again(monkeypatch):
     monkeypatch.setattr(simulator, "kernel_cached", lambda: True)
     monkeypatch.setattr(executor, "estimators_cached", lambda: True)
     ex = _Recorder()
-    first, later = executor.start_workers(ex, 2, estimators=True)
+    _first, later = executor.start_workers(ex, 2, estimators=True)
     assert [name for name, _ in ex.calls] == ["warm_simulator", "warm_simulator"] and later == []
 
 
