@@ -13,9 +13,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after the backend)
 
 
-def save_figure(fig, path: str | Path) -> Path:
+def save_figure(fig, path: str | Path, *, close: bool = True) -> Path:
     """Write ``fig`` to ``path`` (PNG, no software stamp, so the same figure gives the same bytes) through the one
-    atomic writer (:func:`velheal.atomic.replacing`), and close it."""
+    atomic writer (:func:`velheal.atomic.replacing`), and close it (``close=False``: a figure drawn again, such
+    as :func:`velheal.estimator.figures.estimation_panels`'s)."""
     from velheal.atomic import replacing
 
     path = Path(path)
@@ -23,7 +24,8 @@ def save_figure(fig, path: str | Path) -> Path:
         with replacing(path) as fh:
             fig.savefig(fh, format="png", dpi=110, metadata={"Software": None}, pil_kwargs={"compress_level": 1})
     finally:
-        plt.close(fig)
+        if close:
+            plt.close(fig)
     return path
 
 

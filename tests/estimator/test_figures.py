@@ -18,7 +18,7 @@ def drawn(monkeypatch):
 
     kept = []
 
-    def keep(fig, path):
+    def keep(fig, path, **_):
         fig.canvas.draw()
         kept.append(fig)
         return path
@@ -27,6 +27,7 @@ def drawn(monkeypatch):
     yield kept
     for fig in kept:
         plt.close(fig)
+    figures._CANVAS.figures = None  # the next test's figures new
 
 
 def _boxes(fig):
@@ -104,3 +105,51 @@ def test_worst_point_figure_from_kept_features_equals_stepping_again(store, held
     np.testing.assert_array_equal(star_a, star_b)
     assert a.axes[0].get_title() == b.axes[0].get_title()  # the count of points, t and |error|
     np.testing.assert_array_equal(np.asarray(a.canvas.buffer_rgba()), np.asarray(b.canvas.buffer_rgba()))
+
+
+def test_panels_drawn_into_the_reused_figure_equal_a_new_figures(store, held_out_logs, tmp_path, monkeypatch):
+    """estimation_panels draws every estimate into one figure per thread: after other estimates (another log,
+    method, band or none, title or none) its PNG has the pixels of the same estimate in a new figure."""
+    import velheal.estimator.figures as figures
+    from matplotlib.image import imread
+
+    cases = []
+    for (name, df, v), method, title in zip(held_out_logs[:2], ("gpr", "nw"), ("a title", "")):
+        frame = KernelEstimator("vy", method).fit(store).predict(df, v)
+        cases.append((SimpleNamespace(frame=df), SimpleNamespace(frame=frame, target="vy"), title))
+    assert np.isfinite(cases[0][1].frame["lower"]).any() and not np.isfinite(cases[1][1].frame["lower"]).any()
+
+    def pixels(case, name):
+        return imread(estimation_panels(*case[:2], tmp_path / name, title=case[2]))
+
+    new = []
+    for i, case in enumerate(cases):
+        monkeypatch.setattr(figures._CANVAS, "figures", None, raising=False)
+        new.append(pixels(case, f"new{i}.png"))
+    assert not np.array_equal(new[0], new[1])
+    for i in (0, 1, 0, 1):
+        np.testing.assert_array_equal(pixels(cases[i], f"again{i}.png"), new[i])
+
+
+def test_worst_point_figures_drawn_again_equal_a_new_figures(store, held_out_logs, tmp_path, monkeypatch):
+    """The worst-point figure is drawn into one figure per thread and layout: after another estimate's (another
+    log and method, so other points, counts and title) its PNG has the pixels of a new figure."""
+    import velheal.estimator.figures as figures
+    from matplotlib.image import imread
+
+    cases = []
+    for (name, df, v), method in zip(held_out_logs[:2], ("gpr", "nw")):
+        est = KernelEstimator("vy", method).fit(store)
+        cases.append((SimpleNamespace(frame=df), SimpleNamespace(frame=est.predict(df, v), target="vy"), est, v))
+
+    def pixels(case, name):
+        test, estimation, est, v = case
+        return imread(worst_point_distribution(test, estimation, est, store, v, tmp_path / name))
+
+    new = []
+    for i, case in enumerate(cases):
+        monkeypatch.setattr(figures._CANVAS, "figures", None, raising=False)
+        new.append(pixels(case, f"new{i}.png"))
+    assert not np.array_equal(new[0], new[1])
+    for i in (0, 1, 0):
+        np.testing.assert_array_equal(pixels(cases[i], f"again{i}.png"), new[i])
