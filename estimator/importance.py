@@ -41,8 +41,10 @@ def pearson(X: np.ndarray, y: np.ndarray) -> np.ndarray:
     y = np.asarray(y, dtype=float)
     xc = X - X.mean(axis=0)
     yc = y - y.mean()
-    num = xc.T @ yc
-    den = np.sqrt(np.multiply(xc, xc, out=xc).sum(axis=0)) * np.sqrt(yc @ yc)  # squared in place: one (n, d) less
+    # einsum's own loops, not BLAS: a threaded BLAS sums in an order that follows its thread count, and these
+    # scores go into every store's manifest and its estimators' weights (the same bytes on any machine)
+    num = np.einsum("ij,i->j", xc, yc)
+    den = np.sqrt(np.einsum("ij,ij->j", xc, xc)) * np.sqrt(np.einsum("i,i->", yc, yc))
     with np.errstate(invalid="ignore", divide="ignore"):
         rho = np.where(den > 0, num / den, 0.0)
     return rho

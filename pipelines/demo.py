@@ -147,7 +147,8 @@ def run_demo(out: Path, quick: bool = False, workers: int = 2) -> None:
         side = process_pool(1)
         try:
             calibrated_step = side.submit(calibrated_car_step, out, workers, quick)
-            stanford = _steps_2_to_4(out, figures, workers, quick, n)
+            with side_by_side_threads(True):
+                stanford = _steps_2_to_4(out, figures, workers, quick, n)
             print(f"\n[5/{n}] {title} (in a process of its own, beside steps 2-4)", flush=True)
             text, held_back, wall_s, cpu = calibrated_step.result()
         except BaseException:
@@ -248,6 +249,20 @@ def _steps_2_to_4(out: Path, figures: Path, workers: int, quick: bool, n: int) -
     return stanford
 
 
+def side_by_side_threads(side_by_side: bool):
+    """One OpenMP and one BLAS thread per process while steps 2-4 and step 5 run side by side.
+
+    Each process's threads spin while they wait between the short parallel loops of K-means (every heal) and
+    of BLAS, and with four threads on two cores the spinning took the other process's core: measured, steps
+    2-4 42 -> 27 s and the whole demo 108 -> 90 s. The stores and the calibrated car are the same bytes
+    either way (the K-means labels do not follow the thread count; the manifests' correlations are summed
+    without BLAS). Alone, two threads reduce faster (4.3-5.2 s against 6.4 s wall on 200 000 rows), and the
+    comparisons keep theirs."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1 if side_by_side else None)
+
+
 def calibrated_car_step(out: Path, workers: int, quick: bool) -> tuple[str, Path, float, float]:
     """The demo's step 5, in a process of its own: calibrate the BMW 320i on the first CALIBRATION_S of its noisy
     step steer, sweep that car's manifolds and heal with them, regenerate the calibration log with that car and
@@ -261,7 +276,7 @@ def calibrated_car_step(out: Path, workers: int, quick: bool) -> tuple[str, Path
     logs = data_root() / "logs"
     stores = out / "stores"
     buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
+    with contextlib.redirect_stdout(buf), side_by_side_threads(workers > 1):
         from .calibrate import run_calibration
 
         eval_dir = out / "eval_logs"

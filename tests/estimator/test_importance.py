@@ -1,7 +1,7 @@
 import numpy as np
 
 from velheal.estimator.figures import plot_importances
-from velheal.estimator.importance import importance, normalise
+from velheal.estimator.importance import importance, normalise, pearson
 
 
 def test_normalisation_maps_the_range_onto_unit_interval():
@@ -42,3 +42,19 @@ def test_pearson_is_numpys_correlation_on_a_random_set():
     expected = [np.corrcoef(X[:, j], y)[0, 1] for j in range(4)]
     np.testing.assert_allclose(pearson(X, y), expected, rtol=1e-12)
     np.testing.assert_array_equal(X, X_before)  # the caller's X is not squared in place
+
+
+def test_pearson_does_not_follow_the_blas_thread_count():
+    """The scores go into every store's manifest: one BLAS thread or two, the same bytes (a threaded matrix-vector
+    product sums in an order that follows its threads; 18 of these 18 scores moved in the last digit)."""
+    from threadpoolctl import threadpool_limits
+
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(200_000, 18))
+    y = X @ rng.normal(size=18) + rng.normal(size=200_000)
+    with threadpool_limits(limits=1):
+        one = pearson(X, y)
+    with threadpool_limits(limits=2):
+        two = pearson(X, y)
+    np.testing.assert_array_equal(one, two)
+    np.testing.assert_allclose(one, [np.corrcoef(X[:, j], y)[0, 1] for j in range(18)], rtol=1e-12)
