@@ -114,7 +114,7 @@ def test_panels_drawn_into_the_reused_figure_equal_a_new_figures(store, held_out
     from matplotlib.image import imread
 
     cases = []
-    for (name, df, v), method, title in zip(held_out_logs[:2], ("gpr", "nw"), ("a title", "")):
+    for (_, df, v), method, title in zip(held_out_logs[:2], ("gpr", "nw"), ("a title", "")):
         frame = KernelEstimator("vy", method).fit(store).predict(df, v)
         cases.append((SimpleNamespace(frame=df), SimpleNamespace(frame=frame, target="vy"), title))
     assert np.isfinite(cases[0][1].frame["lower"]).any() and not np.isfinite(cases[1][1].frame["lower"]).any()
@@ -138,7 +138,7 @@ def test_worst_point_figures_drawn_again_equal_a_new_figures(store, held_out_log
     from matplotlib.image import imread
 
     cases = []
-    for (name, df, v), method in zip(held_out_logs[:2], ("gpr", "nw")):
+    for (_, df, v), method in zip(held_out_logs[:2], ("gpr", "nw")):
         est = KernelEstimator("vy", method).fit(store)
         cases.append((SimpleNamespace(frame=df), SimpleNamespace(frame=est.predict(df, v), target="vy"), est, v))
 
