@@ -56,12 +56,37 @@ def _end_with_parent() -> None:
     threading.Thread(target=watch, name="end-with-parent", daemon=True).start()
 
 
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def worker_threads(workers: int) -> int:
+    """The OpenMP and BLAS threads each of ``workers`` processes gets: this machine's cores shared out, at least
+    one (as joblib's loky does)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // max(1, workers))
+
+
+def _start_worker(threads: int) -> None:
+    """Worker initializer: its OpenMP and BLAS libraries get ``threads`` threads (unless the user set them):
+    with every worker's library using every core, the threads that spin between short parallel loops took the
+    other workers' cores (measured in the demo's comparisons: 35.0 -> 33 s, the same metrics). Then
+    :func:`_end_with_parent`."""
+    if not any(v in os.environ for v in THREAD_VARIABLES):
+        for v in THREAD_VARIABLES:  # the libraries this worker loads next read them
+            os.environ[v] = str(threads)
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=threads)  # and those it has loaded
+    _end_with_parent()
+
+
 def process_pool(workers: int) -> cf.ProcessPoolExecutor:
-    """The product's local process pool: ``workers`` spawned processes that end with their parent."""
+    """The product's local process pool: ``workers`` spawned processes that end with their parent, each with its
+    share of the cores for its OpenMP and BLAS threads (:func:`worker_threads`)."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                  initializer=_end_with_parent)
+                                  initializer=_start_worker, initargs=(worker_threads(workers),))
 
 
 WARM_LOG = "lat1_dlc_85kph_dry_noisy"  # a shipped log: the estimators' warm-up store and samples

@@ -108,3 +108,30 @@ def test_warming_an_unknown_kernel_is_refused():
 
     with pytest.raises(ValueError, match="kernels must be among nw, gpr, got svr"):
         warm_estimators(("svr",))
+
+
+BLAS_THREADS = ("sorted({i['num_threads'] for i in __import__('threadpoolctl').threadpool_info() "
+                "if i['user_api'] == 'blas'}) if __import__('numpy') else None")
+
+
+def test_pool_workers_share_the_cores_among_their_blas_threads():
+    """Each of a pool's workers gets its share of the cores for its BLAS and OpenMP threads (with all of them
+    each, their spinning threads took each other's cores); numpy loaded after the worker started obeys it."""
+    from velheal.healing.executor import process_pool, worker_threads
+
+    with process_pool(2) as pool:
+        threads = pool.submit(eval, BLAS_THREADS).result()
+        variable = pool.submit(eval, "__import__('os').environ.get('OMP_NUM_THREADS')").result()
+    share = worker_threads(2)
+    assert threads == [share] and variable == str(share)
+    assert worker_threads(1) >= share >= 1
+
+
+def test_a_users_thread_settings_are_left_to_the_pools_workers(monkeypatch):
+    from velheal.healing.executor import process_pool
+
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    with process_pool(1) as pool:
+        assert pool.submit(eval, "__import__('os').environ.get('OMP_NUM_THREADS')").result() is None
+        assert pool.submit(eval, BLAS_THREADS).result() == [1]
