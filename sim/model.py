@@ -18,6 +18,7 @@ model (they do not interact); ``VehicleLayout`` holds the indices the kernel nee
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -47,11 +48,48 @@ def unloaded_radius_m(vehicle: Vehicle) -> tuple[float, float]:
     return vehicle.wheel_radius_m + fz_f / k, vehicle.wheel_radius_m + fz_r / k
 
 
-def vehicle_part(vehicle: Vehicle, model_name: str = "vehicle"):
+@dataclass(frozen=True)
+class PartParameters:
+    """Every number of a vehicle that its MJCF part holds (:func:`vehicle_part` reads nothing else), in SI units
+    as ``Vehicle`` gives them. The composed and compiled model is keyed on these, so that cars that differ only
+    in what the step loop reads (tires, friction, steering, drive and brake limits: most of what a calibration
+    varies) share one model instead of each being composed again (80 ms for a batch of eight)."""
+
+    unsprung_mass_kg: float
+    sprung_mass_kg: float
+    cg_height_m: float
+    wheel_radius_m: float
+    corner_positions_m: tuple[tuple[float, float], ...]
+    roll_inertia_kgm2: float
+    pitch_inertia_kgm2: float
+    chassis_yaw_inertia_kgm2: float
+    wheelbase_m: float
+    track_m: float
+    cg_to_front_m: float
+    cg_to_rear_m: float
+    suspension_stiffness_n_per_m: tuple[float, float]
+    suspension_damping_ns_per_m: tuple[float, float]
+    static_wheel_load_n: tuple[float, float]
+    suspension_axis_angle_rad: tuple[float, float]
+    wheel_inertia_kgm2: float
+
+
+def _frozen(value):
+    return tuple(_frozen(x) for x in value) if isinstance(value, (tuple, list)) else value
+
+
+def part_parameters(vehicle: Vehicle | PartParameters) -> PartParameters:
+    """The numbers of ``vehicle`` that its MJCF part holds."""
+    if isinstance(vehicle, PartParameters):
+        return vehicle
+    return PartParameters(**{f.name: _frozen(getattr(vehicle, f.name)) for f in dataclasses.fields(PartParameters)})
+
+
+def vehicle_part(vehicle: Vehicle | PartParameters, model_name: str = "vehicle"):
     """The MJCF part of one vehicle (root body ``chassis``; attach it with a free joint)."""
     mjcf = _mjcf()
     root = mjcf.RootElement(model=model_name)
-    v = vehicle
+    v = part_parameters(vehicle)
     m_u = v.unsprung_mass_kg
     m_carrier, m_wheel = 0.6 * m_u, 0.4 * m_u
     h = v.cg_height_m
@@ -139,7 +177,7 @@ def build(vehicles: list[Vehicle], timestep_s: float, spacing_m: float = 0.0):
     """
     import mujoco
 
-    model, layout = _compiled(tuple(vehicles), float(timestep_s), float(spacing_m))
+    model, layout = _compiled(vehicles, timestep_s, spacing_m)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     return model, data, layout
@@ -149,10 +187,10 @@ def _free_joint(i: int) -> str:
     return f"v{i}/free/"  # the free joint of vehicle i's attachment frame, as mjcf names it
 
 
-def compose(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
+def compose(vehicles: tuple[Vehicle | PartParameters, ...], timestep_s: float, spacing_m: float):
     """The ``mjcf`` model holding ``vehicles`` (what ``build`` compiles, through its text)."""
     world = arena(timestep_s, len(vehicles))
-    for i, v in enumerate(vehicles):
+    for i, v in enumerate(map(part_parameters, vehicles)):
         frame = world.attach(vehicle_part(v, model_name=f"v{i}"))
         frame.pos = [0.0, i * spacing_m, v.cg_height_m]
         name = frame.add("freejoint", name="free").full_identifier
@@ -163,34 +201,39 @@ def compose(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
     return world
 
 
-def _model(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
+def _model(parts: tuple[PartParameters, ...], timestep_s: float, spacing_m: float):
     """The compiled model, from the text of ``compose`` kept on disk (``models.diskcache``, beside numba's cache
     of the step loop): a new process compiles it in 3 ms instead of importing dm_control and composing it
     (0.1-0.2 s CPU for 1-8 vehicles, measured). Keyed by the sources of this module and of ``models.vehicle``
     (whose derived quantities the parts are built from), the vehicles' fields (their repr), the step, the
     spacing and the mujoco version (dm-control's is left out: asking for it costs 30 ms, and another mjcf writes
-    the same composition in other words at most)."""
+    the same composition in other words at most). ``parts``: the vehicles' :class:`PartParameters`."""
     import mujoco
 
     from velheal.models import vehicle as vehicle_module
     from velheal.models.diskcache import cached, source
 
-    parts = [source(__file__), source(vehicle_module.__file__), repr(vehicles), repr(timestep_s), repr(spacing_m),
-             mujoco.__version__]
-    return cached("mjcf", parts, lambda: compose(vehicles, timestep_s, spacing_m).to_xml_string(),
+    key = [source(__file__), source(vehicle_module.__file__), repr(parts), repr(timestep_s), repr(spacing_m),
+           mujoco.__version__]
+    return cached("mjcf", key, lambda: compose(parts, timestep_s, spacing_m).to_xml_string(),
                   mujoco.MjModel.from_xml_string)
 
 
+def _compiled(vehicles, timestep_s: float, spacing_m: float):
+    """The compiled model and layout of ``vehicles`` (cars or their :class:`PartParameters`), per process."""
+    return _compiled_parts(tuple(map(part_parameters, vehicles)), float(timestep_s), float(spacing_m))
+
+
 @functools.lru_cache(maxsize=16)
-def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float):
+def _compiled_parts(parts: tuple[PartParameters, ...], timestep_s: float, spacing_m: float):
     import os
 
     import mujoco
 
     os.environ.setdefault("MUJOCO_GL", "disable")
-    model = _model(vehicles, timestep_s, spacing_m)
-    free_names = [_free_joint(i) for i in range(len(vehicles))]
-    n = len(vehicles)
+    model = _model(parts, timestep_s, spacing_m)
+    free_names = [_free_joint(i) for i in range(len(parts))]
+    n = len(parts)
 
     def body(i, name):
         return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"v{i}/{name}")
@@ -230,5 +273,5 @@ def _compiled(vehicles: tuple[Vehicle, ...], timestep_s: float, spacing_m: float
     return model, layout
 
 
-__all__ = ["CORNERS", "VehicleLayout", "build", "compose", "unloaded_radius_m",
-           "vehicle_part"]
+__all__ = ["CORNERS", "PartParameters", "VehicleLayout", "build", "compose", "part_parameters",
+           "unloaded_radius_m", "vehicle_part"]

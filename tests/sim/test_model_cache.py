@@ -20,9 +20,9 @@ def cache(tmp_path, monkeypatch):
 
     monkeypatch.setattr(diskcache, "CACHE_ROOT", tmp_path)
     folder = tmp_path / "mjcf"
-    Mo._compiled.cache_clear()
+    Mo._compiled_parts.cache_clear()
     yield folder
-    Mo._compiled.cache_clear()
+    Mo._compiled_parts.cache_clear()
 
 
 def test_cached_text_compiles_the_composed_model(cache, monkeypatch):
@@ -35,7 +35,7 @@ def test_cached_text_compiles_the_composed_model(cache, monkeypatch):
     reference = mjcf.Physics.from_mjcf_model(Mo.compose(vehicles, 0.0025, 0.0)).model.ptr
     first, _ = Mo._compiled(vehicles, 0.0025, 0.0)
     assert len(list(cache.glob("*.txt"))) == 1
-    Mo._compiled.cache_clear()
+    Mo._compiled_parts.cache_clear()
 
     def no_composing(*args):
         raise AssertionError("composed again although the text was on disk")
@@ -71,7 +71,7 @@ def test_a_folder_that_cannot_be_written_is_no_error(cache, tmp_path, monkeypatc
 def test_a_damaged_file_is_composed_again(cache):
     v = load_vehicle("chevrolet_equinox")
     good = _binary(Mo._compiled((v,), 0.0025, 0.0)[0])
-    Mo._compiled.cache_clear()
+    Mo._compiled_parts.cache_clear()
     (path,) = cache.glob("*.txt")
     path.write_text("<mujoco><worldbody><body")  # cut short
     assert _binary(Mo._compiled((v,), 0.0025, 0.0)[0]) == good
@@ -85,9 +85,24 @@ def test_an_edit_of_the_vehicle_module_is_another_file(cache, monkeypatch):
 
     v = load_vehicle("chevrolet_equinox")
     Mo._compiled((v,), 0.0025, 0.0)
-    Mo._compiled.cache_clear()
+    Mo._compiled_parts.cache_clear()
     real = diskcache.source
     monkeypatch.setattr(diskcache, "source",
                         lambda p: real(p) + ("\n# edited" if str(p) == vehicle_module.__file__ else ""))
     Mo._compiled((v,), 0.0025, 0.0)
     assert len(list(cache.glob("*.txt"))) == 2
+
+
+def test_cars_that_differ_only_in_what_the_step_loop_reads_share_one_model(cache):
+    """Tires, friction, steering and drive limits are the step loop's: those cars share one composed and
+    compiled model (a calibration varies mostly these); a number the part holds (yaw inertia) is another."""
+    v = load_vehicle("chevrolet_equinox")
+    tires = v.replace(c_alpha_front_n_per_rad=1.2 * v.c_alpha_front_n_per_rad, steering_ratio=15.0)
+    assert tires != v and Mo.part_parameters(tires) == Mo.part_parameters(v)
+    first, _ = Mo._compiled((v, v), 0.0025, 0.0)
+    assert Mo._compiled((tires, v), 0.0025, 0.0)[0] is first
+    heavier = v.replace(yaw_inertia_kgm2=1.1 * v.yaw_inertia_kgm2)
+    other, _ = Mo._compiled((heavier, v), 0.0025, 0.0)
+    assert other is not first and len(list(cache.glob("*.txt"))) == 2
+    assert other.body_inertia[2][2] > first.body_inertia[2][2]
+    assert _binary(Mo._compiled((Mo.part_parameters(v),) * 2, 0.0025, 0.0)[0]) == _binary(first)
