@@ -127,7 +127,7 @@ def warm_estimators(kernels: Sequence[str] = KERNELS) -> None:
     a shipped log. Run in a worker of a pool that has other work, a later comparison's processes load them
     instead of each compiling the same (measured in the demo: 46 s, paid by the first estimate). One task per
     kernel lets two workers share the compiling (GPR's 21 s of it, NW's and the filter's 14 s), instead of one
-    compiling while the other waits (measured: the base library's step 47 -> 36 s on a fresh install)."""
+    compiling while the other waits (measured: the base library's step 47 -> 38 s on a fresh install)."""
     from velheal.estimator import KernelEstimator, ReferenceStore
     from velheal.estimator.fused import FusedEstimator
     from velheal.models.logio import LOG_COLUMNS, data_root, read_log

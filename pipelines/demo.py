@@ -254,10 +254,10 @@ def side_by_side_threads(side_by_side: bool):
 
     Each process's threads spin while they wait between the short parallel loops of K-means (every heal) and
     of BLAS, and with four threads on two cores the spinning took the other process's core: measured, steps
-    2-4 42 -> 27 s and the whole demo 108 -> 90 s. The stores and the calibrated car are the same bytes
+    2-4 42 -> 27 s and the whole demo 108 -> 97 s. The stores and the calibrated car are the same bytes
     either way (the K-means labels do not follow the thread count; the manifests' correlations are summed
-    without BLAS). Alone, two threads reduce faster (4.3-5.2 s against 6.4 s wall on 200 000 rows), and the
-    comparisons keep theirs."""
+    without BLAS). Alone, two threads reduce faster (4.3-5.2 s against 6.4 s wall on 200 000 rows), so the
+    limit holds only here (pool workers get their share of the cores: ``executor.process_pool``)."""
     from threadpoolctl import threadpool_limits
 
     return threadpool_limits(limits=1 if side_by_side else None)
