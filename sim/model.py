@@ -53,7 +53,7 @@ class PartParameters:
     """Every number of a vehicle that its MJCF part holds (:func:`vehicle_part` reads nothing else), in SI units
     as ``Vehicle`` gives them. The composed and compiled model is keyed on these, so that cars that differ only
     in what the step loop reads (tires, friction, steering, drive and brake limits: most of what a calibration
-    varies) share one model instead of each being composed again (80 ms for a batch of eight)."""
+    varies) share one model instead of each being composed again (about 90 ms for a batch of eight)."""
 
     unsprung_mass_kg: float
     sprung_mass_kg: float
