@@ -205,9 +205,9 @@ def _model(parts: tuple[PartParameters, ...], timestep_s: float, spacing_m: floa
     """The compiled model, from the text of ``compose`` kept on disk (``models.diskcache``, beside numba's cache
     of the step loop): a new process compiles it in 3 ms instead of importing dm_control and composing it
     (0.1-0.2 s CPU for 1-8 vehicles, measured). Keyed by the sources of this module and of ``models.vehicle``
-    (whose derived quantities the parts are built from), the vehicles' fields (their repr), the step, the
-    spacing and the mujoco version (dm-control's is left out: asking for it costs 30 ms, and another mjcf writes
-    the same composition in other words at most). ``parts``: the vehicles' :class:`PartParameters`."""
+    (whose derived quantities the parts are built from), ``parts`` (the vehicles' :class:`PartParameters`, their
+    repr), the step, the spacing and the mujoco version (dm-control's is left out: asking for it costs 30 ms, and
+    another mjcf writes the same composition in other words at most)."""
     import mujoco
 
     from velheal.models import vehicle as vehicle_module
