@@ -5,8 +5,9 @@ regenerate lateral tests 3 and 4 at the default frictions, the default sweep, th
 calibration of the BMW 320i on the first 10 s of its step steer, ``estimate`` with every method, ``compare`` of
 the six noisy lateral logs on four stores with every method, and (``--demo``) the whole ``velheal demo``.
 Measured as in :mod:`benchmarks.scaling`: ``ru_maxrss`` of the command's process (``os.wait4``: the largest
-single process) and the resident memory of its whole process tree sampled every 50 ms (worker processes
-included, shared pages counted in every process: the sum errs high).
+single process) and the resident memory of its whole process tree sampled every 50 ms (worker processes and
+their fork server included): the RSS sum (shared pages counted in every process: it errs high) and, every
+200 ms, the PSS sum (each shared page split among its processes).
 
 Run: ``python -m benchmarks.memory [--store BASE] [--demo]``; the table goes to
 ``benchmarks/results/memory.md``. Without ``--store`` the base store is built (that step is measured too).
@@ -93,17 +94,22 @@ def main(argv: list[str] | None = None) -> None:
         for name, argv_ in steps:
             r = measure(argv_)
             rows.append((name, r))
-            print(f"{name}: {r['wall_s']:.1f} s, ru_maxrss {r['maxrss_mb']:.0f} MB, tree {r['tree_peak_mb']:.0f} MB, "
+            print(f"{name}: {r['wall_s']:.1f} s, ru_maxrss {r['maxrss_mb']:.0f} MB, tree {r['tree_peak_mb']:.0f} MB "
+                  f"(PSS {r['tree_pss_mb']:.0f}), "
                   f"exit {r['exit']}{(' ' + r['error'][-300:]) if r.get('error') else ''}", flush=True)
         shutil.rmtree(work, ignore_errors=True)
     lines = [f"# benchmarks/memory.py, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} (2 cores shared)", "",
              "Peak memory of each command on the shipped data: `ru_maxrss` of the command's process and the sampled "
-             "peak of its whole process tree (workers included; shared pages counted per process, so it errs "
-             f"high). Limit: {LIMIT_MB} MB.", "",
-             "| command | wall s | ru_maxrss MB | tree peak MB | under 2 GB | exit |", "|---|---:|---:|---:|---|---:|"]
+             "peaks of its whole process tree (workers and their fork server included): the RSS sum counts shared "
+             "pages in every process, so it errs high (the workers share the simulator's pages with the fork server "
+             "they are forked from); the PSS sum counts each page once. Limit: "
+             f"{LIMIT_MB} MB, judged on the largest of the three.", "",
+             "| command | wall s | ru_maxrss MB | tree peak MB (RSS sum) | tree peak MB (PSS sum) | under 2 GB | exit |",
+             "|---|---:|---:|---:|---:|---|---:|"]
     for name, r in rows:
-        peak = max(r["maxrss_mb"], r["tree_peak_mb"])
+        peak = max(r["maxrss_mb"], r["tree_peak_mb"], r["tree_pss_mb"])
         lines.append(f"| {name} | {r['wall_s']:.1f} | {r['maxrss_mb']:.0f} | {r['tree_peak_mb']:.0f} | "
+                     f"{r['tree_pss_mb']:.0f} | "
                      f"{'yes' if peak < LIMIT_MB else '**no**'} | {r['exit']} |")
     from velheal.atomic import write_text
 

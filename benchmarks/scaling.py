@@ -183,35 +183,42 @@ def make_hour_log(out: Path, hours: float) -> Path:
 
 # --- the parent's measurement -----------------------------------------------------------------------------
 
-def _tree_rss(pid: int) -> int:
+def _tree_memory(pid: int, pss: bool) -> tuple[int, int]:
+    """The resident memory of ``pid`` and its descendants, summed (bytes): RSS (shared pages counted in every
+    process) and, with ``pss``, PSS (each shared page split among the processes that share it; 0 without)."""
     import psutil
 
     try:
         p = psutil.Process(pid)
         procs = [p, *p.children(recursive=True)]
     except psutil.Error:
-        return 0
-    total = 0
+        return 0, 0
+    rss = proportional = 0
     for q in procs:
         try:
-            total += q.memory_info().rss
-        except psutil.Error:
+            rss += q.memory_info().rss
+            proportional += q.memory_full_info().pss if pss else 0
+        except (psutil.Error, AttributeError):
             pass
-    return total
+    return rss, proportional
 
 
 def measure(argv: list[str], env: dict | None = None) -> dict:
-    """Run ``argv`` as a child: wall time, ru_maxrss of the child (MB), sampled peak of its process tree (MB),
+    """Run ``argv`` as a child: wall time, ru_maxrss of the child (MB), sampled peaks of its process tree (MB:
+    the RSS sum and the PSS sum, which counts a page its workers share with the fork server once),
     and the JSON of its last stdout line (children of this module), or its exit code."""
     started = time.perf_counter()
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, **(env or {})})
-    peak = [0]
+    peak = [0, 0]
     done = threading.Event()
 
     def sample() -> None:
-        while not done.is_set():
-            peak[0] = max(peak[0], _tree_rss(proc.pid))
+        n = 0
+        while not done.is_set():  # PSS (reading every process's smaps) every fourth sample
+            rss, pss = _tree_memory(proc.pid, pss=n % 4 == 0)
+            peak[0], peak[1] = max(peak[0], rss), max(peak[1], pss)
+            n += 1
             done.wait(0.05)
 
     sampler = threading.Thread(target=sample, daemon=True)
@@ -227,6 +234,7 @@ def measure(argv: list[str], env: dict | None = None) -> dict:
     sampler.join()
     proc.returncode = os.waitstatus_to_exitcode(status)
     result = {"wall_s": wall, "maxrss_mb": usage.ru_maxrss / 1024, "tree_peak_mb": peak[0] / 2**20,
+              "tree_pss_mb": peak[1] / 2**20,
               "exit": proc.returncode}
     lines = [ln for ln in out_box.get("out", "").splitlines() if ln.startswith("{")]
     if proc.returncode != 0:

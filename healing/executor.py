@@ -3,9 +3,9 @@
 ``open_executor(workers, scheduler)`` yields an object with the ``concurrent.futures.Executor`` interface:
 
 * ``scheduler=None``: :func:`process_pool` — the product's one process-pool policy, used by every pool it
-  opens: spawned processes (the parent may hold threads of casadi, tqdm or a Dask client, which forking would
-  copy half-way), each of which ends as soon as its parent does, however the parent ends (``kill -9``
-  included: a thread in each worker waits on the parent's sentinel);
+  opens: processes forked from a fork server (:func:`start_fork_server`, which may have imported the
+  simulator for them), each of which ends as soon as its parent does, however the parent ends (``kill -9``
+  included: a thread in each worker waits on the parent's sentinel, and the server ends with its last client);
 * ``scheduler`` an address (``tcp://host:8786``, ``tls://...``, or a ``LocalCluster``'s ``scheduler_address``)
   or an existing ``distributed.Client``: that cluster's ``Client.get_executor()``. A client made here is closed
   on exit; a scheduler that does not answer within ``connect_timeout_s`` raises :class:`SchedulerError`.
@@ -22,11 +22,9 @@ from __future__ import annotations
 import atexit
 import concurrent.futures as cf
 import gc
-import importlib
 import multiprocessing
 import os
 import threading
-import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
@@ -66,27 +64,59 @@ def worker_threads(workers: int) -> int:
     return max(1, cores // max(1, workers))
 
 
-def _start_worker(threads: int) -> None:
-    """Worker initializer: its OpenMP and BLAS libraries get ``threads`` threads (unless the user set them):
-    with every worker's library using every core, the threads that spin between short parallel loops took the
-    other workers' cores (measured in the demo's comparisons: 35.0 -> 33 s, the same metrics). Then
-    :func:`_end_with_parent`."""
+def _start_worker(threads: int, environ: dict[str, str]) -> None:
+    """Worker initializer: the environment of the pool's creator (``environ``, taken when the pool was made;
+    a worker forked from the fork server would otherwise have the server's, from when it started); its OpenMP
+    and BLAS libraries get ``threads`` threads unless the user set them: with every worker's library using every
+    core, the threads that spin between short parallel loops took the other workers' cores (measured in the
+    demo's comparisons: 35.0 -> 33 s, the same metrics). A user's setting is given to the libraries the server
+    loaded before it was made (they read the server's environment). Then :func:`_end_with_parent`."""
+    from threadpoolctl import threadpool_limits
+
+    os.environ.clear()
+    os.environ.update(environ)
     if not any(v in os.environ for v in THREAD_VARIABLES):
         for v in THREAD_VARIABLES:  # the libraries this worker loads next read them
             os.environ[v] = str(threads)
-        from threadpoolctl import threadpool_limits
-
         threadpool_limits(limits=threads)  # and those it has loaded
+    else:
+        for api, variables in (("blas", ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")),
+                               ("openmp", ("OMP_NUM_THREADS",))):
+            n = next((int(os.environ[v]) for v in variables if os.environ.get(v, "").strip().isdigit()), None)
+            if n:
+                threadpool_limits(limits=n, user_api=api)
     _end_with_parent()
 
 
+SIMULATOR_PRELOAD = ("velheal.healing.preload",)  # the simulator's and the sweep's modules, its loop loaded
+_FORK_SERVER: dict[str, tuple[str, ...] | None] = {"preload": None}  # this process's server: what it preloads
+
+
+def start_fork_server(preload: Sequence[str] = ()) -> None:
+    """Start this process's fork server, from which every worker of :func:`process_pool` is forked; it returns
+    at once. The server imports ``preload`` once (:data:`SIMULATOR_PRELOAD`: 1.2 s of CPU) while the caller
+    goes on importing and preparing, so that each worker starts with them instead of importing them itself
+    (measured: the default sweep 5.3-5.5 -> 4.6-4.7 s, 9.7 -> 7.8 CPU s). A server already running keeps what it
+    has: the first call of a process decides (the command line's, for its command)."""
+    from multiprocessing import forkserver
+
+    if _FORK_SERVER["preload"] is None:
+        multiprocessing.get_context("forkserver").set_forkserver_preload(list(preload))
+        _FORK_SERVER["preload"] = tuple(preload)
+    forkserver.ensure_running()
+
+
 def process_pool(workers: int) -> cf.ProcessPoolExecutor:
-    """The product's local process pool: ``workers`` spawned processes that end with their parent, each with its
-    share of the cores for its OpenMP and BLAS threads (:func:`worker_threads`)."""
+    """The product's local process pool: ``workers`` processes forked from this process's fork server
+    (:func:`start_fork_server`; started here with nothing preloaded if it is not running), that end with their
+    parent, each with its share of the cores for its OpenMP and BLAS threads (:func:`worker_threads`). A fork
+    server, not a fork of the caller: the caller may hold threads (casadi's, tqdm's, a Dask client's) that a fork
+    would copy half-way; the server holds none."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                  initializer=_start_worker, initargs=(worker_threads(workers),))
+    start_fork_server()
+    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver"),
+                                  initializer=_start_worker, initargs=(worker_threads(workers), dict(os.environ)))
 
 
 WARM_LOG = "lat1_dlc_85kph_dry_noisy"  # a shipped log: the estimators' warm-up store and samples
@@ -183,28 +213,12 @@ def connect(scheduler: str, timeout_s: float = CONNECT_TIMEOUT_S):
                              f"({type(exc).__name__})") from None
 
 
-def _preload(modules: tuple[str, ...]) -> None:
-    """Worker start-up task: import ``modules`` and freeze what they made for the collector (``gc.freeze``)."""
-    for name in modules:
-        importlib.import_module(name)
-    gc.freeze()
-
-
-def _report_preload(future: cf.Future) -> None:
-    if not future.cancelled() and future.exception() is not None:
-        warnings.warn(f"a worker could not preload its modules: {future.exception()!r}", stacklevel=1)
-
-
 @contextmanager
-def open_executor(workers: int = 2, scheduler: Any = None, preload: Sequence[str] = ()) -> Iterator[cf.Executor]:
-    """A ``concurrent.futures``-style executor: local processes, or a Dask cluster when ``scheduler`` is given.
-
-    ``preload``: modules each local worker imports at once, so that the workers start (1.3 s of CPU each for the
-    simulator's modules and numba's cache, measured) while the caller is still importing and preparing."""
+def open_executor(workers: int = 2, scheduler: Any = None) -> Iterator[cf.Executor]:
+    """A ``concurrent.futures``-style executor: local processes (:func:`process_pool`), or a Dask cluster when
+    ``scheduler`` is given."""
     if scheduler is None:
         with process_pool(workers) as ex:
-            for _ in range(workers if preload else 0):
-                ex.submit(_preload, tuple(preload)).add_done_callback(_report_preload)
             yield ex
         return
     from distributed import Client
@@ -233,4 +247,4 @@ def run_all(executor: cf.Executor, fn: Callable, payloads: Sequence[tuple],
 
 
 __all__ = ["SchedulerError", "connect", "estimators_cached", "open_executor", "process_pool", "run_all",
-           "start_workers", "warm_estimators", "warm_simulator"]
+           "SIMULATOR_PRELOAD", "start_fork_server", "start_workers", "warm_estimators", "warm_simulator"]

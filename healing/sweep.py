@@ -41,7 +41,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import tomli_w
 
 from velheal.atomic import OutputConflict, write_many, write_text
 from velheal.models.envelope import envelope, exceedance
@@ -272,8 +271,8 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
     (one compiled MuJoCo model), label them, and write (atomically) ``<id>.parquet`` + ``<id>.vehicle.toml``
     whose ``[test]`` table holds the run's parameters, envelope figures, status and stop reason. A run that
     cannot be built or raises is written as failed. ``tilt_rad``: the road's (bank, grade) of every run.
-    Returns each written run's ``[test]`` table as its sidecar reads back (id -> table, in the queue's order), so
-    that the parent builds ``runs.csv`` without reading the files again."""
+    Returns each written run's ``[test]`` table as its sidecar reads back (id -> table, in the queue's order:
+    numpy floats as floats, no None), so that the parent builds ``runs.csv`` without reading the files again."""
     from velheal.sim.simulator import simulate
 
     out = Path(out_dir)
@@ -323,7 +322,7 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
         test.update(_run_figures(frame))
         test["lost_control"] = test["stop_reason"] in LOST_CONTROL_REASONS
         files += log_files(out / f"{r.id}.parquet", frame, vehicle, test=test)
-        written[r.id] = tomllib.loads(tomli_w.dumps({"test": {k: v for k, v in test.items() if v is not None}}))["test"]
+        written[r.id] = {k: float(v) if isinstance(v, float) else v for k, v in test.items() if v is not None}
     write_many(files)  # the whole queue's logs with one flush
     return written
 

@@ -136,7 +136,17 @@ def _new_store_path(path: Path, flag: str = "--out") -> Path:
     return path
 
 
+def _start_simulator_server() -> None:
+    """Start the fork server of this command's worker processes with the simulator imported and its loop
+    loaded (``executor.start_fork_server``): its imports run beside this process's own."""
+    from velheal.healing.executor import SIMULATOR_PRELOAD, start_fork_server
+
+    start_fork_server(SIMULATOR_PRELOAD)
+
+
 def cmd_build_reference(args: argparse.Namespace) -> int:
+    if args.workers > 1:
+        _start_simulator_server()
     from velheal.healing.library import LibrarySpec
     from velheal.healing.reference import build_reference
 
@@ -268,9 +278,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     import time
 
-    from velheal.models.logio import TILT_LIMIT_RAD, load_vehicle
-
     started = time.perf_counter()
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    if args.scheduler is None:
+        _start_simulator_server()
+    from velheal.models.logio import TILT_LIMIT_RAD, load_vehicle
 
     for flag, value in (("--bank-rad", args.bank_rad), ("--grade-rad", args.grade_rad)):
         if not (math.isfinite(value) and abs(value) <= TILT_LIMIT_RAD):
@@ -278,14 +291,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                              f"got {value}")
     out = Path(args.out)
     _ensure_output_dir(out)
-    if args.workers < 1:
-        raise UsageError(f"--workers must be >= 1, got {args.workers}")
     load_vehicle(args.vehicle)  # an unknown vehicle is bad input
     from velheal.healing.executor import open_executor
+    from velheal.healing.sweep import SweepSpec, run_sweep  # while the fork server imports the same
 
-    with open_executor(args.workers, args.scheduler, preload=("velheal.healing.sweep",)) as ex:
-        from velheal.healing.sweep import SweepSpec, run_sweep  # while the workers start
-
+    with open_executor(args.workers, args.scheduler) as ex:
         drivetrain = None if args.drivetrain == "preset" else args.drivetrain
         spec = SweepSpec(vehicle=args.vehicle, drivetrain=drivetrain, traction_control=args.traction_control,
                          bank_rad=args.bank_rad, grade_rad=args.grade_rad)
@@ -350,10 +360,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from velheal.pipelines.demo import run_demo
-
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    if args.workers > 1:
+        _start_simulator_server()
+    from velheal.pipelines.demo import run_demo
+
     _outside_stores(Path(args.out))
     run_demo(Path(args.out), quick=args.quick, workers=args.workers)
     return 0

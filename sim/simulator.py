@@ -38,6 +38,21 @@ def kernel_cached() -> bool | None:
         return None
 
 
+def load_cached_kernel() -> bool:
+    """Load the step loop's build from numba's disk cache into this process, never compiling it (a fork server
+    then hands it to every worker forked from it). Returns whether it was loaded."""
+    if K.run.signatures:
+        return True
+    if kernel_cached() is not True:
+        return False
+    from velheal.models.logio import load_vehicle
+
+    from .maneuvers import straight
+
+    simulate(Run(load_vehicle("chevrolet_equinox"), straight(30.0, 0.05)))
+    return True
+
+
 def compile_notice(stream=None) -> bool:
     """Say once, on stderr, that the step loop is being compiled: true when numba has no cached build of it on
     disk for this source (the first run after install, or after a change of the code); the build is then cached

@@ -54,6 +54,43 @@ def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
     assert left == []
 
 
+SERVER_SCRIPT = """
+import os, sys
+from velheal.healing.executor import SIMULATOR_PRELOAD, process_pool, start_fork_server
+
+
+def probe():
+    kernel = sys.modules.get("velheal.sim.kernel")
+    return kernel is not None and bool(kernel.run.signatures), os.environ.get("VELHEAL_PROBE")
+
+
+if __name__ == "__main__":
+    start_fork_server(SIMULATOR_PRELOAD)
+    os.environ["VELHEAL_PROBE"] = "set after the server started"
+    with process_pool(1) as pool:
+        print(*pool.submit(probe).result(), sep="|")
+"""
+
+
+def test_workers_forked_from_the_server_start_with_the_loop_loaded_and_their_creators_environment(tmp_path):
+    """The fork server imports the simulator and loads its compiled loop once; a worker forked from it has both
+    before its first task, and runs in the environment its pool's creator has when it makes the pool."""
+    from velheal.sim.simulator import load_cached_kernel, kernel_cached
+
+    if kernel_cached() is not True:  # a fresh checkout: compile (and cache) it here first
+        from velheal.models.logio import load_vehicle
+        from velheal.sim.maneuvers import straight
+        from velheal.sim.simulator import Run, simulate
+
+        simulate(Run(load_vehicle("chevrolet_equinox"), straight(30.0, 0.05)))
+    assert load_cached_kernel()
+    script = tmp_path / "server.py"
+    script.write_text(SERVER_SCRIPT)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "True|set after the server started"
+
+
 def test_an_unreachable_scheduler_fails_in_seconds_with_one_line_and_leaves_nothing(tmp_path, capsys):
     out = tmp_path / "sweep"
     started = time.monotonic()

@@ -1,0 +1,17 @@
+"""What the local pools' fork server imports once for its workers (``executor.SIMULATOR_PRELOAD``): the
+simulator's and the sweep's modules and, when numba holds it on disk, the step loop's compiled build (0.45 s of
+CPU per process that loads it), so that every worker forked from the server starts with them. Never compiles:
+with no build on disk a worker compiles it, and says so (``executor.start_workers``)."""
+
+import gc
+import sys
+
+from . import sweep  # noqa: F401
+
+try:
+    from velheal.sim.simulator import load_cached_kernel
+
+    load_cached_kernel()
+except Exception as exc:  # the workers then load or compile it themselves; the server must stay up
+    print(f"velheal: the fork server could not load the simulator's step loop: {exc!r}", file=sys.stderr)
+gc.freeze()  # what the imports made lives as long as the server and its workers: the collector skips it
