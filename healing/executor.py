@@ -246,5 +246,16 @@ def run_all(executor: cf.Executor, fn: Callable, payloads: Sequence[tuple],
             on_result(i, result, None)
 
 
-__all__ = ["SchedulerError", "connect", "estimators_cached", "open_executor", "process_pool", "run_all",
-           "SIMULATOR_PRELOAD", "start_fork_server", "start_workers", "warm_estimators", "warm_simulator"]
+__all__ = [
+    "SIMULATOR_PRELOAD",
+    "SchedulerError",
+    "connect",
+    "estimators_cached",
+    "open_executor",
+    "process_pool",
+    "run_all",
+    "start_fork_server",
+    "start_workers",
+    "warm_estimators",
+    "warm_simulator",
+]

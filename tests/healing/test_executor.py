@@ -75,7 +75,7 @@ if __name__ == "__main__":
 def test_workers_forked_from_the_server_start_with_the_loop_loaded_and_their_creators_environment(tmp_path):
     """The fork server imports the simulator and loads its compiled loop once; a worker forked from it has both
     before its first task, and runs in the environment its pool's creator has when it makes the pool."""
-    from velheal.sim.simulator import load_cached_kernel, kernel_cached
+    from velheal.sim.simulator import kernel_cached, load_cached_kernel
 
     if kernel_cached() is not True:  # a fresh checkout: compile (and cache) it here first
         from velheal.models.logio import load_vehicle
@@ -86,7 +86,7 @@ def test_workers_forked_from_the_server_start_with_the_loop_loaded_and_their_cre
     assert load_cached_kernel()
     script = tmp_path / "server.py"
     script.write_text(SERVER_SCRIPT)
-    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "True|set after the server started"
 
@@ -140,7 +140,6 @@ def test_cached_kernels_are_not_warmed_again(monkeypatch):
 
 def test_warming_an_unknown_kernel_is_refused():
     import pytest
-
     from velheal.healing.executor import warm_estimators
 
     with pytest.raises(ValueError, match="kernels must be among nw, gpr, got svr"):
