@@ -177,11 +177,39 @@ def _children_cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
+def _adopt_descendants() -> bool:
+    """Linux: make this process the subreaper of its descendants (``prctl(PR_SET_CHILD_SUBREAPER)``), so that
+    a command's fork server and resource tracker, which end a moment after the command, are reaped here and
+    their CPU time (the server's includes its workers') is counted. Returns whether it took."""
+    import ctypes
+
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _reap_descendants(timeout_s: float = 10.0) -> None:
+    """Wait (up to ``timeout_s``) for every process this one adopted or started to end."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            pid, _ = os.waitpid(-1, os.WNOHANG)
+        except ChildProcessError:
+            return
+        if pid == 0:
+            time.sleep(0.01)
+
+
 def _run_timed(argv: list[str], env: dict | None = None, cwd: str | None = None) -> tuple[float, float, str]:
-    """(wall s, CPU s of the process and all its workers, last line of its output) of one fresh command."""
+    """(wall s, CPU s of the process and all its workers, last line of its output) of one fresh command. The
+    wall time ends with the command; its CPU time includes the processes that outlive it by a moment (its pool's
+    fork server, whose workers' time it holds), adopted and reaped (:func:`_adopt_descendants`)."""
+    _adopt_descendants()
     cpu, t = _children_cpu_s(), time.perf_counter()
     done = subprocess.run(argv, check=True, capture_output=True, text=True, env=env, cwd=cwd)
     wall = time.perf_counter() - t
+    _reap_descendants()
     return wall, _children_cpu_s() - cpu, (done.stdout.strip().splitlines() or [""])[-1]
 
 
