@@ -25,17 +25,25 @@ DEFAULT_MUS = (0.3, 0.5, 0.7, 0.9)  # the thesis's regeneration frictions (6.3)
 
 MIN_PROVEN_MU = 0.1  # a log whose friction circle use stays below this proves nothing about its road
 
+# An identifiable calibrated friction: regenerate close to it and mostly below it. The replay fit's friction
+# came out 0-18 % above the road's on the development logs (a flick at mu 0.6: 0.707; low-speed harsh steering
+# at 0.3: 0.311), and rows at frictions far from the car's put other vy beside the same inputs. Chosen on the
+# development logs (tools.dev_logs, never shipped or scored; benchmarks/results/regen_spread.md) against 0.8-1.1
+# times it, on the two whose friction the calibration identifies, NW and GPR: RMSE ratio geometric mean 0.875
+# (the flick 0.72 and 0.81, the low-speed test 0.95 and 1.06). One friction alone heals 5x less.
+CALIBRATED_MU_FACTORS = (0.9, 0.95, 1.0, 1.05)
+
 
 def regen_frictions(calibration: Mapping[str, Any] | None, *,
                     proven_mu: float | None = None) -> tuple[list[float], str]:
-    """The frictions to regenerate at when none are given, and why: around a calibrated friction mu
-    (0.8, 0.9, 1.0, 1.1 times it), from the lower bound a calibration proved upward (+0, 0.1, 0.2, 0.3), from
+    """The frictions to regenerate at when none are given, and why: around an identifiable calibrated friction
+    mu (:data:`CALIBRATED_MU_FACTORS` times it), from the lower bound a calibration proved upward (+0, 0.1, 0.2, 0.3), from
     ``proven_mu`` upward in the same steps (the friction the log itself proves, ``--mu-from-log``), else the
     thesis's 0.3, 0.5, 0.7, 0.9. ``calibration``: the ``[calibration]`` table of a calibrated sidecar."""
     entry = ((calibration or {}).get("parameters") or {}).get("mu") or {}
     value, bound = entry.get("value"), entry.get("lower_bound")
     if entry.get("identifiable") and isinstance(value, (int, float)) and value > 0:
-        mus = [round(min(max(k * float(value), 0.05), 2.0), 3) for k in (0.8, 0.9, 1.0, 1.1)]
+        mus = [round(min(max(k * float(value), 0.05), 2.0), 3) for k in CALIBRATED_MU_FACTORS]
         return list(dict.fromkeys(mus)), f"around the calibrated friction {float(value):.3g}"
     upward = lambda b: list(dict.fromkeys(round(min(float(b) + d, 2.0), 3) for d in (0.0, 0.1, 0.2, 0.3)))
     if isinstance(bound, (int, float)) and bound > 0:

@@ -116,8 +116,8 @@ def test_every_command_has_help(capsys):
 def test_regen_frictions_follow_the_calibration():
     from velheal.pipelines.regen import DEFAULT_MUS, regen_frictions
 
-    mus, _ = regen_frictions({"parameters": {"mu": {"value": 0.5, "identifiable": True}}})
-    assert mus == [0.4, 0.45, 0.5, 0.55]
+    mus, why = regen_frictions({"parameters": {"mu": {"value": 0.5, "identifiable": True}}})
+    assert mus == [0.45, 0.475, 0.5, 0.525] and "around the calibrated friction 0.5" in why
     mus, why = regen_frictions({"parameters": {"mu": {"value": 1.0, "identifiable": False, "lower_bound": 0.62}}})
     assert mus == [0.62, 0.72, 0.82, 0.92] and "proved" in why
     assert regen_frictions(None)[0] == list(DEFAULT_MUS)
@@ -138,7 +138,7 @@ def test_regen_frictions_from_the_log_start_at_what_it_proves(logged, tmp_path, 
     assert sorted(read_log(p).mu for p in out.glob("*.parquet")) == pytest.approx(expected)
     assert "the log proves" in capsys.readouterr().err
     assert regen_frictions({"parameters": {"mu": {"value": 0.5, "identifiable": True}}}, proven_mu=0.7)[0] == \
-        [0.4, 0.45, 0.5, 0.55]
+        [0.45, 0.475, 0.5, 0.525]
     assert regen_frictions(None, proven_mu=0.05)[0] == list(DEFAULT_MUS)
     assert main(["regen", str(logged), "--mu-from-log", "--mu", "0.5", "--out", str(tmp_path / "both")]) == 2
     assert not (tmp_path / "both").exists()
