@@ -136,17 +136,20 @@ def _new_store_path(path: Path, flag: str = "--out") -> Path:
     return path
 
 
-def _start_simulator_server() -> None:
-    """Start the fork server of this command's worker processes with the simulator imported and its loop
-    loaded (``executor.start_fork_server``): its imports run beside this process's own."""
+COMPARISON_PRELOAD = ("velheal.pipelines.preload",)  # the comparison's modules, the estimators' kernels loaded
+
+
+def _start_fork_server(preload: tuple[str, ...] | None = None) -> None:
+    """Start the fork server of this command's worker processes with ``preload`` imported (default: the
+    simulator, its loop loaded; ``executor.start_fork_server``): its imports run beside this process's own."""
     from velheal.healing.executor import SIMULATOR_PRELOAD, start_fork_server
 
-    start_fork_server(SIMULATOR_PRELOAD)
+    start_fork_server(SIMULATOR_PRELOAD if preload is None else preload)
 
 
 def cmd_build_reference(args: argparse.Namespace) -> int:
     if args.workers > 1:
-        _start_simulator_server()
+        _start_fork_server()
     from velheal.healing.library import LibrarySpec
     from velheal.healing.reference import build_reference
 
@@ -246,6 +249,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    if args.workers > 1:
+        _start_fork_server(COMPARISON_PRELOAD)
     from velheal.pipelines.compare import compare, format_table, load_inputs
 
     out = Path(args.out)
@@ -282,7 +287,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
     if args.scheduler is None:
-        _start_simulator_server()
+        _start_fork_server()
     from velheal.models.logio import TILT_LIMIT_RAD, load_vehicle
 
     for flag, value in (("--bank-rad", args.bank_rad), ("--grade-rad", args.grade_rad)):
@@ -363,7 +368,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
     if args.workers > 1:
-        _start_simulator_server()
+        _start_fork_server()
     from velheal.pipelines.demo import run_demo
 
     _outside_stores(Path(args.out))
