@@ -90,14 +90,18 @@ def _start_worker(threads: int, environ: dict[str, str]) -> None:
 
 SIMULATOR_PRELOAD = ("velheal.healing.preload",)  # the simulator's and the sweep's modules, its loop loaded
 _FORK_SERVER: dict[str, tuple[str, ...] | None] = {"preload": None}  # this process's server: what it preloads
+START_METHOD = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
 
 
 def start_fork_server(preload: Sequence[str] = ()) -> None:
     """Start this process's fork server, from which every worker of :func:`process_pool` is forked; it returns
     at once. The server imports ``preload`` once (:data:`SIMULATOR_PRELOAD`: 1.2 s of CPU) while the caller
     goes on importing and preparing, so that each worker starts with them instead of importing them itself
-    (measured: the default sweep 5.3-5.5 -> 4.6-4.7 s, 9.7 -> 7.8 CPU s). A server already running keeps what it
-    has: the first call of a process decides (the command line's, for its command)."""
+    (measured: the default sweep 5.25 -> 4.85 s, 9.9 -> 9.2 CPU s; benchmarks/results/bench_sim.md). A server
+    already running keeps what it has: the first call of a process decides (the command line's, for its
+    command). Where there is no fork server (Windows), nothing: the pools spawn their workers."""
+    if START_METHOD != "forkserver":
+        return
     from multiprocessing import forkserver
 
     if _FORK_SERVER["preload"] is None:
@@ -115,7 +119,7 @@ def process_pool(workers: int) -> cf.ProcessPoolExecutor:
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     start_fork_server()
-    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver"),
+    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(START_METHOD),
                                   initializer=_start_worker, initargs=(worker_threads(workers), dict(os.environ)))
 
 

@@ -91,6 +91,16 @@ def test_workers_forked_from_the_server_start_with_the_loop_loaded_and_their_cre
     assert done.stdout.strip() == "True|set after the server started"
 
 
+def test_where_there_is_no_fork_server_the_pool_spawns_its_workers(monkeypatch):
+    from velheal.healing import executor
+
+    monkeypatch.setattr(executor, "START_METHOD", "spawn")
+    monkeypatch.setenv("VELHEAL_PROBE", "spawned")
+    with executor.process_pool(1) as pool:
+        assert pool._mp_context.get_start_method() == "spawn"
+        assert pool.submit(eval, "__import__('os').environ.get('VELHEAL_PROBE')").result() == "spawned"
+
+
 def test_an_unreachable_scheduler_fails_in_seconds_with_one_line_and_leaves_nothing(tmp_path, capsys):
     out = tmp_path / "sweep"
     started = time.monotonic()
