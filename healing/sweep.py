@@ -219,14 +219,16 @@ def work_units(runs: Sequence[RunSpec], n_units: int) -> list[list[RunSpec]]:
 
 # --- envelope labels ---------------------------------------------------------------------------
 
-def envelope_labels(frame: pd.DataFrame, vehicle: Vehicle, mu: float) -> tuple[np.ndarray, np.ndarray]:
+def envelope_labels(frame: pd.DataFrame | Mapping[str, Any], vehicle: Vehicle,
+                    mu: float) -> tuple[np.ndarray, np.ndarray]:
     """Per sample: inside the Bobier–Gerdes envelope of its own vx and ``mu`` (bool), and the exceedance.
 
-    Uses ``beta`` (rad) and ``yaw_rate`` (rad/s); samples slower than 0.5 m/s count as inside (exceedance 0).
+    Uses ``beta`` (rad) and ``yaw_rate`` (rad/s) of ``frame`` (a DataFrame or its columns); samples slower than
+    0.5 m/s count as inside (exceedance 0).
     """
-    vx = frame["vx"].to_numpy(dtype=float)
-    beta = frame["beta"].to_numpy(dtype=float)
-    r = frame["yaw_rate"].to_numpy(dtype=float)
+    vx = np.asarray(frame["vx"], dtype=float)
+    beta = np.asarray(frame["beta"], dtype=float)
+    r = np.asarray(frame["yaw_rate"], dtype=float)
     ok = np.isfinite(vx) & (vx >= MIN_ENVELOPE_VX_MPS)
     vx_safe = np.where(ok, vx, 1.0)
     env_1 = envelope(vehicle, 1.0, mu)  # r_max = mu g / vx: the 1 m/s envelope scaled per sample
@@ -236,13 +238,15 @@ def envelope_labels(frame: pd.DataFrame, vehicle: Vehicle, mu: float) -> tuple[n
     return exc <= 0.0, exc
 
 
-def _run_figures(frame: pd.DataFrame) -> dict[str, Any]:
-    outside = ~frame["envelope_inside"].to_numpy(dtype=bool)
-    n = len(frame)
-    first = frame["t"].to_numpy()[np.argmax(outside)] if outside.any() else math.nan
+def _run_figures(frame: pd.DataFrame | Mapping[str, Any]) -> dict[str, Any]:
+    t = np.asarray(frame["t"], dtype=float)
+    outside = ~np.asarray(frame["envelope_inside"], dtype=bool)
+    exc = np.asarray(frame["envelope_exceedance"], dtype=float)
+    n = len(t)
+    first = t[np.argmax(outside)] if outside.any() else math.nan
     return {"n_samples": n,
-            "duration_s": float(frame["t"].iloc[-1]) if n else 0.0,
-            "max_exceedance": float(frame["envelope_exceedance"].max()) if n else 0.0,
+            "duration_s": float(t[-1]) if n else 0.0,
+            "max_exceedance": float(exc.max()) if n else 0.0,
             "share_outside": float(outside.mean()) if n else 0.0,
             "t_first_outside_s": float(first)}
 
@@ -315,9 +319,15 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
             frame["envelope_exceedance"] = pd.Series(dtype=float)
             test.update(status="failed", stop_reason=errors.get(r.id, "not simulated"), stop_time_s=math.nan)
         else:
-            frame = _finite_prefix(res.frame) if res.failed else res.frame
+            if res.failed:
+                frame = _finite_prefix(res.frame)
+            else:  # its columns: the frame's bytes without the frame (logio.parquet_bytes)
+                frame = {**res.columns(), "stop_reason": res.stop_reason}
             inside, exc = envelope_labels(frame, vehicle, r.mu)
-            frame = frame.assign(envelope_inside=inside, envelope_exceedance=exc)
+            if isinstance(frame, pd.DataFrame):
+                frame = frame.assign(envelope_inside=inside, envelope_exceedance=exc)
+            else:
+                frame.update(envelope_inside=inside, envelope_exceedance=exc)
             test.update(status=res.status, stop_reason=res.stop_reason or "end", stop_time_s=res.stop_time_s)
         test.update(_run_figures(frame))
         test["lost_control"] = test["stop_reason"] in LOST_CONTROL_REASONS

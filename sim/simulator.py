@@ -190,15 +190,58 @@ class Run:
 
 @dataclass
 class SimResult:
+    """One run's outcome. ``frame``: its 40 Hz log (the contract's columns and the rest, ``stop_reason`` last),
+    made from :meth:`columns` on first use, so that a caller that writes the columns (the sweep) does not pay for
+    a DataFrame."""
+
     run: Run
-    frame: pd.DataFrame
+    rows: np.ndarray  # (n, len(K.CHANNELS)): the kernel's samples, before the road's tilt and sensor noise
     stop_reason: str  # "" (ran to the end), or a stop condition's name, or "non_finite"
     stop_time_s: float
     status: str  # "ok" | "stopped" | "failed"
+    _frame: pd.DataFrame | None = field(default=None, repr=False, compare=False)
 
     @property
     def failed(self) -> bool:
         return self.status == "failed"
+
+    @property
+    def noisy(self) -> bool:
+        """Whether sensor noise corrupts the measured channels."""
+        return self.run.sensor_noise is not None and len(self.rows) > 0
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """The log's columns but ``stop_reason``, shapes (n,): those of ``frame`` when it was made or set (a noisy
+        run's, a caller's edit), else from the rows without making it: the kernel's channels and, on a tilted
+        road, the accelerometer's specific force (``ax``, ``ay``) and the road's ``bank_rad`` and ``grade_rad``."""
+        if self._frame is not None or self.noisy:
+            f = self.frame
+            return {c: f[c].to_numpy() for c in f.columns if c != "stop_reason"}
+        return self._kernel_columns()
+
+    def _kernel_columns(self) -> dict[str, np.ndarray]:
+        cols = {c: self.rows[:, i] for i, c in enumerate(K.CHANNELS)}
+        road = self.run.road
+        if not road.is_level:  # the accelerometer reads specific force; the log carries the road's tilt
+            gx, gy = road_specific_force(road, cols["t"])
+            cols["ax"], cols["ay"] = cols["ax"] + gx, cols["ay"] + gy
+            cols["bank_rad"], cols["grade_rad"] = road.bank_grade(cols["t"])
+        return cols
+
+    @property
+    def frame(self) -> pd.DataFrame:
+        if self._frame is None:
+            frame = pd.DataFrame(self._kernel_columns())
+            if self.noisy:
+                r = self.run
+                frame = apply_sensor_noise(frame, r.sensor_noise, r.seed, wheel_radius_m=r.vehicle.wheel_radius_m)
+            frame["stop_reason"] = self.stop_reason
+            self._frame = frame
+        return self._frame
+
+    @frame.setter
+    def frame(self, value: pd.DataFrame) -> None:
+        self._frame = value
 
 
 def _vehicle_params(run: Run) -> np.ndarray:
@@ -407,21 +450,11 @@ def _run_queue(runs: Sequence[Run], dt: float, n_slots: int) -> tuple[list[SimRe
             break
     results: list[SimResult | None] = [None] * len(runs)
     for j, rows, vs in done:
-        r = runs[j]
-        frame = pd.DataFrame(rows, columns=list(K.CHANNELS))
-        if not r.road.is_level:  # the accelerometer reads specific force; the log carries the road's tilt
-            gx, gy = road_specific_force(r.road, frame["t"])
-            frame["ax"] += gx
-            frame["ay"] += gy
-            frame["bank_rad"], frame["grade_rad"] = r.road.bank_grade(frame["t"])
         code = int(vs[K.S_STOP_CODE])
         reason = K.STOP_REASONS[code] if code != K.STOP_END else ""
         status = "failed" if code == K.STOP_DIVERGED else ("stopped" if reason else "ok")
         stop_t = float(vs[K.S_STOP_T]) if code not in (K.STOP_NONE, K.STOP_END) else float("nan")
-        if r.sensor_noise is not None and len(frame):
-            frame = apply_sensor_noise(frame, r.sensor_noise, r.seed, wheel_radius_m=r.vehicle.wheel_radius_m)
-        frame["stop_reason"] = reason
-        results[j] = SimResult(r, frame, reason, stop_t, status)
+        results[j] = SimResult(runs[j], rows, reason, stop_t, status)
     return results, lost
 
 
@@ -436,8 +469,8 @@ def _invalid_inputs(run: Run) -> str:
 
 
 def _failed(run: Run, reason: str) -> SimResult:
-    frame = pd.DataFrame(columns=[*K.CHANNELS, "stop_reason"])
-    return SimResult(run, frame, reason, 0.0, "failed")
+    return SimResult(run, np.empty((0, K.NCH)), reason, 0.0, "failed",
+                     _frame=pd.DataFrame(columns=[*K.CHANNELS, "stop_reason"]))
 
 
 def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S, *, slots: int | None = None,
@@ -494,7 +527,7 @@ def simulate(runs: Sequence[Run] | Run, dt: float = PHYSICS_DT_S, *, slots: int 
         for j in lost:
             r = res[j]
             if len(ks) == 1:  # alone and still reset by MuJoCo: a failure of this run
-                results[ks[j]] = SimResult(r.run, r.frame, "non_finite", r.stop_time_s, "failed")
+                results[ks[j]] = SimResult(r.run, r.rows, "non_finite", r.stop_time_s, "failed", _frame=r.frame)
             else:
                 results[ks[j]] = simulate(batch[ks[j]], dt)
     return results[0] if single else results

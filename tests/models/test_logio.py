@@ -311,6 +311,26 @@ def test_parquet_bytes_are_the_bytes_pandas_writes():
     assert pd.read_parquet(__import__("io").BytesIO(parquet_bytes(cat))).equals(cat)
 
 
+@pytest.mark.parametrize("n_rows", [0, 1, 57])
+def test_columns_give_the_bytes_of_the_frame_they_make(n_rows):
+    """A log written from its columns (a text column as one string for every row) is the file of the frame
+    those columns make, byte for byte: with NaN, inf, booleans, integers, empty text and none at all."""
+    from velheal.models.logio import parquet_bytes
+
+    rng = np.random.default_rng(n_rows)
+    columns = {"t": np.arange(n_rows) * 0.025, "vy": rng.normal(0, 1, n_rows), "ok": rng.random(n_rows) > 0.5,
+               "k": np.arange(n_rows, dtype=np.int64), "stop_reason": "vy_max"}
+    columns["vy"][:2] = np.nan
+    columns["t"][2:3] = np.inf
+    for layout in (columns, {**columns, "stop_reason": ""}, {k: v for k, v in columns.items() if k != "stop_reason"},
+                   {"stop_reason": "end", **columns}):
+        frame = pd.DataFrame(layout)
+        assert parquet_bytes(layout) == parquet_bytes(frame) == _pandas_bytes(frame)
+    ragged = {**columns, "extra": np.zeros(n_rows + 1)}  # not a frame's columns: refused as pandas refuses it
+    with pytest.raises(ValueError):
+        parquet_bytes(ragged)
+
+
 def test_a_logs_channels_are_written_plain_and_its_text_as_a_dictionary():
     """Float channels have as many distinct values as rows: a dictionary only costs time and size there."""
     import io

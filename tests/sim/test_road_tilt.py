@@ -148,3 +148,21 @@ def test_a_banked_vehicle_does_not_tilt_its_batch_neighbours(runs, equinox):
     for batched, alone in ((runs["cruise_level"], alone_level), (runs["turn_bank"], alone_bank)):
         num = [c for c in alone.columns if c != "stop_reason"]
         assert np.allclose(batched[num].to_numpy(float), alone[num].to_numpy(float), rtol=0, atol=1e-9)
+
+
+def test_a_results_columns_are_its_frame_which_sensor_noise_alone_changes(equinox):
+    """``SimResult.columns()`` (what the sweep writes) and ``frame`` are one log: on a tilted road the same
+    specific force and tilt columns; sensor noise changes the measured channels and not the truth."""
+    from velheal.models.sensors import SensorNoise
+
+    man, road = M.lane_change(60, 30.0, period_s=2.0), Road.uniform(0.9).tilted(bank_rad=PHI, grade_rad=THETA)
+    plain, noisy = simulate([Run(equinox, man, road), Run(equinox, man, road, sensor_noise=SensorNoise(), seed=4)])
+    cols = plain.columns()
+    assert list(plain.frame.columns) == [*cols, "stop_reason"]
+    assert not plain.noisy and noisy.noisy
+    _, gy = road_specific_force(road, cols["t"])
+    assert np.array_equal(cols["ay"], plain.rows[:, list(cols).index("ay")] + gy)
+    for res in (plain, noisy):
+        assert all(np.array_equal(res.frame[c].to_numpy(), v, equal_nan=True) for c, v in res.columns().items())
+    assert np.array_equal(noisy.columns()["vy"], cols["vy"])
+    assert not np.array_equal(noisy.columns()["ay"], cols["ay"])
