@@ -22,7 +22,10 @@ if __name__ == "__main__":
         pids = set()
         while len(pids) < 2:
             pids |= {f.result() for f in [pool.submit(slow_pid) for _ in range(4)]}
-        print(" ".join(map(str, sorted(pids))), flush=True)
+        from multiprocessing import forkserver
+
+        server = forkserver._forkserver._forkserver_pid  # the fork server the workers came from
+        print(" ".join(map(str, sorted(pids) + ([server] if server else []))), flush=True)
         time.sleep(600)
 """
 
@@ -35,13 +38,15 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
+def test_pool_workers_and_their_fork_server_end_when_their_parent_is_killed(tmp_path):
+    from velheal.healing.executor import START_METHOD
+
     script = tmp_path / "pool.py"
     script.write_text(POOL_SCRIPT)
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
     try:
-        pids = [int(p) for p in parent.stdout.readline().split()]
-        assert len(pids) == 2 and all(_alive(p) for p in pids)
+        pids = [int(p) for p in parent.stdout.readline().split()]  # the two workers and the fork server
+        assert len(pids) == (3 if START_METHOD == "forkserver" else 2) and all(_alive(p) for p in pids)
     finally:
         parent.kill()  # SIGKILL: no clean-up code of the parent runs
         parent.wait()
