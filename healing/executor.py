@@ -129,13 +129,10 @@ WARM_LOG = "lat1_dlc_85kph_dry_noisy"  # a shipped log: the estimators' warm-up 
 def warm_simulator(compile: bool = False) -> None:
     """Worker start-up while the parent prepares its work: the simulator's modules imported, and with
     ``compile`` its step loop compiled (and cached on disk) by a tiny run."""
-    from velheal.models.logio import load_vehicle
     from velheal.sim import simulator as S
 
     if compile:
-        from velheal.sim.maneuvers import straight
-
-        S.simulate(S.Run(load_vehicle("chevrolet_equinox"), straight(30.0, 0.05)))
+        S.warm_kernel()
     gc.freeze()  # what the imports made lives as long as the worker: the collector no longer scans it
 
 

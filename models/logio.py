@@ -379,12 +379,12 @@ def _columns_parquet_bytes(columns: Mapping[str, Any]) -> bytes:
 
     names = list(columns)
     values = [columns[c] if isinstance(columns[c], str) else np.asarray(columns[c]) for c in names]
-    if not names or not all(isinstance(c, str) for c in names) or not all(
-            isinstance(v, str) or (v.ndim == 1 and v.dtype.kind in "fib") for v in values):
-        return parquet_bytes(pd.DataFrame(dict(columns)))
-    n = next((len(v) for v in values if not isinstance(v, str)), None)
-    if n is None or any(len(v) != n for v in values if not isinstance(v, str)):
-        return parquet_bytes(pd.DataFrame(dict(columns)))
+    plain = all(isinstance(c, str) for c in names) and all(
+        isinstance(v, str) or (v.ndim == 1 and v.dtype.kind in "fib") for v in values)
+    lengths = {len(v) for v in values if not isinstance(v, str)} if plain else set()
+    if len(lengths) != 1:
+        return parquet_bytes(pd.DataFrame(dict(columns)))  # what pandas makes of them (or refuses)
+    (n,) = lengths
     key = ("columns", tuple(names), tuple("str" if isinstance(v, str) else v.dtype.str for v in values))
     schema = _SCHEMAS.get(key)
     if schema is None:  # pandas' schema, from the frame these columns make, once per names and dtypes

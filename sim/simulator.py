@@ -38,6 +38,16 @@ def kernel_cached() -> bool | None:
         return None
 
 
+def warm_kernel() -> None:
+    """Have the step loop in this process by a tiny run: loaded from numba's disk cache, or compiled (and cached)
+    when there is no build there."""
+    from velheal.models.logio import load_vehicle
+
+    from .maneuvers import straight
+
+    simulate(Run(load_vehicle("chevrolet_equinox"), straight(30.0, 0.05)))
+
+
 def load_cached_kernel() -> bool:
     """Load the step loop's build from numba's disk cache into this process, never compiling it (a fork server
     then hands it to every worker forked from it). Returns whether it was loaded."""
@@ -45,11 +55,7 @@ def load_cached_kernel() -> bool:
         return True
     if kernel_cached() is not True:
         return False
-    from velheal.models.logio import load_vehicle
-
-    from .maneuvers import straight
-
-    simulate(Run(load_vehicle("chevrolet_equinox"), straight(30.0, 0.05)))
+    warm_kernel()
     return True
 
 

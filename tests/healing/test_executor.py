@@ -83,11 +83,9 @@ def test_workers_forked_from_the_server_start_with_the_loop_loaded_and_their_cre
     from velheal.sim.simulator import kernel_cached, load_cached_kernel
 
     if kernel_cached() is not True:  # a fresh checkout: compile (and cache) it here first
-        from velheal.models.logio import load_vehicle
-        from velheal.sim.maneuvers import straight
-        from velheal.sim.simulator import Run, simulate
+        from velheal.sim.simulator import warm_kernel
 
-        simulate(Run(load_vehicle("chevrolet_equinox"), straight(30.0, 0.05)))
+        warm_kernel()
     assert load_cached_kernel()
     script = tmp_path / "server.py"
     script.write_text(SERVER_SCRIPT)
