@@ -109,3 +109,34 @@ def test_a_second_process_loads_the_step_loop_from_the_disk_cache(equinox):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     hits, misses = map(int, out.stdout.split())
     assert (hits, misses) == (1, 0) and "compiling" not in out.stderr
+
+LOAD_PROBE = """
+import sys
+from velheal.models.logio import load_vehicle
+from velheal.sim import maneuvers as M
+from velheal.sim import simulator as S
+if sys.argv[1] == "numba":  # numba's own load: the target context refreshed first
+    S.K.run._cache.load_overload = type(S.K.run._cache).load_overload.__get__(S.K.run._cache)
+res = S.simulate(S.Run(load_vehicle("chevrolet_equinox"), M.step_steer(60, 90, 1.0)))
+print(res.rows.tobytes().hex() == sys.stdin.read().strip(), "numba.np.arraymath" in sys.modules,
+      sum(S.K.run.stats.cache_hits.values()))
+"""
+
+
+def test_the_cached_loop_loads_without_the_compilers_registries_and_gives_the_same_numbers(equinox):
+    """A process that only simulates does not pay for numba's implementation registries (0.33 s): the loop
+    loaded so gives the same bits as when numba refreshes its target context before loading it."""
+    import subprocess
+    import sys
+
+    from velheal.sim import simulator as S
+
+    assert S.K.LOADS_WITHOUT_REFRESH
+    expected = simulate(Run(equinox, M.step_steer(60, 90, 1.0))).rows.tobytes().hex()
+    seen = {}
+    for how in ("velheal", "numba"):
+        out = subprocess.run([sys.executable, "-c", LOAD_PROBE, how], input=expected, capture_output=True,
+                             text=True, check=True)
+        seen[how] = out.stdout.split()
+    assert seen["velheal"] == ["True", "False", "1"]  # same bits, registries never loaded, from the disk cache
+    assert seen["numba"] == ["True", "True", "1"]
