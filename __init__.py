@@ -6,9 +6,17 @@ Subpackages, each depending only on those before it: :mod:`velheal.models` (vehi
 (the command line).
 """
 
-from importlib.metadata import PackageNotFoundError, version
 
-try:
-    __version__ = version("velheal")
-except PackageNotFoundError:  # running from a source tree that was never installed
-    __version__ = "0+unknown"
+def __getattr__(name: str) -> str:
+    """``__version__``, read from the installed distribution on first use (importing ``importlib.metadata``
+    costs every process 0.04 s, and only the sweep's record asks for it)."""
+    if name != "__version__":
+        raise AttributeError(f"module 'velheal' has no attribute {name!r}")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        value = version("velheal")
+    except PackageNotFoundError:  # running from a source tree that was never installed
+        value = "0+unknown"
+    globals()["__version__"] = value
+    return value

@@ -81,6 +81,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 import pandas as pd
+from velheal.jitcache import load_without_refresh
 
 from .arbiter import StoreArbiter
 from .core import SAMPLE_COLUMNS, KernelEstimator, stream_rows
@@ -767,6 +768,8 @@ def _interval(mean: float, var: float, extra_var: float, scale: float, z: float)
     half = z * math.sqrt(scale ** 2 * max(var, 0.0) + max(extra_var, 0.0))
     return mean - half, mean + half
 
+
+load_without_refresh(*list(globals().values()))  # cached builds load without numba's registries
 
 __all__ = ["FUSED_COLUMNS", "KERNELS", "FusedEstimator", "FusedFilter", "FusedNoise", "FusedResult", "FusedStream",
            "calibrate_vy_interval", "results_frame", "vy_interval_extra"]

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from velheal.jitcache import load_without_refresh
 
 from .nw import H_FLOOR, nw_from_distances
 from .selection import MODE_NEIGHBOURS, _tree_query, scaled_point
@@ -638,6 +639,8 @@ def between_group_variance(y: np.ndarray, groups: np.ndarray) -> float:
         total += c * (gm - mean) * (gm - mean)
     return total / n
 
+
+load_without_refresh(*list(globals().values()))  # cached builds load without numba's registries
 
 __all__ = [
     "HYPERPARAMETER_MODES",

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from velheal.jitcache import load_without_refresh
 
 from .selection import MODE_SELECT, _tree_query, scaled_point
 
@@ -78,5 +79,7 @@ def nw_tree_step(x, lo, hi, slo, scale, tree, y, k_min, k_max, guess, median, fa
         yk[j] = y[idx[j]]
     return nw_from_distances(dist, yk, h), n_ell, k, extrapolating, dcap2, True
 
+
+load_without_refresh(*list(globals().values()))  # cached builds load without numba's registries
 
 __all__ = ["BANDWIDTH_RULES", "NWSettings", "bandwidth", "nw_from_distances", "nw_tree_step"]

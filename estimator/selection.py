@@ -38,6 +38,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 from scipy.spatial import cKDTree
+from velheal.jitcache import load_without_refresh
 
 from .importance import VARIANTS, span
 
@@ -961,6 +962,8 @@ def select_brute_force(Xn: np.ndarray, xn: np.ndarray, r: np.ndarray, k_min: int
     order = np.argsort(q, kind="stable")[:k]
     return order, n_ell
 
+
+load_without_refresh(*list(globals().values()))  # cached builds load without numba's registries
 
 __all__ = [
     "RADIUS_RULES",

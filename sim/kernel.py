@@ -50,7 +50,7 @@ import llvmlite.binding as llvm
 import mujoco
 import numba
 import numpy as np
-
+from velheal.jitcache import load_without_refresh
 from velheal.models.tire import FIALA_SHAPE, V_REG_MPS
 
 from .mujoco_library import mujoco_library
@@ -727,27 +727,4 @@ def run(mp, dp, step0, n_steps, k_sample, dt, dt_in, mj, b, refill):
     return n_steps
 
 
-def _load_cached_without_refresh(dispatcher) -> bool:
-    """Have ``dispatcher`` load its build from numba's disk cache without first refreshing the target context.
-
-    numba's ``Cache.load_overload`` refreshes the CPU target before loading: it imports and installs every
-    implementation registry of the compiler (numpy's linear algebra pulls in ``scipy.linalg``) and initialises
-    its reference-counting runtime, 0.33 s of each process's first run, none of which a build compiled without
-    reference counting (``_nrt=False``) and without Python objects needs to be loaded and called. Only the load
-    is changed: a cache miss compiles, and numba's compiler refreshes the context then itself. Returns whether
-    the override is in place (not with another numba's cache layout, or with caching switched off)."""
-    cache = getattr(dispatcher, "_cache", None)
-    load, guard = getattr(cache, "_load_overload", None), getattr(cache, "_guard_against_spurious_io_errors", None)
-    if load is None or guard is None:
-        return False
-
-    def load_overload(sig, target_context):
-        with guard():
-            return load(sig, target_context)
-        return None  # the guard swallowed a spurious I/O error: compile instead
-
-    cache.load_overload = load_overload
-    return True
-
-
-LOADS_WITHOUT_REFRESH = _load_cached_without_refresh(run)
+load_without_refresh(*list(globals().values()))  # the cached build loads without numba's registries (0.33 s)

@@ -118,7 +118,7 @@ from velheal.sim import simulator as S
 if sys.argv[1] == "numba":  # numba's own load: the target context refreshed first
     S.K.run._cache.load_overload = type(S.K.run._cache).load_overload.__get__(S.K.run._cache)
 res = S.simulate(S.Run(load_vehicle("chevrolet_equinox"), M.step_steer(60, 90, 1.0)))
-print(res.rows.tobytes().hex() == sys.stdin.read().strip(), "numba.np.arraymath" in sys.modules,
+print(res.rows.tobytes().hex() == sys.stdin.read().strip(), "numba.np.polynomial.polynomial_functions" in sys.modules,
       sum(S.K.run.stats.cache_hits.values()))
 """
 
@@ -131,7 +131,7 @@ def test_the_cached_loop_loads_without_the_compilers_registries_and_gives_the_sa
 
     from velheal.sim import simulator as S
 
-    assert S.K.LOADS_WITHOUT_REFRESH
+    assert "load_overload" in vars(S.K.run._cache)
     expected = simulate(Run(equinox, M.step_steer(60, 90, 1.0))).rows.tobytes().hex()
     seen = {}
     for how in ("velheal", "numba"):
