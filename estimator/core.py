@@ -12,6 +12,14 @@ same neighbours instead of the GPR mean. A GP mean can leave the range of its ne
 back it walks further out (demo: a low-speed harsh-steer test drifted to 0.26 m/s RMSE, 1.4 m/s on a smaller
 store); the NW mean is a convex combination of reference targets and cannot run away. For NW both guards
 are the same.
+
+Kinematic feedback (``kinematic_feedback`` = beta; 0, off, in both configs until it is measured everywhere the
+estimator is): the previous v_y fed back is a complementary filter of the guarded estimate and the IMU's
+kinematics, fed_k = beta (fed_{k-1} + dt (a_y - r u)) + (1 - beta) guarded_k. An estimate that lags a fast swing
+(the first steer of a harsh test: no reference point has the true previous v_y beside that lagging one) is fed
+back with the lag partly taken up by the measured a_y - r u, instead of selecting neighbours that lag as much
+again. Measured in ``benchmarks/results/kinematic_feedback.md`` (development logs; beta 0.5: NW and GPR vy RMSE
+0.869x in geometric mean over 26 log x store x method cases, the worst 1.49x).
 """
 
 from __future__ import annotations
@@ -43,6 +51,7 @@ REASON_INPUT_MISSING = "input: a channel is missing or not a number"
 REASON_INPUT_NON_FINITE = "input: a channel is not finite"
 REASON_CHOLESKY = "gpr: Cholesky factorisation failed, estimate is the neighbours' mean"
 SAMPLE_COLUMNS = ("swa", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "ax", "ay", "yaw_rate")
+_AY, _YAW_RATE = SAMPLE_COLUMNS.index("ay"), SAMPLE_COLUMNS.index("yaw_rate")
 
 
 @dataclass(frozen=True)
@@ -58,6 +67,7 @@ class EstimatorSettings:
     guard: str = "nw_feedback"
     guard_rate_mps2: float = 15.0
     initial_prev: float = 0.0
+    kinematic_feedback: float = 0.0
 
     def __post_init__(self) -> None:
         get_feature_set(self.feature_set)
@@ -67,6 +77,8 @@ class EstimatorSettings:
                 raise ValueError(f"EstimatorSettings: {name} must be one of {allowed}, got {value!r}")
         if not self.guard_rate_mps2 > 0:
             raise ValueError("EstimatorSettings: guard_rate_mps2 must be positive")
+        if not 0.0 <= self.kinematic_feedback < 1.0:
+            raise ValueError(f"EstimatorSettings: kinematic_feedback must be in [0, 1), got {self.kinematic_feedback!r}")
 
 
 def preset(target: str, method: str, config: str) -> tuple[EstimatorSettings, SelectionSettings, NWSettings,
@@ -155,6 +167,9 @@ class KernelEstimator:
 
     def fit(self, store: ReferenceStore) -> KernelEstimator:
         """Prepare normalisation, importances, radii and the k-d tree from a reference store."""
+        if self.settings.kinematic_feedback and self.target == "vy" and not self.feature_set.uses_u:
+            raise ValueError(f"KernelEstimator: kinematic_feedback needs the speed u, which feature set "
+                             f"{self.feature_set.name!r} does not use (set kinematic_feedback=0)")
         need = self.min_store_rows()
         if len(store) < need:
             raise StoreError(store.name, f"holds {len(store)} rows; {self.method} on {self.target} needs at least "
@@ -302,6 +317,7 @@ class EstimatorStream:
         self._feedback = math.nan
         self._max_delta = est.settings.guard_rate_mps2 * DT_S
         self._fed = float(est.settings.initial_prev)
+        self._beta = float(est.settings.kinematic_feedback) if est.target == "vy" else 0.0
         self._last_true: float | None = None
         self._last = StepResult(math.nan, math.nan, math.nan, math.nan, 0, 0, False, False)
         self.last_features: np.ndarray | None = None
@@ -359,7 +375,11 @@ class EstimatorStream:
         if self.feature_log is not None:
             self.feature_log[self._row] = x
         result = self._estimate(x, t)
+        before = self._fed
         self._feed(result.estimate)
+        if self._beta:  # fed_k = beta (fed_{k-1} + dt (a_y - r u)) + (1 - beta) guarded_k
+            kinematic = before + DT_S * (raw[_AY] - raw[_YAW_RATE] * u)
+            self._fed = self._beta * kinematic + (1.0 - self._beta) * self._fed
         self._last_true = truth
         if result.valid:
             self._last = result

@@ -53,6 +53,16 @@ def _positive_mu(text: str) -> float:
     return mu
 
 
+def _feedback_weight(text: str) -> float:
+    try:
+        beta = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--kinematic-feedback: '{text}' is not a number") from None
+    if not 0.0 <= beta < 1.0:
+        raise argparse.ArgumentTypeError(f"--kinematic-feedback: {beta} is not a weight in [0, 1)")
+    return beta
+
+
 def _ensure_output_dir(path: Path, flag: str = "--out") -> None:
     if path.exists() and not path.is_dir():
         raise UsageError(f"{path}: {flag} must be a directory, a file is in the way")
@@ -219,13 +229,17 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     if healed_paths and (args.method == "kf" or (args.method != "fused" and args.target != "vy")):
         raise UsageError(f"--healed: healed stores are arbitrated for --method nw/gpr --target vy and for --method "
                          f"fused, not --method {args.method} --target {args.target}")
+    if args.kinematic_feedback and (args.method not in ("nw", "gpr") or args.target != "vy"):
+        raise UsageError(f"--kinematic-feedback: a setting of --method nw/gpr --target vy, not --method "
+                         f"{args.method} --target {args.target}")
     test = read_log(Path(args.log), require=ESTIMATION_COLUMNS, trust_log=args.trust_log)
     estimator = None
     if args.method != "kf":
         if not args.reference:
             raise UsageError(f"--method {args.method} needs --reference STORE")
         estimator = fitted_estimator(ReferenceStore.load(args.reference), args.target, args.method, args.config,
-                                     kernel=args.kernel, healed=tuple(ReferenceStore.load(p) for p in healed_paths))
+                                     kernel=args.kernel, healed=tuple(ReferenceStore.load(p) for p in healed_paths),
+                                     kinematic_feedback=args.kinematic_feedback)
     est = run_estimation(test, args.target, args.method, estimator)
     write_estimate(out, est)
     if healed_paths and args.method != "fused":
@@ -478,6 +492,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "--reference is the base store, and a sample takes a healed store's vy only where that "
                         "follows the IMU kinematics (vy' = ay - r vx, vx from the wheels; no truth read) clearly "
                         "better than the base's")
+    e.add_argument("--kinematic-feedback", type=_feedback_weight, default=0.0, metavar="BETA",
+                   help="--method nw/gpr --target vy: the previous vy fed back as a feature blends the estimate "
+                        "with the IMU kinematics, BETA (fed + dt (ay - r u)) + (1 - BETA) estimate (default 0, "
+                        "off; 0.5 measured on development logs: README)")
     e.add_argument("--out", required=True, help="output Parquet file")
     e.add_argument("--trust-log", action="store_true",
                    help="accept logs whose channels disagree (vx vs wheel speeds, ay vs vx*r) with a warning")

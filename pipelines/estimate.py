@@ -43,18 +43,22 @@ class Estimation:
 
 
 def fitted_estimator(store: ReferenceStore, target: str, method: str, config: str = "default",
-                     kernel: str = DEFAULT_KERNEL,
-                     healed: tuple[ReferenceStore, ...] = ()) -> KernelEstimator | FusedEstimator | StoreArbiter:
+                     kernel: str = DEFAULT_KERNEL, healed: tuple[ReferenceStore, ...] = (), *,
+                     kinematic_feedback: float = 0.0) -> KernelEstimator | FusedEstimator | StoreArbiter:
     """A fitted estimator for nw/gpr (``target``'s kernel) or fused (the vy ``kernel`` inside the filter).
     ``healed`` stores (nw/gpr vy, or fused): ``store`` is the base store, and the (kernel's) vy is a healed store's
-    only where it follows the kinematics better (:class:`~velheal.estimator.arbiter.StoreArbiter`)."""
+    only where it follows the kinematics better (:class:`~velheal.estimator.arbiter.StoreArbiter`).
+    ``kinematic_feedback``: nw/gpr vy, the weight of the kinematics in the previous vy fed back (estimator.core)."""
+    overrides = {"kinematic_feedback": float(kinematic_feedback)} if kinematic_feedback else {}
+    if overrides and (method not in KERNELS or target != "vy"):
+        raise ValueError(f"kinematic feedback is a setting of nw/gpr vy estimates, not of {method} {target}")
     if method == "fused":
         return FusedEstimator(kernel, config).fit(store, healed)
     if healed:
         if method not in KERNELS or target != "vy":
             raise ValueError(f"healed stores are arbitrated for nw/gpr vy estimates or fused, not {method} {target}")
-        return StoreArbiter(target, method, config).fit(store, list(healed))
-    return KernelEstimator(target, method, config).fit(store)
+        return StoreArbiter(target, method, config, **overrides).fit(store, list(healed))
+    return KernelEstimator(target, method, config, **overrides).fit(store)
 
 
 def run_estimation(test: LoggedTest, target: str, method: str,

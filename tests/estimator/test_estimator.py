@@ -258,3 +258,11 @@ def test_cross_validation_leaves_whole_tests_out(store, monkeypatch):
     for combo in range(2):
         left_out = [tests - fit["train"] for fit in fits[combo::2]]
         assert all(sum(t in out for out in left_out) == 1 for t in tests)
+
+
+def test_kinematic_feedback_needs_a_feature_set_with_the_speed(store, monkeypatch):
+    est = KernelEstimator("vy", "nw", kinematic_feedback=0.5)
+    assert est.fit(store).settings.kinematic_feedback == 0.5
+    monkeypatch.setattr(type(est.feature_set), "uses_u", property(lambda self: False))  # a set without u
+    with pytest.raises(ValueError, match="kinematic_feedback needs the speed u"):
+        est.fit(store)

@@ -68,19 +68,24 @@ def _inflation(est, d, idx, var):
     return min(sparse**2 + between, max(est.y_cap_var_ - var, 0.0))
 
 
-def _guarded(est, fed, value):
+def _fed_next(est, fed, value, row):
+    """The guard's clip and rate limit, then the kinematic feedback's blend (u: the log's vx, ``speed="log"``)."""
     lo, hi = est.y_range_
     step = est.settings.guard_rate_mps2 * 0.025
-    return float(np.clip(np.clip(value, lo, hi), fed - step, fed + step))
+    guarded = float(np.clip(np.clip(value, lo, hi), fed - step, fed + step))
+    beta = est.settings.kinematic_feedback
+    return beta * (fed + 0.025 * (row["ay"] - row["yaw_rate"] * row["vx"])) + (1.0 - beta) * guarded
 
 
 
 
-@pytest.mark.parametrize("method,theta", [("nw", None), ("gpr", "fitted"), ("gpr", "well_conditioned")])
-def test_streaming_estimates_equal_an_independent_numpy_path(store, held_out_logs, method, theta):
+@pytest.mark.parametrize("method,theta,kinematic_feedback", [
+    ("nw", None, 0.0), ("nw", None, 0.5), ("gpr", "fitted", 0.0), ("gpr", "well_conditioned", 0.0),
+    ("gpr", "well_conditioned", 0.5)])
+def test_streaming_estimates_equal_an_independent_numpy_path(store, held_out_logs, method, theta, kinematic_feedback):
     """Every estimate, interval, count and fed-back previous v_y of a stream over two held-out logs."""
     overrides = {"hyperparameters": "fast"} if method == "gpr" else {}
-    est = KernelEstimator("vy", method, speed="log", **overrides).fit(store)
+    est = KernelEstimator("vy", method, speed="log", kinematic_feedback=kinematic_feedback, **overrides).fit(store)
     if theta == "well_conditioned":
         est.theta_ = np.log([1.0, est.y_.std(), 0.3 * est.y_.std()])
     sel, prev_col = est.selector_, est.feature_set.features.index("prev")
@@ -100,7 +105,7 @@ def test_streaming_estimates_equal_an_independent_numpy_path(store, held_out_log
                 idx, d = idx[:k], d[:k]
                 want = _nw(d, est.y_[idx], max(d[k // 2], 1e-9))
                 assert np.isnan(got.lower) and np.isnan(got.upper)
-                fed = _guarded(est, fed, want)
+                fed = _fed_next(est, fed, want, row)
             else:
                 k = est.gpr.n_neighbours
                 idx, d, n_in = _nearest(sel.Z, z, k)
@@ -110,7 +115,7 @@ def test_streaming_estimates_equal_an_independent_numpy_path(store, held_out_log
                 if theta == "fitted":
                     tol = {"rel": 0.0, "abs": ILL_TOL * np.abs(est.y_[idx]).max()}
                 assert got.lower == pytest.approx(want - half, **tol) and got.upper == pytest.approx(want + half, **tol)
-                fed = _guarded(est, fed, _nw(d, est.y_[idx], max(d[k // 2], 1e-9)))
+                fed = _fed_next(est, fed, _nw(d, est.y_[idx], max(d[k // 2], 1e-9)), row)
             assert got.estimate == pytest.approx(want, **tol)
             assert got.valid and got.n_used == k and got.n_ellipsoid == min(n_in, k_max + 1)
             assert got.extrapolating == bool((x < est.lo_).any() or (x > est.hi_).any())

@@ -24,7 +24,7 @@ def estimators(draw):
         "feature_set": draw(st.sampled_from(sorted(n for n, fs in FEATURE_SETS.items() if fs.target == target))),
         "speed": draw(st.sampled_from(SPEED_SOURCES)), "prev_mode": draw(st.sampled_from(PREV_MODES)),
         "guard": draw(st.sampled_from(GUARDS)), "guard_rate_mps2": draw(FLOATS),
-        "initial_prev": draw(st.floats(-50, 50)),
+        "initial_prev": draw(st.floats(-50, 50)), "kinematic_feedback": draw(st.floats(0, 0.99)),
         "r0": draw(st.one_of(st.just("auto"), FLOATS)), "radius_rule": draw(st.sampled_from(RADIUS_RULES)),
         "importance": draw(st.sampled_from(VARIANTS)), "k_min": k_min, "k_max": k_min + draw(st.integers(0, 500)),
         "exact_count": draw(st.booleans()), "auto_count": draw(st.integers(1, 10**4)),
@@ -79,3 +79,11 @@ def test_a_bad_settings_file_names_the_file_and_the_key(tmp_path):
     with pytest.raises(ValueError, match=r"bad\.toml.*k_min"):
         read_settings(path)
     assert math.isfinite(read_settings(write_settings(KernelEstimator(), tmp_path / "ok.toml")).nw.bandwidth_factor)
+
+
+def test_kinematic_feedback_is_off_in_both_configs_and_refused_out_of_range_or_without_a_speed():
+    assert all(KernelEstimator(t, m, c).settings.kinematic_feedback == 0.0
+               for t in ("vx", "vy") for m in METHODS for c in CONFIGS)
+    for bad in (-0.1, 1.0, math.nan):
+        with pytest.raises(ValueError, match="kinematic_feedback"):
+            KernelEstimator("vy", "nw", kinematic_feedback=bad)

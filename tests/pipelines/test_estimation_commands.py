@@ -147,6 +147,10 @@ BAD_COMMANDS = [
      "must be a folder"),
     (lambda d, s, l: ["heal", "--reference", str(s), "--add", str(l[0].parent), "--out", str(s)], "already exists"),
     (lambda d, s, l: ["build-reference", "--out", str(s)], "already exists"),
+    (lambda d, s, l: ["estimate", str(l[0]), "--reference", str(s), "--target", "vy", "--method", "kf",
+                      "--kinematic-feedback", "0.5", "--out", str(d / "o.parquet")], "--method nw/gpr --target vy"),
+    (lambda d, s, l: ["estimate", str(l[0]), "--reference", str(s), "--target", "vx", "--method", "nw",
+                      "--kinematic-feedback", "0.5", "--out", str(d / "o.parquet")], "--method nw/gpr --target vy"),
 ]
 
 
