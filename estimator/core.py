@@ -19,7 +19,7 @@ kinematics, fed_k = beta (fed_{k-1} + dt (a_y - r u)) + (1 - beta) guarded_k. An
 (the first steer of a harsh test: no reference point has the true previous v_y beside that lagging one) is fed
 back with the lag partly taken up by the measured a_y - r u, instead of selecting neighbours that lag as much
 again. Measured in ``benchmarks/results/kinematic_feedback.md`` (development logs; beta 0.5: NW and GPR vy RMSE
-0.869x in geometric mean over 26 log x store x method cases, the worst 1.49x).
+0.877x in geometric mean over 30 log x store x method cases, the worst 1.49x).
 """
 
 from __future__ import annotations
