@@ -30,8 +30,8 @@ SHIPPED = ("lat1_dlc_85kph_dry_noisy", "lat2_step_steer_70kph_noisy", "lat3_low_
            "lon1_wide_speed_range_noisy", "lon2_dlc_mu06_noisy", "lon3_accel_brake_steer_mu06_noisy")
 
 
-def rmse_table(log: Path, store: ReferenceStore, betas) -> dict[tuple[str, float], float]:
-    test = read_log(log)
+def rmse_table(log: Path, store: ReferenceStore, betas, trust_log: bool = False) -> dict[tuple[str, float], float]:
+    test = read_log(log, trust_log=trust_log)
     vc, truth = vehicle_constants(test.vehicle), test.frame["vy"].to_numpy()
     out = {}
     for method in METHODS:
@@ -98,18 +98,10 @@ def main(argv: list[str] | None = None) -> int:
         lines += ["", "## Real Stanford run, 200-275 s (stores that never saw those seconds; reported)", "",
                   f"| store | NW beta 0 | NW beta {CHOSEN:g} | GPR beta 0 | GPR beta {CHOSEN:g} |", "|---|---|---|---|---|"]
         (log,) = args.stanford.glob("*_after200s.parquet")
-        test = read_log(log, trust_log=True)
-        vc, truth = vehicle_constants(test.vehicle), test.frame["vy"].to_numpy()
         for label, path in (("base", args.base), ("healed_regen", args.stanford / "healed_regen"),
                             ("healed_both", args.stanford / "healed_both")):
-            store = ReferenceStore.load(path)
-            cells = []
-            for method in METHODS:
-                for beta in (0.0, CHOSEN):
-                    est = KernelEstimator("vy", method, kinematic_feedback=beta).fit(store)
-                    e = est.predict(test.frame, vc)["estimate"].to_numpy() - truth
-                    cells.append(f"{math.sqrt(float(np.mean(e * e))):.4f}")
-            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+            t = rmse_table(log, ReferenceStore.load(path), (0.0, CHOSEN), trust_log=True)
+            lines.append(f"| {label} | " + " | ".join(f"{t[m, b]:.4f}" for m in METHODS for b in (0.0, CHOSEN)) + " |")
     lines += ["", f"{time.perf_counter() - started:.0f} s."]
     args.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
