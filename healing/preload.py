@@ -7,6 +7,8 @@ the server starts with them. Never compiles: with no build on disk a worker comp
 import gc
 import sys
 
+gc.disable()  # the imports make some 10^5 objects and no garbage: collecting through them cost 0.1 s of CPU
+
 from . import sweep  # noqa: F401
 
 try:
@@ -16,3 +18,4 @@ try:
 except Exception as exc:  # the workers then load or compile it themselves; the server must stay up
     print(f"velheal: the fork server could not load the simulator's step loop: {exc!r}", file=sys.stderr)
 gc.freeze()  # what the imports made lives as long as the server and its workers: the collector skips it
+gc.enable()  # for the workers forked from the server

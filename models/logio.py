@@ -22,20 +22,9 @@ import tomli_w
 
 from velheal.atomic import write_many
 
+from .logformat import (DT, ESTIMATION_COLUMNS, EVALUATION_COLUMNS, LOG_COLUMNS, OMEGA_COLUMNS,  # noqa: F401
+                        REGEN_COLUMNS, SAMPLE_RATE_HZ, TILT_COLUMNS, TILT_LIMIT_RAD, WHEELS)
 from .vehicle import SIDECAR_FIELDS, Vehicle, VehicleError
-
-SAMPLE_RATE_HZ = 40.0
-DT = 1.0 / SAMPLE_RATE_HZ
-WHEELS = ("fl", "fr", "rl", "rr")
-OMEGA_COLUMNS = tuple(f"omega_{w}" for w in WHEELS)
-ESTIMATION_COLUMNS = ("t", "swa", *OMEGA_COLUMNS, "ax", "ay", "yaw_rate")
-REGEN_COLUMNS = ("t", "swa", "vx")
-EVALUATION_COLUMNS = ("vx", "vy")
-LOG_COLUMNS = ("t", "swa", *OMEGA_COLUMNS, "ax", "ay", "yaw_rate", "vx", "vy")
-# Optional road tilt (rad; absent = 0): bank > 0 left side up, grade > 0 uphill, relative to the car's heading. On
-# a tilted road ax, ay are what the accelerometer reads: u' - v r + g sin(grade), v' + u r + g sin(bank) cos(grade).
-TILT_COLUMNS = ("bank_rad", "grade_rad")
-TILT_LIMIT_RAD = 0.6  # 34 deg: steeper than any road; 3 for a 3 deg bank is degrees for radians
 
 # Plausibility limits: values beyond these are how unit mistakes (degrees for radians, kph for m/s) show.
 LIMITS = {

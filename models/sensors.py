@@ -23,9 +23,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 G = 9.81  # m/s^2
 WHEEL_COLUMNS = ("omega_fl", "omega_fr", "omega_rl", "omega_rr")

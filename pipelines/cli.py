@@ -105,11 +105,30 @@ def _not_an_input(outputs: Iterable[Path], inputs: Iterable[Path], flag: str = "
                 raise UsageError(f"{o}: {flag} would write onto the input {given}")
 
 
+@contextlib.contextmanager
+def _imports():
+    """A command's imports with the cyclic collector paused: they make some 10^5 objects and no garbage, and
+    collecting through them cost every command 0.07-0.1 s of its start (measured: regen's imports 0.63-0.73 s
+    with it, 0.56-0.58 s without). What they made lives as long as the process: frozen, later collections
+    skip it."""
+    paused = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        if paused:
+            gc.enable()
+
+
 # --- commands ------------------------------------------------------------------------------
 
 def cmd_regen(args: argparse.Namespace) -> int:
-    from velheal.models.logio import load_vehicle, read_sidecar, sidecar_path
-    from velheal.pipelines.regen import regen_frictions, regen_name, regenerate
+    _start_fork_server(REGEN_PRELOAD)
+    with _imports():
+        from velheal.healing.executor import START_METHOD, process_pool
+        from velheal.models.logio import load_vehicle, read_sidecar, sidecar_path
+        from velheal.pipelines.regen import regen_frictions, regen_name, regenerate
 
     if args.mu and args.mu_from_log:
         raise UsageError("--mu and --mu-from-log exclude each other (give the frictions, or let the log's "
@@ -132,8 +151,10 @@ def cmd_regen(args: argparse.Namespace) -> int:
         print(f"regen: mu {', '.join(f'{m:g}' for m in mus)}: {why}", file=sys.stderr)
     stem = log.name.removesuffix(".parquet").removesuffix(".csv")
     _not_an_input([out / regen_name(stem, float(m)) for m in mus], [log])
-    paths = regenerate(log, mus=mus, out_dir=out, stops=not args.no_stop, progress=not args.quiet,
-                       trust_log=args.trust_log, vehicle=vehicle)
+    # one worker forked from the server simulates; this process, which imported no simulator, writes the logs
+    with process_pool(1) if START_METHOD == "forkserver" else contextlib.nullcontext() as pool:
+        paths = regenerate(log, mus=mus, out_dir=out, stops=not args.no_stop, progress=not args.quiet,
+                           trust_log=args.trust_log, vehicle=vehicle, executor=pool)
     for p in paths:
         print(p)
     return 0
@@ -147,6 +168,7 @@ def _new_store_path(path: Path, flag: str = "--out") -> Path:
 
 
 COMPARISON_PRELOAD = ("velheal.pipelines.preload",)  # the comparison's modules, the estimators' kernels loaded
+REGEN_PRELOAD = ("velheal.sim.preload",)  # the simulator, not pandas: imported beside regen's own (pandas, pyarrow)
 
 
 def _start_fork_server(preload: tuple[str, ...] | None = None) -> None:
@@ -160,8 +182,9 @@ def _start_fork_server(preload: tuple[str, ...] | None = None) -> None:
 def cmd_build_reference(args: argparse.Namespace) -> int:
     if args.workers > 1:
         _start_fork_server()
-    from velheal.healing.library import LibrarySpec
-    from velheal.healing.reference import build_reference
+    with _imports():
+        from velheal.healing.library import LibrarySpec
+        from velheal.healing.reference import build_reference
 
     out = _new_store_path(Path(args.out))
     if args.workers < 1:
@@ -175,8 +198,9 @@ def cmd_build_reference(args: argparse.Namespace) -> int:
 
 
 def cmd_heal(args: argparse.Namespace) -> int:
-    from velheal.estimator.store import ReferenceStore
-    from velheal.healing.reference import addition_rows, heal
+    with _imports():
+        from velheal.estimator.store import ReferenceStore
+        from velheal.healing.reference import addition_rows, heal
 
     out = _new_store_path(Path(args.out))
     share = args.max_added_share
@@ -216,9 +240,11 @@ def cmd_heal(args: argparse.Namespace) -> int:
 
 
 def cmd_estimate(args: argparse.Namespace) -> int:
-    from velheal.estimator.store import ReferenceStore
-    from velheal.models.logio import ESTIMATION_COLUMNS, read_log
-    from velheal.pipelines.estimate import failure_summary, fitted_estimator, metrics_of, run_estimation, write_estimate
+    with _imports():
+        from velheal.estimator.store import ReferenceStore
+        from velheal.models.logio import ESTIMATION_COLUMNS, read_log
+        from velheal.pipelines.estimate import (failure_summary, fitted_estimator, metrics_of, run_estimation,
+                                                write_estimate)
 
     out = Path(args.out)
     if out.exists() and out.is_dir():
@@ -265,7 +291,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     if args.workers > 1:
         _start_fork_server(COMPARISON_PRELOAD)
-    from velheal.pipelines.compare import compare, format_table, load_inputs
+    with _imports():
+        from velheal.pipelines.compare import compare, format_table, load_inputs
 
     out = Path(args.out)
     _ensure_output_dir(out)
@@ -302,7 +329,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
     if args.scheduler is None:
         _start_fork_server()
-    from velheal.models.logio import TILT_LIMIT_RAD, load_vehicle
+    with _imports():
+        from velheal.healing.executor import open_executor
+        from velheal.healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
+        from velheal.models.logio import TILT_LIMIT_RAD, load_vehicle  # while the fork server imports the same
 
     for flag, value in (("--bank-rad", args.bank_rad), ("--grade-rad", args.grade_rad)):
         if not (math.isfinite(value) and abs(value) <= TILT_LIMIT_RAD):
@@ -311,8 +341,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out = Path(args.out)
     _ensure_output_dir(out)
     load_vehicle(args.vehicle)  # an unknown vehicle is bad input
-    from velheal.healing.executor import open_executor
-    from velheal.healing.sweep import SweepSpec, run_sweep  # while the fork server imports the same
 
     with open_executor(args.workers, args.scheduler) as ex:
         drivetrain = None if args.drivetrain == "preset" else args.drivetrain
@@ -321,7 +349,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         timing: dict[str, float] = {}
         runs = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet,
                          force=args.force, timing=timing, executor=ex)
-    from velheal.healing.sweep import envelope_share_table, lost_control_table
     print(f"{out}: {len(runs)} runs; status {runs['status'].value_counts().to_dict()}")
     print("share of runs that left the Bobier-Gerdes envelope:")
     print(envelope_share_table(runs).to_string(index=False))
@@ -333,7 +360,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_vehicles(args: argparse.Namespace) -> int:
-    from velheal.models.logio import load_vehicle, preset_names
+    with _imports():
+        from velheal.models.logio import load_vehicle, preset_names
 
     for key in preset_names():
         v = load_vehicle(key)
@@ -345,7 +373,8 @@ def cmd_vehicles(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from velheal.pipelines.calibrate import run_calibration
+    with _imports():
+        from velheal.pipelines.calibrate import run_calibration
 
     if args.max_evaluations < 1:
         raise UsageError(f"--max-evaluations must be >= 1, got {args.max_evaluations}")
@@ -383,7 +412,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
     if args.workers > 1:
         _start_fork_server()
-    from velheal.pipelines.demo import run_demo
+    with _imports():
+        from velheal.pipelines.demo import run_demo
 
     _outside_stores(Path(args.out))
     run_demo(Path(args.out), quick=args.quick, workers=args.workers)

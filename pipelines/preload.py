@@ -6,6 +6,9 @@ jobs by 1 s and saved none of their time."""
 
 import gc
 
+gc.disable()  # the imports make some 10^5 objects and no garbage: collecting through them costs time only
+
 from . import compare  # noqa: F401
 
 gc.freeze()  # what the imports made lives as long as the server and its workers: the collector skips it
+gc.enable()  # for the workers forked from the server

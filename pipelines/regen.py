@@ -4,13 +4,16 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from velheal.atomic import file_sha256, write_many
 from velheal.models.logio import REGEN_COLUMNS, LogError, LoggedTest, log_files, read_log
 from velheal.models.vehicle import Vehicle
 from velheal.sim.regen import regenerate as simulate_regen
-from velheal.sim.simulator import StopConditions
+from velheal.sim.runs import StopConditions
+
+if TYPE_CHECKING:
+    from concurrent.futures import Executor
 
 
 def regen_name(stem: str, mu: float) -> str:
@@ -55,10 +58,12 @@ def regen_frictions(calibration: Mapping[str, Any] | None, *,
 
 
 def regenerate(log: Path, mus: Iterable[float], out_dir: Path, stops: bool = True,
-               progress: bool = True, trust_log: bool = False, vehicle: Vehicle | None = None) -> list[Path]:
+               progress: bool = True, trust_log: bool = False, vehicle: Vehicle | None = None,
+               executor: Executor | None = None) -> list[Path]:
     """Write ``<stem>_mu<mu>.parquet`` (+ sidecar) per friction into ``out_dir``; returns the paths.
 
-    ``vehicle`` (e.g. a calibrated car) replaces the log's own sidecar car. A regeneration that stops at its
+    ``vehicle`` (e.g. a calibrated car) replaces the log's own sidecar car. ``executor``: where the simulation
+    runs (``sim.regen.regenerate``; default: in this process). A regeneration that stops at its
     start (fewer than 2 samples) is a ``LogError`` naming the friction and the stop reason, raised before any
     file is written."""
     mus = list(dict.fromkeys(float(m) for m in mus))
@@ -67,7 +72,7 @@ def regenerate(log: Path, mus: Iterable[float], out_dir: Path, stops: bool = Tru
         test = LoggedTest(test.frame, vehicle, test.test, test.metadata, test.path)
     if progress:
         print(f"regen {log.name}: {len(test.frame)} samples, {test.vehicle.name}, mu {mus}", flush=True)
-    results = simulate_regen(test, mus, StopConditions() if stops else StopConditions.none())
+    results = simulate_regen(test, mus, StopConditions() if stops else StopConditions.none(), executor=executor)
     for mu, res in zip(mus, results):
         if len(res.frame) < MIN_REGEN_SAMPLES:
             raise LogError(log, f"the regeneration at mu {mu:g} stopped at t = {res.stop_time_s:g} s "

@@ -54,6 +54,7 @@ from velheal.jitcache import load_without_refresh
 from velheal.models.tire import FIALA_SHAPE, V_REG_MPS
 
 from .mujoco_library import mujoco_library
+from .runs import CHANNELS
 
 # mj_step1 / mj_step2 are called from compiled code as external symbols of the MuJoCo library the Python
 # bindings loaded; declared (not ctypes objects) so that numba can cache the compiled loop on disk.
@@ -95,13 +96,6 @@ STOP_REASONS = {STOP_NONE: "", STOP_VX: "vx_max", STOP_VY: "vy_max", STOP_R: "ya
 # Always on, like the non-finite check: a wheel spun up beyond what a logged test may hold (CONTRACT: 100 m/s)
 WHEEL_SPEED_LIMIT_MPS = 95.0
 
-CHANNELS = (
-    "t", "swa", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "ax", "ay", "yaw_rate", "vx", "vy",
-    "beta", "delta", "x", "y", "psi", "roll", "pitch", "vx_target", "drive_torque", "brake_torque",
-    "alpha_fl", "alpha_fr", "alpha_rl", "alpha_rr", "kappa_fl", "kappa_fr", "kappa_rl", "kappa_rr",
-    "fz_fl", "fz_fr", "fz_rl", "fz_rr", "fx_fl", "fx_fr", "fx_rl", "fx_rr",
-    "fy_fl", "fy_fr", "fy_rl", "fy_rr", "mu_fl", "mu_fr", "mu_rl", "mu_rr",
-)
 NCH = len(CHANNELS)
 C = {name: i for i, name in enumerate(CHANNELS)}
 C_ALPHA, C_KAPPA, C_FZ, C_FX, C_FY, C_MU = C["alpha_fl"], C["kappa_fl"], C["fz_fl"], C["fx_fl"], C["fy_fl"], C["mu_fl"]

@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
-from velheal.models.logio import TILT_COLUMNS, LoggedTest
+from velheal.models.logformat import TILT_COLUMNS
 
 from .maneuvers import replay
-from .simulator import DriverSettings, Road, Run, SimResult, StopConditions, simulate
+from .runs import DriverSettings, Road, Run, SimResult, StopConditions
+
+if TYPE_CHECKING:
+    from concurrent.futures import Executor
+
+    import pandas as pd
+
+    from velheal.models.logio import LoggedTest
 
 
 def logged_road(frame: pd.DataFrame, mu: float) -> Road:
@@ -32,11 +39,22 @@ def regen_runs(test: LoggedTest, mus: Iterable[float], stops: StopConditions | N
                 name=f"{test.name}_mu{mu:g}") for mu in mus]
 
 
+def simulate_runs(runs: Sequence[Run]) -> list[SimResult]:
+    """``sim.simulator.simulate(runs)``, the simulator imported when this is called: a process that hands it to
+    a worker (which has the simulator) never imports numba or MuJoCo itself."""
+    from .simulator import simulate
+
+    return simulate(list(runs))
+
+
 def regenerate(test: LoggedTest, mus: Iterable[float], stops: StopConditions | None = None,
-               driver: DriverSettings | None = None) -> list[SimResult]:
-    """Simulate the regenerations of ``test`` (one per friction value) in one batch; time as in the log."""
+               driver: DriverSettings | None = None, *, executor: Executor | None = None) -> list[SimResult]:
+    """Simulate the regenerations of ``test`` (one per friction value) in one batch; time as in the log.
+
+    ``executor``: simulate them in a worker of this ``concurrent.futures`` executor (the command line's: a
+    process forked from a server that imported the simulator while this one read the log); the same results."""
     runs = regen_runs(test, mus, stops, driver)
-    results = simulate(runs)
+    results = simulate_runs(runs) if executor is None else executor.submit(simulate_runs, runs).result()
     t0 = float(test.frame["t"].iloc[0])
     for r in results:
         r.frame["t"] = r.frame["t"] + t0
@@ -53,8 +71,7 @@ def replay_fidelity(test: LoggedTest, vehicle_from_eight_numbers: bool = True) -
     vy standard deviations (simulated / logged) and the vx RMS error (kph). With ``vehicle_from_eight_numbers``
     the sidecar's ``[simulator]`` table is ignored except the drivetrain.
     """
-    import numpy as np
-
+    from velheal.models.logio import LoggedTest
     from velheal.models.vehicle import Vehicle
 
     vehicle = test.vehicle
@@ -77,4 +94,4 @@ def replay_fidelity(test: LoggedTest, vehicle_from_eight_numbers: bool = True) -
                                 * 3.6),
     }
 
-__all__ = ["logged_road", "regen_runs", "regenerate", "replay_fidelity"]
+__all__ = ["logged_road", "regen_runs", "regenerate", "replay_fidelity", "simulate_runs"]

@@ -1,4 +1,5 @@
-"""The command line's fork servers: a comparison's workers start with its modules imported."""
+"""The command line's fork servers: a comparison's workers start with its modules imported, a regen's with the
+simulator."""
 
 import subprocess
 import sys
@@ -27,3 +28,52 @@ def test_a_comparisons_workers_are_forked_with_its_modules_imported(tmp_path):
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "True|True"
+
+
+REGEN_PARENT = """
+import sys
+from velheal.pipelines.cli import main
+
+if __name__ == "__main__":
+    code = main(["regen", sys.argv[1], "--mu", "0.5", "--out", sys.argv[2], "--quiet"])
+    print(code, *(m in sys.modules for m in ("numba", "mujoco", "velheal.sim.simulator")), sep="|")
+"""
+
+REGEN_SERVER = """
+import sys
+from velheal.healing.executor import process_pool, start_fork_server
+from velheal.pipelines.cli import REGEN_PRELOAD
+
+
+def probe():
+    return "velheal.sim.simulator" in sys.modules, "numba" in sys.modules, "pandas" in sys.modules
+
+
+if __name__ == "__main__":
+    start_fork_server(REGEN_PRELOAD)
+    with process_pool(1) as pool:
+        print(*pool.submit(probe).result(), sep="|")
+"""
+
+
+def test_a_regens_worker_has_the_simulator_and_no_pandas(tmp_path):
+    """Its fork server imports the simulator while the command imports pandas to read the log: neither waits
+    for the other's imports."""
+    script = tmp_path / "server.py"
+    script.write_text(REGEN_SERVER)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "True|True|False"
+
+
+def test_regen_simulates_in_a_worker_and_never_imports_the_simulator_itself(tmp_path):
+    from velheal.models.logio import data_root
+
+    script = tmp_path / "parent.py"
+    script.write_text(REGEN_PARENT)
+    log = data_root() / "logs" / "lat2_step_steer_70kph.parquet"
+    done = subprocess.run([sys.executable, str(script), str(log), str(tmp_path / "out")], capture_output=True,
+                          text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[-1] == "0|False|False|False"
+    assert (tmp_path / "out" / "lat2_step_steer_70kph_mu0.5.parquet").is_file()

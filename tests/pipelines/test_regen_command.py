@@ -185,3 +185,32 @@ def test_regen_and_sweep_start_without_the_estimator():
             "print(sorted(m for m in sys.modules if m.startswith(('velheal.estimator', 'scipy.stats'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_regen_in_a_worker_writes_the_bytes_of_simulating_here(logged, tmp_path):
+    """The command line simulates in a process forked from its fork server; this process alone gives the same."""
+    from velheal.pipelines.regen import regenerate
+
+    here, there = tmp_path / "here", tmp_path / "there"
+    here.mkdir()
+    regenerate(logged, [0.4, 0.8], here, progress=False)
+    assert main(["regen", str(logged), "--mu", "0.4", "--mu", "0.8", "--out", str(there), "--quiet"]) == 0
+    assert _digest(here) == _digest(there)
+
+
+def test_a_commands_imports_pause_the_collector_and_leave_it_as_found():
+    import gc
+
+    from velheal.pipelines.cli import _imports
+
+    assert gc.isenabled()
+    with _imports():
+        assert not gc.isenabled()
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        with _imports():
+            pass
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
