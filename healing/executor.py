@@ -71,14 +71,17 @@ def _start_worker(threads: int, environ: dict[str, str]) -> None:
     core, the threads that spin between short parallel loops took the other workers' cores (measured in the
     demo's comparisons: 35.0 -> 33 s, the same metrics). A user's setting is given to the libraries the server
     loaded before it was made (they read the server's environment). Then :func:`_end_with_parent`."""
-    from threadpoolctl import threadpool_limits
+    from threadpoolctl import threadpool_info, threadpool_limits
 
     os.environ.clear()
     os.environ.update(environ)
     if not any(v in os.environ for v in THREAD_VARIABLES):
         for v in THREAD_VARIABLES:  # the libraries this worker loads next read them
             os.environ[v] = str(threads)
-        threadpool_limits(limits=threads)  # and those it has loaded
+        # and those it has loaded, unless they have that many: in a forked process the call restarts OpenBLAS's
+        # threads, which spin for 0.1 s of CPU (measured) beside the work
+        if any(lib.get("num_threads") != threads for lib in threadpool_info()):
+            threadpool_limits(limits=threads)
     else:
         for api, variables in (("blas", ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")),
                                ("openmp", ("OMP_NUM_THREADS",))):

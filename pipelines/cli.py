@@ -126,7 +126,7 @@ def _imports():
 def cmd_regen(args: argparse.Namespace) -> int:
     _start_fork_server(REGEN_PRELOAD)
     with _imports():
-        from velheal.healing.executor import START_METHOD, process_pool
+        from velheal.healing.executor import START_METHOD, process_pool, worker_threads
         from velheal.models.logio import load_vehicle, read_sidecar, sidecar_path
         from velheal.pipelines.regen import regen_frictions, regen_name, regenerate
 
@@ -151,10 +151,11 @@ def cmd_regen(args: argparse.Namespace) -> int:
         print(f"regen: mu {', '.join(f'{m:g}' for m in mus)}: {why}", file=sys.stderr)
     stem = log.name.removesuffix(".parquet").removesuffix(".csv")
     _not_an_input([out / regen_name(stem, float(m)) for m in mus], [log])
-    # one worker forked from the server simulates; this process, which imported no simulator, writes the logs
+    # one worker forked from the server simulates, in a thread per core; this process, which imported no
+    # simulator, writes the logs
     with process_pool(1) if START_METHOD == "forkserver" else contextlib.nullcontext() as pool:
         paths = regenerate(log, mus=mus, out_dir=out, stops=not args.no_stop, progress=not args.quiet,
-                           trust_log=args.trust_log, vehicle=vehicle, executor=pool)
+                           trust_log=args.trust_log, vehicle=vehicle, executor=pool, threads=worker_threads(1))
     for p in paths:
         print(p)
     return 0

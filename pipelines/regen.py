@@ -59,11 +59,11 @@ def regen_frictions(calibration: Mapping[str, Any] | None, *,
 
 def regenerate(log: Path, mus: Iterable[float], out_dir: Path, stops: bool = True,
                progress: bool = True, trust_log: bool = False, vehicle: Vehicle | None = None,
-               executor: Executor | None = None) -> list[Path]:
+               executor: Executor | None = None, threads: int = 1) -> list[Path]:
     """Write ``<stem>_mu<mu>.parquet`` (+ sidecar) per friction into ``out_dir``; returns the paths.
 
     ``vehicle`` (e.g. a calibrated car) replaces the log's own sidecar car. ``executor``: where the simulation
-    runs (``sim.regen.regenerate``; default: in this process). A regeneration that stops at its
+    runs (``sim.regen.regenerate``; default: in this process), in ``threads`` threads. A regeneration that stops at its
     start (fewer than 2 samples) is a ``LogError`` naming the friction and the stop reason, raised before any
     file is written."""
     mus = list(dict.fromkeys(float(m) for m in mus))
@@ -72,7 +72,8 @@ def regenerate(log: Path, mus: Iterable[float], out_dir: Path, stops: bool = Tru
         test = LoggedTest(test.frame, vehicle, test.test, test.metadata, test.path)
     if progress:
         print(f"regen {log.name}: {len(test.frame)} samples, {test.vehicle.name}, mu {mus}", flush=True)
-    results = simulate_regen(test, mus, StopConditions() if stops else StopConditions.none(), executor=executor)
+    results = simulate_regen(test, mus, StopConditions() if stops else StopConditions.none(), executor=executor,
+                             threads=threads)
     for mu, res in zip(mus, results):
         if len(res.frame) < MIN_REGEN_SAMPLES:
             raise LogError(log, f"the regeneration at mu {mu:g} stopped at t = {res.stop_time_s:g} s "

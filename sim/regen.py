@@ -39,22 +39,25 @@ def regen_runs(test: LoggedTest, mus: Iterable[float], stops: StopConditions | N
                 name=f"{test.name}_mu{mu:g}") for mu in mus]
 
 
-def simulate_runs(runs: Sequence[Run]) -> list[SimResult]:
-    """``sim.simulator.simulate(runs)``, the simulator imported when this is called: a process that hands it to
-    a worker (which has the simulator) never imports numba or MuJoCo itself."""
+def simulate_runs(runs: Sequence[Run], threads: int = 1) -> list[SimResult]:
+    """``sim.simulator.simulate(runs, threads=threads)``, the simulator imported when this is called: a process
+    that hands it to a worker (which has the simulator) never imports numba or MuJoCo itself."""
     from .simulator import simulate
 
-    return simulate(list(runs))
+    return simulate(list(runs), threads=threads)
 
 
 def regenerate(test: LoggedTest, mus: Iterable[float], stops: StopConditions | None = None,
-               driver: DriverSettings | None = None, *, executor: Executor | None = None) -> list[SimResult]:
+               driver: DriverSettings | None = None, *, executor: Executor | None = None,
+               threads: int = 1) -> list[SimResult]:
     """Simulate the regenerations of ``test`` (one per friction value) in one batch; time as in the log.
 
     ``executor``: simulate them in a worker of this ``concurrent.futures`` executor (the command line's: a
-    process forked from a server that imported the simulator while this one read the log); the same results."""
+    process forked from a server that imported the simulator while this one read the log); ``threads``: in as
+    many threads (``simulate``). The same results either way."""
     runs = regen_runs(test, mus, stops, driver)
-    results = simulate_runs(runs) if executor is None else executor.submit(simulate_runs, runs).result()
+    results = (simulate_runs(runs, threads) if executor is None
+               else executor.submit(simulate_runs, runs, threads).result())
     t0 = float(test.frame["t"].iloc[0])
     for r in results:
         r.frame["t"] = r.frame["t"] + t0
