@@ -11,6 +11,15 @@ the force magnitude is ``mu F_z (3 s - 3 s^2 + s^3)`` for ``s < 1`` (``mu F_z`` 
 slip. It reduces to the formula above for ``kappa = 0`` and to its longitudinal twin for ``alpha = 0``, and
 ``sqrt(F_x^2 + F_y^2) <= mu F_z`` holds by construction.
 
+Coupling (the ``combined_slip_coupling`` key, c in [0, 1.5]): below the limit the isotropic combination takes
+as much lateral stiffness from a braking or driving tire as its share of the friction used (a front tire
+braking at 44 % of it loses 17 % of its cornering stiffness), where a Magic-Formula tire's combined-slip
+weighting ``G_yk = cos(C_yk atan(B_yk kappa))`` loses 0.4 % at the same slip (CommonRoad's tire, kappa 0.012).
+With c < 1 each direction's curve is taken at ``|(s_x, c s_y)|`` (longitudinal) or ``|(c s_x, s_y)|``
+(lateral), each force along its own slip, and the pair scaled back onto the friction circle where it leaves
+it: c = 1 is the combination above, c = 0 two independent pure-slip curves held to the circle. Pure slip is
+the same curve for every c.
+
 Shape (the ``fiala_shape`` key, n): the magnitude is ``mu F_z (1 - (1 - s)^n)`` with ``s`` normalised by
 ``n mu F_z`` instead of ``3 mu F_z``; n = 3 is Fiala's curve exactly (``3 s - 3 s^2 + s^3 = 1 - (1 - s)^3``).
 Every n keeps the slope C at the origin, reaches ``mu F_z`` at ``s = 1`` with zero slope (C1), and rises
@@ -79,12 +88,14 @@ def slips(vx, vy, omega, r_e):
     return kappa, alpha
 
 
-def fiala_combined(kappa, alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE):
+def fiala_combined(kappa, alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE, coupling=1.0):
     """Combined-slip brush forces (F_x, F_y) in N, the tire frame; vectorised over any broadcast shape.
 
     kappa: slip ratio (-); alpha: slip angle (rad); fz: normal load (N, clipped at 0); mu: road friction;
-    shape: n of the brush curve (3: Fiala).
+    shape: n of the brush curve (3: Fiala); coupling: c of the module text (1: the isotropic combination).
     """
+    if coupling != 1.0:
+        return _weakly_coupled(kappa, alpha, fz, mu, c_kappa, c_alpha, shape, coupling)
     kappa, alpha, fz, mu, c_kappa, c_alpha = np.broadcast_arrays(
         *(np.asarray(x, dtype=float) for x in (kappa, alpha, fz, mu, c_kappa, c_alpha)))
     fz = np.maximum(fz, 0.0)
@@ -104,6 +115,25 @@ def fiala_combined(kappa, alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE):
     fx = np.where(cap > 0, scale * sx, 0.0)
     fy = np.where(cap > 0, -scale * sy, 0.0)
     return fx, fy
+
+
+def _weakly_coupled(kappa, alpha, fz, mu, c_kappa, c_alpha, shape, coupling):
+    """:func:`fiala_combined` for coupling c < 1: F_x from the curve at s_lon = |(s_x, c s_y)|, F_y at
+    s_lat = |(c s_x, s_y)|, each along its own slip, the sum scaled back onto the friction circle."""
+    kappa, alpha, fz, mu, c_kappa, c_alpha = np.broadcast_arrays(
+        *(np.asarray(x, dtype=float) for x in (kappa, alpha, fz, mu, c_kappa, c_alpha)))
+    fz = np.maximum(fz, 0.0)
+    cap = mu * fz
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(cap > 0, 1.0 / (shape * cap), 0.0)
+        sx = c_kappa * kappa * inv
+        sy = c_alpha * np.tan(alpha) * inv
+        s_lon, s_lat = np.hypot(sx, coupling * sy), np.hypot(coupling * sx, sy)
+        fx = np.where(s_lon > 0, cap * brush_magnitude(s_lon, shape) / s_lon * sx, 0.0)
+        fy = np.where(s_lat > 0, -cap * brush_magnitude(s_lat, shape) / s_lat * sy, 0.0)
+        f = np.hypot(fx, fy)
+        k = np.where(f > cap, cap / f, 1.0)
+    return np.where(cap > 0, fx * k, 0.0), np.where(cap > 0, fy * k, 0.0)
 
 
 __all__ = ["FIALA_SHAPE", "V_REG_MPS", "alpha_sl", "brush_magnitude", "fiala_combined",

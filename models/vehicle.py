@@ -73,6 +73,12 @@ SIMULATOR_KEYS: dict[str, SimulatorKey] = {
     "fiala_shape": SimulatorKey("-", 1.2, 6.0, meaning="exponent n of the brush curve F = mu Fz (1 - (1 - s)^n), "
                                 "s = C |slip| / (n mu Fz); 3 is Fiala's, smaller rises more steeply to the "
                                 "peak (closer to a Magic-Formula tire at 1-3 deg)"),
+    "combined_slip_coupling": SimulatorKey("-", 0.0, 1.5, meaning="how much one direction's slip takes from "
+                                           "the other's force below the limit: each curve at its own slip "
+                                           "combined with c times the other's, the sum held to the friction "
+                                           "circle; 1 is the brush model's isotropic combination, 0 two "
+                                           "independent curves (a Magic-Formula tire's weak coupling at "
+                                           "moderate slip), above 1 a stronger coupling"),
     "tire_vertical_stiffness_n_per_m": SimulatorKey("N/m", 2e4, 5e6, meaning="radial tire stiffness"),
     "tire_vertical_damping_ns_per_m": SimulatorKey("N s/m", 0.0, 2e4, meaning="radial tire damping"),
     "ride_frequency_front_hz": SimulatorKey("Hz", 0.5, 5.0, meaning="ride frequency of a front corner"),
@@ -148,6 +154,7 @@ class Vehicle:
     c_alpha_peak_load_ratio: float = PKY2  # C_alpha(F_z) peaks at this multiple of Fz0 (Pacejka's tire)
     friction_load_sensitivity: float = 0.0  # friction independent of load unless given
     fiala_shape: float = 3.0  # Fiala's brush curve
+    combined_slip_coupling: float = 1.0  # the brush model's isotropic combination of slips
     tire_vertical_stiffness_n_per_m: float = 220e3  # radial passenger-car tire
     tire_vertical_damping_ns_per_m: float = 400.0
     ride_frequency_front_hz: float = 1.3  # typical passenger-car ride frequencies

@@ -109,6 +109,7 @@ CANDIDATES: tuple[Candidate, ...] = (
     Candidate("roll_steer_front", -0.15, 0.15, "linear", 0.01, LATERAL),
     Candidate("roll_steer_rear", -0.15, 0.15, "linear", 0.01, LATERAL),
     Candidate("fiala_shape", 0.5, 1.6, "log", 0.05, LATERAL),
+    Candidate("combined_slip_coupling", 0.0, 1.5, "linear", 0.05, (*LATERAL, "ax", *WHEELS)),
     Candidate("friction_load_sensitivity", 0.0, 0.4, "linear", 0.03, LATERAL),
     Candidate("c_alpha_peak_load_ratio", 0.5, 2.98, "log", 0.05, LATERAL),
     Candidate("steering_ratio", 0.8, 1.25, "log", 0.01, LATERAL),
@@ -140,9 +141,11 @@ COARSE_TIRE_FORMS = ((1.5, 5.9),)
 # Roll steer is held too: in a steady turn it scales an axle's force per g exactly as a change of its cornering
 # stiffness does, so only transients separate them; freed on logs without them it trades against the
 # stiffnesses and friction (a mu 0.2 harsh steer lost its identified friction).
-HELD_BY_DEFAULT = ("yaw_inertia_kgm2", "roll_steer_front", "roll_steer_rear")
+HELD_BY_DEFAULT = ("yaw_inertia_kgm2", "roll_steer_front", "roll_steer_rear", "combined_slip_coupling")
 HELD_WHY = {"yaw_inertia_kgm2": "measured", "roll_steer_front": "only transients separate it from the stiffness",
-            "roll_steer_rear": "only transients separate it from the stiffness"}
+            "roll_steer_rear": "only transients separate it from the stiffness",
+            "combined_slip_coupling": "only braking or driving in a turn shows it; not identifiable beside the "
+                                      "stiffnesses and CG height on the shipped logs"}
 
 
 class CalibrationError(ValueError):

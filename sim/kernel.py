@@ -75,8 +75,8 @@ NI = 44
  P_TDRIVE, P_POWER, P_TBRAKE, P_DSPLIT, P_BSPLIT, P_FRR, P_CDA, P_STEER_RATE, P_KP, P_KI, P_KD, P_TC, P_ABS,
  P_STOP_VX, P_STOP_VY, P_STOP_R, P_STOP_FZ, P_END_T, P_IW, P_SLIP_ON, P_SLIP_BAND, P_PKY2, P_MU_LOAD,
  P_SHAPE, P_REF, P_STEER_LAG, P_TILT, P_M_CHASSIS, P_M_CARRIER, P_M_WHEEL, P_ROLL_STEER_F,
- P_ROLL_STEER_R) = range(47)
-NP = 47  # P_TILT: 1.0 when the road has a bank or grade; P_M_*: body masses (the tilt's force per body)
+ P_ROLL_STEER_R, P_COUPLING) = range(48)
+NP = 48  # P_TILT: 1.0 when the road has a bank or grade; P_M_*: body masses (the tilt's force per body)
 REF_CG, REF_SPRUNG_CG = 0.0, 1.0  # values of P_REF
 
 # --- state columns -------------------------------------------------------------------------
@@ -172,11 +172,23 @@ def _tire_mu(mu, fz, fz_static, k):
     return min(max(m, MU_LOAD_FLOOR * mu), (1.0 + k) * mu)
 
 
+@numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
+def _brush(s, shape):
+    """The brush curve at normalised slip s > 0: magnitude over mu F_z, 1 - (1 - s)^n, and its slope factor
+    (1 - s)^(n - 1), s clipped at 1."""
+    sc = min(s, 1.0)
+    if shape == FIALA_SHAPE:
+        return 3.0 * sc - 3.0 * sc * sc + sc * sc * sc, (1.0 - sc) * (1.0 - sc)
+    return 1.0 - (1.0 - sc) ** shape, (1.0 - sc) ** (shape - 1.0)
+
+
 @numba.njit(cache=True, fastmath=False, error_model="numpy")
-def _fiala(kappa, tan_alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE):
+def _fiala(kappa, tan_alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE, coupling=1.0):
     """Combined-slip brush forces (models.tire.fiala_combined) and the slope factor (1 - s)^(n - 1).
 
     The slope factor is d|F| / d(C slip) at the normalised slip s: the wheel-spin mode's implicit step uses it.
+    ``coupling`` c < 1: each direction's curve at its own slip combined with c times the other's, the sum held
+    to the friction circle (the slope then at the longitudinal one).
     """
     cap = mu * fz
     if cap <= 0.0:
@@ -184,6 +196,20 @@ def _fiala(kappa, tan_alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE):
     inv = 1.0 / (shape * cap)
     sx = c_kappa * kappa * inv
     sy = c_alpha * tan_alpha * inv
+    if coupling != 1.0:
+        s_lon = math.sqrt(sx * sx + (coupling * sy) ** 2)
+        s_lat = math.sqrt((coupling * sx) ** 2 + sy * sy)
+        fx, fy, slope = 0.0, 0.0, 1.0
+        if s_lon > 0.0:
+            m, slope = _brush(s_lon, shape)
+            fx = cap * m / s_lon * sx
+        if s_lat > 0.0:
+            fy = -cap * _brush(s_lat, shape)[0] / s_lat * sy
+        f = math.sqrt(fx * fx + fy * fy)
+        if f > cap:
+            k = cap / f
+            return fx * k, fy * k, slope * k
+        return fx, fy, slope
     s = math.sqrt(sx * sx + sy * sy)
     if s <= 0.0:
         return 0.0, 0.0, 1.0
@@ -451,7 +477,7 @@ def _corner(mj, b, v, c, t, dt, dt_in, t_drive, t_brake, record, row):
     mu_road = _interp(b.inp, v, IN_MU + c, t, dt_in)
     mu = _tire_mu(mu_road, fz, fz_s, vp[v, P_MU_LOAD])
     shape = vp[v, P_SHAPE]
-    fx, fy, slope = _fiala(kappa, tan_a, fz, mu, c_k, c_a, shape)
+    fx, fy, slope = _fiala(kappa, tan_a, fz, mu, c_k, c_a, shape, vp[v, P_COUPLING])
     fwx_w = fx * fwx + fy * ltx
     fwy_w = fx * fwy + fy * lty
     # the force at the contact patch (px, py, 0) on the joints above the wheel; the spin hinge's share below

@@ -111,6 +111,7 @@ def _vehicle_params(run: Run) -> np.ndarray:
     p[K.P_REF] = K.REF_SPRUNG_CG if v.reference_point == "sprung_cg" else K.REF_CG
     p[K.P_STEER_LAG] = v.steer_lag_s
     p[K.P_ROLL_STEER_F], p[K.P_ROLL_STEER_R] = v.roll_steer_front, v.roll_steer_rear
+    p[K.P_COUPLING] = v.combined_slip_coupling
     p[K.P_TILT] = 0.0 if run.road.is_level else 1.0
     return p
 

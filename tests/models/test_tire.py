@@ -149,3 +149,47 @@ def test_load_sensitive_friction_is_the_road_friction_at_static_load_and_falls_w
     assert _tire_mu(mu, load_ratio * fz_s, fz_s, k) == pytest.approx(m, rel=1e-12)
     if k > 1e-3 and load_ratio > 1.01:
         assert m < mu
+
+
+couplings = st.floats(0.0, 1.5)
+
+
+@settings(max_examples=300)
+@given(ratios, angles, loads, frictions, st.sampled_from([1.5, 3.0]), couplings)
+def test_compiled_kernel_equals_numpy_reference_for_any_coupling(kappa, alpha, fz, mu, shape, coupling):
+    fx_ref, fy_ref = fiala_combined(kappa, alpha, fz, mu, C_KAPPA, C_ALPHA, shape, coupling)
+    fx, fy, _ = _fiala(kappa, math.tan(alpha), fz, mu, C_KAPPA, C_ALPHA, shape, coupling)
+    assert fx == pytest.approx(float(fx_ref), rel=1e-9, abs=1e-9)
+    assert fy == pytest.approx(float(fy_ref), rel=1e-9, abs=1e-9)
+    assert math.hypot(fx, fy) <= mu * fz * (1 + 1e-12)
+
+
+@given(angles, ratios, loads, frictions, couplings)
+def test_pure_slip_is_the_same_curve_for_every_coupling(alpha, kappa, fz, mu, coupling):
+    for k, a in ((0.0, alpha), (kappa, 0.0)):
+        fx, fy = fiala_combined(k, a, fz, mu, C_KAPPA, C_ALPHA, 3.0, coupling)
+        fx1, fy1 = fiala_combined(k, a, fz, mu, C_KAPPA, C_ALPHA)
+        assert float(fx) == pytest.approx(float(fx1), rel=1e-9, abs=1e-9)
+        assert float(fy) == pytest.approx(float(fy1), rel=1e-9, abs=1e-9)
+
+
+def test_the_isotropic_combination_takes_a_braking_tires_stiffness_by_its_friction_use():
+    """Theory (module text): braking at 44 % of mu F_z, s_x solves 1 - (1 - s)^3 = 0.44, and the lateral
+    stiffness keeps 1 - s_x + s_x^2 / 3 = 0.834 of its value; with coupling 0 it keeps all of it."""
+    mu, small = 0.6, 1e-4
+    s_x = 1.0 - 0.56 ** (1.0 / 3.0)
+    kappa = -s_x * 3.0 * mu * FZ / C_KAPPA
+    fx, _ = fiala_combined(kappa, 0.0, FZ, mu, C_KAPPA, C_ALPHA)
+    assert float(fx) == pytest.approx(-0.44 * mu * FZ, rel=1e-9)
+    for coupling, kept in ((1.0, 1.0 - s_x + s_x ** 2 / 3.0), (0.0, 1.0)):
+        _, fy = fiala_combined(kappa, small, FZ, mu, C_KAPPA, C_ALPHA, 3.0, coupling)
+        assert abs(float(fy)) / (C_ALPHA * math.tan(small)) == pytest.approx(kept, rel=1e-3)
+    assert 1.0 - s_x + s_x ** 2 / 3.0 == pytest.approx(0.834, abs=1e-3)
+
+
+def test_weaker_coupling_leaves_a_braking_tire_more_lateral_force_up_to_the_friction_circle():
+    lateral = [abs(float(fiala_combined(-0.03, 0.04, FZ, 0.8, C_KAPPA, C_ALPHA, 3.0, c)[1]))
+               for c in (1.0, 0.75, 0.5, 0.25, 0.0)]
+    assert all(b > a for a, b in zip(lateral, lateral[1:]))
+    fx, fy = fiala_combined(-0.3, 0.3, FZ, 0.8, C_KAPPA, C_ALPHA, 3.0, 0.0)  # both saturated: on the circle
+    assert math.hypot(float(fx), float(fy)) == pytest.approx(0.8 * FZ, rel=1e-12)

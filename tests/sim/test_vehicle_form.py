@@ -239,3 +239,30 @@ def test_rear_roll_steer_adds_its_steer_angle_times_speed_to_the_lateral_velocit
     expected = u * e * 0.5 * (phi_a + phi_b)
     assert expected > 0.03
     assert vy_rear - vy_front == pytest.approx(expected, rel=0.1)
+
+
+@pytest.mark.parametrize("coupling", [0.0, 0.5, 1.0])
+def test_tire_forces_in_the_loop_follow_the_combined_curve_of_the_set_coupling(equinox, coupling):
+    """Braking at 2 m/s^2 through a turn (a_y 1-2.5 m/s^2) on mu 0.9: each tire's F_x, F_y are the numpy
+    combined brush forces at its own slips and load with the set coupling, within 1e-6 of the friction
+    limit; and a braked front tire's F_y differs from the isotropic combination's at the same slips by more
+    than 2 % for coupling 0 (what the key changes)."""
+    from velheal.models.tire import fiala_combined
+
+    t = np.arange(0.0, 8.0, 0.005)
+    swa = np.radians(25.0) * np.clip((t - 1.0) / 0.5, 0.0, 1.0)
+    vx = np.where(t < 4.0, 60 / 3.6, 60 / 3.6 - 2.0 * (t - 4.0))
+    v = equinox.replace(combined_slip_coupling=coupling)
+    f = simulate(Run(v, M.replay(t, swa, vx), Road.uniform(0.9))).frame.query("t > 5.0 and t < 7.0")
+    assert f.ax.mean() < -1.5 and f.ay.abs().mean() > 1.0
+    static = v.static_wheel_load_n[0]
+    fz = f.fz_fl.to_numpy()
+    c_a = v.c_alpha_front_n_per_rad * cornering_stiffness(fz, v.tire_nominal_load_n) / cornering_stiffness(
+        static, v.tire_nominal_load_n)
+    c_k = v.c_kappa_n * fz / v.tire_nominal_load_n
+    args = (f.kappa_fl.to_numpy(), f.alpha_fl.to_numpy(), fz, 0.9, c_k, c_a, v.fiala_shape)
+    fx, fy = fiala_combined(*args, coupling)
+    np.testing.assert_allclose(f.fx_fl, fx, rtol=0, atol=1e-6 * 0.9 * fz.max())
+    np.testing.assert_allclose(f.fy_fl, fy, rtol=0, atol=1e-6 * 0.9 * fz.max())
+    if coupling == 0.0:
+        assert np.median(np.abs(fy) / np.abs(fiala_combined(*args, 1.0)[1])) > 1.02
