@@ -567,8 +567,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep this candidate at the prior car's value (repeat)")
     k.add_argument("--free", action="append", default=[], metavar="KEY",
                    help="fit a candidate held by default: yaw_inertia_kgm2 (a sidecar's measured value), "
-                        "roll_steer_front, roll_steer_rear (separated from the stiffnesses only by transients) "
-                        "(repeat)")
+                        "roll_steer_front, roll_steer_rear (separated from the stiffnesses only by transients), "
+                        "combined_slip_coupling (shown only by braking or driving in a turn) (repeat)")
     k.add_argument("--workers", type=int, default=2,
                    help="threads that advance the replays (default 2; the same file whatever the number)")
     k.add_argument("--at-bound", choices=("keep", "prior"), default="keep",
