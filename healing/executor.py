@@ -129,13 +129,13 @@ def process_pool(workers: int) -> cf.ProcessPoolExecutor:
 WARM_LOG = "lat1_dlc_85kph_dry_noisy"  # a shipped log: the estimators' warm-up store and samples
 
 
-def warm_simulator(compile: bool = False) -> None:
-    """Worker start-up while the parent prepares its work: the simulator's modules imported, and with
-    ``compile`` its step loop compiled (and cached on disk) by a tiny run."""
+def warm_simulator() -> None:
+    """Worker start-up while the parent prepares its work: the simulator imported and its step loop loaded from
+    numba's disk cache, or compiled there by the first worker that finds none while the others go on to other
+    start-up work (``simulator.load_or_compile_kernel``)."""
     from velheal.sim import simulator as S
 
-    if compile:
-        S.warm_kernel()
+    S.load_or_compile_kernel()
     gc.freeze()  # what the imports made lives as long as the worker: the collector no longer scans it
 
 
@@ -188,18 +188,14 @@ def warm_estimators(kernels: Sequence[str] = KERNELS) -> None:
 
 
 def start_workers(ex: cf.Executor, workers: int, *, estimators: bool = False) -> tuple[list[cf.Future], list[cf.Future]]:
-    """Start-up work for a fresh local pool of ``workers`` processes while the parent prepares the batches:
-    with a compiled step loop on disk every worker imports the simulator; without, one worker compiles it (and
-    says so, once) and the others wait to load it rather than compile the same. ``estimators``: with no
-    compiled estimator kernels on disk, the other workers compile those meanwhile, one task per kernel
-    (:func:`warm_estimators`; with two workers the one that compiled the step loop takes NW's next).
-    Returns the futures to wait for before submitting simulations, and those that may finish later."""
-    from velheal.sim.simulator import kernel_cached
-
-    if kernel_cached() is not False:
-        first = [ex.submit(warm_simulator) for _ in range(max(1, workers))]
-    else:
-        first = [ex.submit(warm_simulator, True)]
+    """Start-up work for a fresh local pool of ``workers`` processes while the parent prepares the batches: each
+    worker loads the simulator's step loop (:func:`warm_simulator`); with no compiled loop on disk the first
+    compiles it (and says so, once) and the others do not compile the same. This process never imports the
+    simulator for it (numba and MuJoCo: 0.3 s). ``estimators``: with no compiled estimator kernels on disk,
+    the other workers compile those meanwhile, one task per kernel (:func:`warm_estimators`; with two workers
+    the one that compiled the step loop takes NW's next). Returns the futures to wait for before submitting
+    simulations, and those that may finish later."""
+    first = [ex.submit(warm_simulator) for _ in range(max(1, workers))]
     later = ([ex.submit(warm_estimators, (kernel,)) for kernel in ("gpr", "nw")]  # the longer first
              if estimators and workers > 1 and estimators_cached() is False else [])
     return first, later

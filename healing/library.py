@@ -20,7 +20,7 @@ from velheal.models.logio import load_vehicle, preset_names
 from velheal.models.sensors import SensorNoise
 from velheal.models.vehicle import G, Vehicle
 from velheal.sim import maneuvers as M
-from velheal.sim.simulator import Road, Run, StopConditions
+from velheal.sim.runs import Road, Run, StopConditions
 
 FRICTIONS = (0.9, 0.6, 0.3)  # dry, wet, slippery
 

@@ -47,7 +47,7 @@ from velheal.models.envelope import envelope, exceedance
 from velheal.models.logio import LOG_COLUMNS, load_vehicle, log_files, sidecar_path, sidecar_text
 from velheal.models.vehicle import Vehicle
 from velheal.sim.maneuvers import Maneuver, acceleration_in_turn, flick
-from velheal.sim.simulator import MAX_TILT_RAD, SAMPLE_DT_S, DriverSettings, Road, Run, StopConditions
+from velheal.sim.runs import MAX_TILT_RAD, SAMPLE_DT_S, DriverSettings, Road, Run, StopConditions
 
 FLICK = "flick"
 AIT = "acceleration in turn"
@@ -502,10 +502,8 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
         # (and says so, once) before the others load it from the cache
         if scheduler is None:
             warm, _ = start_workers(ex, workers)
-        else:
-            from velheal.sim.simulator import kernel_cached
-
-            warm = [ex.submit(warm_simulator, True)] if kernel_cached() is False else []
+        else:  # a cluster's worker loads the loop from its own disk cache, or compiles it there
+            warm = [ex.submit(warm_simulator)]
         runs = list(grid(spec) if runs is None else runs)
         settings = sweep_settings(spec, runs)
         vehicle, driver = spec.resolved_vehicle(), spec.driver()

@@ -29,6 +29,7 @@ CHANNELS = (
 )
 
 MAX_TILT_RAD = TILT_LIMIT_RAD  # |bank|, |grade|: the logged-test format's limit
+SAMPLE_DT_S = 0.025  # 40 Hz output, as the logged-test format
 
 
 @dataclass(frozen=True)
@@ -208,5 +209,5 @@ def road_specific_force(road: Road, t) -> tuple[np.ndarray, np.ndarray]:
 
 
 
-__all__ = ["CHANNELS", "MAX_TILT_RAD", "DriverSettings", "Road", "Run", "SimResult", "StopConditions",
+__all__ = ["CHANNELS", "MAX_TILT_RAD", "SAMPLE_DT_S", "DriverSettings", "Road", "Run", "SimResult", "StopConditions",
            "road_specific_force"]

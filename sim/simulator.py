@@ -20,8 +20,8 @@ import numpy as np
 from velheal.models.vehicle import Vehicle
 
 from . import kernel as K
-from .runs import (CHANNELS, MAX_TILT_RAD, DriverSettings, Road, Run, SimResult,  # noqa: F401 (the simulator's names)
-                   StopConditions, road_specific_force)
+from .runs import (CHANNELS, MAX_TILT_RAD, SAMPLE_DT_S, DriverSettings, Road, Run,  # noqa: F401 (its names)
+                   SimResult, StopConditions, road_specific_force)
 
 _NOTICE = {"given": False}
 _BUILD_LOCK = threading.Lock()
@@ -57,6 +57,39 @@ def load_cached_kernel() -> bool:
     return True
 
 
+def load_or_compile_kernel() -> bool:
+    """Have the step loop in this process: loaded from numba's disk cache, or, when there is none, compiled (and
+    cached, :func:`compile_notice` said) unless another process is compiling it now, in which case this returns
+    at once and False: its caller waits for that process (a pool's workers at start-up: one compiles, the
+    others are free for other start-up work, and load the build when they first simulate). The processes agree
+    through a lock file in the package's cache folder (``models.diskcache.CACHE_ROOT``); where it cannot be
+    made, this process compiles."""
+    if load_cached_kernel():
+        return True
+    import contextlib
+
+    from velheal.models.diskcache import CACHE_ROOT
+
+    try:
+        import fcntl
+
+        CACHE_ROOT.mkdir(parents=True, exist_ok=True)
+        lock = open(CACHE_ROOT / "step-loop-compile.lock", "a+b")  # noqa: SIM115 (held until compiled)
+    except (ImportError, OSError):
+        lock = None
+    with lock if lock is not None else contextlib.nullcontext():
+        if lock is not None:
+            try:
+                fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return False
+        if load_cached_kernel():  # another process finished compiling it meanwhile
+            return True
+        compile_notice()
+        warm_kernel()
+    return True
+
+
 def compile_notice(stream=None) -> bool:
     """Say once, on stderr, that the step loop is being compiled: true when numba has no cached build of it on
     disk for this source (the first run after install, or after a change of the code); the build is then cached
@@ -76,7 +109,6 @@ from .model import build, unloaded_radius_m
 
 PHYSICS_DT_S = 0.0025  # 400 Hz: converged in flicks, on ice and at standstill (5 ms is not; see benchmarks)
 INPUT_DT_S = 0.005  # inputs are tabulated at 200 Hz and interpolated linearly inside the loop
-SAMPLE_DT_S = 0.025  # 40 Hz output, as the logged-test format
 
 
 def _vehicle_params(run: Run) -> np.ndarray:

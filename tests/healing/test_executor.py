@@ -127,24 +127,42 @@ class _Recorder:
         return cf.Future()
 
 
-def test_fresh_install_compiles_the_step_loop_once_and_each_kernel_in_its_own_task(monkeypatch):
+def test_fresh_install_compiles_each_estimator_kernel_in_its_own_task(monkeypatch):
     from velheal.healing import executor
-    from velheal.sim import simulator
 
-    monkeypatch.setattr(simulator, "kernel_cached", lambda: False)
     monkeypatch.setattr(executor, "estimators_cached", lambda: False)
     ex = _Recorder()
     first, later = executor.start_workers(ex, 2, estimators=True)
-    assert ex.calls == [("warm_simulator", (True,)), ("warm_estimators", (("gpr",),)),
+    assert ex.calls == [("warm_simulator", ()), ("warm_simulator", ()), ("warm_estimators", (("gpr",),)),
                         ("warm_estimators", (("nw",),))]
-    assert (len(first), len(later)) == (1, 2)
+    assert (len(first), len(later)) == (2, 2)
+
+
+def test_the_step_loop_is_compiled_by_one_process_while_another_holds_the_lock(monkeypatch, tmp_path):
+    """With no build on disk the first process to take the lock compiles; one that finds it taken returns at
+    once (False) without compiling, and one that finds a build loads it."""
+    import fcntl
+
+    from velheal.models import diskcache
+    from velheal.sim import simulator
+
+    compiled = []
+    cached = {"now": False}
+    monkeypatch.setattr(diskcache, "CACHE_ROOT", tmp_path)
+    monkeypatch.setattr(simulator, "load_cached_kernel", lambda: cached["now"])
+    monkeypatch.setattr(simulator, "warm_kernel", lambda: compiled.append(1))
+    monkeypatch.setattr(simulator, "compile_notice", lambda stream=None: True)
+    with open(tmp_path / "step-loop-compile.lock", "a+b") as held:
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX)
+        assert simulator.load_or_compile_kernel() is False and compiled == []
+    assert simulator.load_or_compile_kernel() is True and compiled == [1]
+    cached["now"] = True
+    assert simulator.load_or_compile_kernel() is True and compiled == [1]
 
 
 def test_cached_kernels_are_not_warmed_again(monkeypatch):
     from velheal.healing import executor
-    from velheal.sim import simulator
 
-    monkeypatch.setattr(simulator, "kernel_cached", lambda: True)
     monkeypatch.setattr(executor, "estimators_cached", lambda: True)
     ex = _Recorder()
     _first, later = executor.start_workers(ex, 2, estimators=True)
