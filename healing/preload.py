@@ -9,6 +9,8 @@ import sys
 
 gc.disable()  # the imports make some 10^5 objects and no garbage: collecting through them cost 0.1 s of CPU
 
+import pyarrow.parquet  # noqa: F401 (the workers write their runs' Parquet files; pandas they never need)
+
 from . import sweep  # noqa: F401
 
 try:

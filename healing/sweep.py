@@ -37,10 +37,9 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from velheal.atomic import OutputConflict, write_many, write_text
 from velheal.models.envelope import envelope, exceedance
@@ -48,6 +47,9 @@ from velheal.models.logio import LOG_COLUMNS, load_vehicle, log_files, sidecar_p
 from velheal.models.vehicle import Vehicle
 from velheal.sim.maneuvers import Maneuver, acceleration_in_turn, flick
 from velheal.sim.runs import MAX_TILT_RAD, SAMPLE_DT_S, DriverSettings, Road, Run, StopConditions
+
+if TYPE_CHECKING:  # pandas is imported where a table is made: the workers write their runs without it
+    import pandas as pd
 
 FLICK = "flick"
 AIT = "acceleration in turn"
@@ -314,6 +316,8 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
             test.update(bank_rad=float(tilt_rad[0]), grade_rad=float(tilt_rad[1]))
         res = results.get(r.id)
         if res is None:
+            import pandas as pd
+
             frame = pd.DataFrame({c: pd.Series(dtype=float) for c in LOG_COLUMNS})
             frame["envelope_inside"] = pd.Series(dtype=bool)
             frame["envelope_exceedance"] = pd.Series(dtype=float)
@@ -324,7 +328,7 @@ def simulate_batch(vehicle: Vehicle, driver: DriverSettings, stops: StopConditio
             else:  # its columns: the frame's bytes without the frame (logio.parquet_bytes)
                 frame = {**res.columns(), "stop_reason": res.stop_reason}
             inside, exc = envelope_labels(frame, vehicle, r.mu)
-            if isinstance(frame, pd.DataFrame):
+            if not isinstance(frame, dict):  # a failed run's frame
                 frame = frame.assign(envelope_inside=inside, envelope_exceedance=exc)
             else:
                 frame.update(envelope_inside=inside, envelope_exceedance=exc)
@@ -452,6 +456,8 @@ def runs_table(out_dir: str | os.PathLike, runs: Sequence[RunSpec],
             row.update(r.params(), status="missing", stop_reason="no output")
         row["id"] = r.id
         rows.append(row)
+    import pandas as pd
+
     return pd.DataFrame(rows, columns=list(RUNS_COLUMNS))
 
 
@@ -529,6 +535,8 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
     table = write_runs_csv(out, runs, written)
     if timing is not None:
         simulated = table[table["id"].isin({r.id for r in missing})]
+        import pandas as pd
+
         timing.update(vehicle_s=float(pd.to_numeric(simulated["n_samples"], errors="coerce").fillna(0).sum()
                                       * SAMPLE_DT_S),
                       wall_s=time.perf_counter() - started, runs_simulated=len(missing))
@@ -541,6 +549,8 @@ def run_sweep(spec: SweepSpec = SweepSpec(), out_dir: str | os.PathLike = "sweep
 
 def envelope_share_table(runs: pd.DataFrame) -> pd.DataFrame:
     """Per (maneuver, speed_kph, mu): runs simulated, runs that left the envelope (max exceedance > 0), share."""
+    import pandas as pd
+
     ok = runs[runs["status"].isin(["ok", "stopped"])].copy()
     ok["left"] = ok["max_exceedance"].astype(float) > 0.0
     g = ok.groupby(["maneuver", "speed_kph", "mu"], sort=True)["left"]
@@ -549,6 +559,8 @@ def envelope_share_table(runs: pd.DataFrame) -> pd.DataFrame:
 
 def lost_control_table(runs: pd.DataFrame) -> pd.DataFrame:
     """Per (maneuver, mu): runs simulated and runs ended by a loss-of-control stop (|vy|, |r| or wheel lift)."""
+    import pandas as pd
+
     ok = runs[runs["status"].isin(["ok", "stopped"])].copy()
     ok["lost"] = ok["stop_reason"].isin(LOST_CONTROL_REASONS)
     g = ok.groupby(["maneuver", "mu"], sort=True)["lost"]

@@ -14,10 +14,9 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 import tomli_w
 
 from velheal.atomic import write_many
@@ -25,6 +24,9 @@ from velheal.atomic import write_many
 from .logformat import (DT, ESTIMATION_COLUMNS, EVALUATION_COLUMNS, LOG_COLUMNS, OMEGA_COLUMNS,  # noqa: F401
                         REGEN_COLUMNS, SAMPLE_RATE_HZ, TILT_COLUMNS, TILT_LIMIT_RAD, WHEELS)
 from .vehicle import SIDECAR_FIELDS, Vehicle, VehicleError
+
+if TYPE_CHECKING:  # pandas is imported where a table is read or made: a process that writes logs from
+    import pandas as pd  # columns (the sweep's workers) never imports it
 
 # Plausibility limits: values beyond these are how unit mistakes (degrees for radians, kph for m/s) show.
 LIMITS = {
@@ -122,6 +124,8 @@ def read_sidecar(path: str | os.PathLike) -> tuple[Vehicle, dict[str, Any], dict
 
 
 def _read_table(path: Path) -> pd.DataFrame:
+    import pandas as pd
+
     if not path.is_file():
         raise LogError(path, "file is missing")
     try:
@@ -135,6 +139,8 @@ def _read_table(path: Path) -> pd.DataFrame:
 def validate_frame(frame: pd.DataFrame, path: str | os.PathLike, vehicle: Vehicle | None,
                    require: Iterable[str]) -> None:
     """Refuse missing columns, non-finite or implausible values, and non-increasing time (LogError)."""
+    import pandas as pd
+
     require = list(dict.fromkeys(["t", "swa", *require]))
     for c in require:
         if c not in frame.columns:
@@ -237,6 +243,8 @@ def plausibility_problems(frame: pd.DataFrame, vehicle: Vehicle | None) -> list[
 
 def resample_40hz(frame: pd.DataFrame) -> pd.DataFrame:
     """Linear resampling of every numeric column onto t0 + k * 25 ms (the log's span, end excluded if short)."""
+    import pandas as pd
+
     t = frame["t"].to_numpy(dtype=float)
     n = int(math.floor((t[-1] - t[0]) / DT + 1e-9)) + 1
     tn = t[0] + DT * np.arange(n)
@@ -328,8 +336,11 @@ def parquet_bytes(frame: pd.DataFrame | Mapping[str, Any]) -> bytes:
     (pandas metadata included) is the one pandas made for the first frame of the same column names, dtypes and
     Arrow types. Frames with attrs or extension dtypes other than pandas' strings take pandas' path.
     """
+    if isinstance(frame, Mapping):  # the columns (a DataFrame is no Mapping): written without pandas
+        return _columns_parquet_bytes(frame)
     import io
 
+    import pandas as pd
     import pyarrow as pa
 
     if not isinstance(frame, pd.DataFrame):
@@ -372,17 +383,67 @@ def _columns_parquet_bytes(columns: Mapping[str, Any]) -> bytes:
         isinstance(v, str) or (v.ndim == 1 and v.dtype.kind in "fib") for v in values)
     lengths = {len(v) for v in values if not isinstance(v, str)} if plain else set()
     if len(lengths) != 1:
+        import pandas as pd
+
         return parquet_bytes(pd.DataFrame(dict(columns)))  # what pandas makes of them (or refuses)
     (n,) = lengths
     key = ("columns", tuple(names), tuple("str" if isinstance(v, str) else v.dtype.str for v in values))
     schema = _SCHEMAS.get(key)
-    if schema is None:  # pandas' schema, from the frame these columns make, once per names and dtypes
-        schema = _SCHEMAS.setdefault(key, pa.Table.from_pandas(pd.DataFrame(dict(zip(names, values))),
-                                                                preserve_index=False).schema)
-    arrays = [pa.array([v] * n, type=schema.field(i).type) if isinstance(v, str) else pa.array(v, from_pandas=True)
-              for i, v in enumerate(values)]
+    if schema is None:
+        schema = _SCHEMAS.setdefault(key, _pandas_schema(names, values))
+    arrays = [_arrow(v, n) for v in values]
     return _write_parquet(pa.Table.from_arrays(arrays, schema=schema),
                           [c for c, v in zip(names, values) if isinstance(v, str)])
+
+
+def _arrow(values: np.ndarray | str, n: int):
+    """A column as Arrow, as ``pa.array(values, from_pandas=True)`` makes it (NaN is null; a ``str`` is that text
+    in each of ``n`` rows), from its buffers: ``pa.array`` imports pandas to look at its argument."""
+    import pyarrow as pa
+
+    if isinstance(values, str):
+        text = values.encode("utf-8")
+        offsets = np.arange(n + 1, dtype=np.int32) * len(text)
+        return pa.Array.from_buffers(pa.string(), n, [None, pa.py_buffer(offsets), pa.py_buffer(text * n)])
+    values = np.ascontiguousarray(values)
+    if values.dtype.kind == "b":
+        bits = np.packbits(values, bitorder="little")
+        return pa.Array.from_buffers(pa.bool_(), n, [None, pa.py_buffer(bits)])
+    valid, nulls = None, 0
+    if values.dtype.kind == "f":
+        nan = np.isnan(values)
+        nulls = int(nan.sum())
+        if nulls:
+            valid = pa.py_buffer(np.packbits(~nan, bitorder="little"))
+    return pa.Array.from_buffers(pa.from_numpy_dtype(values.dtype.newbyteorder("=")), n,
+                                 [valid, pa.py_buffer(values)], null_count=nulls)
+
+
+def _pandas_schema(names: list[str], values: list[Any]):
+    """The Arrow schema (pandas' metadata included) pandas makes for a frame of these columns, which depends on
+    their names and dtypes only; kept on disk (``models.diskcache``, keyed by the pandas and pyarrow versions),
+    so that a process writing logs from columns (the sweep's workers) never imports pandas (0.25 s)."""
+    import base64
+    from importlib.metadata import version
+
+    import pyarrow as pa
+
+    from .diskcache import cached
+
+    def make() -> str:
+        import pandas as pd
+
+        schema = pa.Table.from_pandas(pd.DataFrame(dict(zip(names, values))), preserve_index=False).schema
+        return base64.b64encode(schema.serialize().to_pybytes()).decode("ascii")
+
+    def load(text: str):
+        try:
+            return pa.ipc.read_schema(pa.py_buffer(base64.b64decode(text, validate=True)))
+        except (ValueError, pa.ArrowException) as exc:  # damaged: made again
+            raise ValueError(f"not a schema: {exc}") from None
+
+    dtypes = ["str" if isinstance(v, str) else v.dtype.str for v in values]
+    return cached("pandas-schema", [repr(names), repr(dtypes), version("pandas"), pa.__version__], make, load)
 
 
 def _write_parquet(table, dictionary: list[str]) -> bytes:

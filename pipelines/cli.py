@@ -331,6 +331,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.scheduler is None:
         _start_fork_server()
     with _imports():
+        import pandas  # noqa: F401 (the runs table at the end: imported now, beside the fork server's imports)
+
         from velheal.healing.executor import open_executor
         from velheal.healing.sweep import SweepSpec, envelope_share_table, lost_control_table, run_sweep
         from velheal.models.logio import TILT_LIMIT_RAD, load_vehicle  # while the fork server imports the same

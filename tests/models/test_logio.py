@@ -347,3 +347,43 @@ def test_a_logs_channels_are_written_plain_and_its_text_as_a_dictionary():
     assert not any("DICTIONARY" in e or "PLAIN_DICTIONARY" in e or "RLE_DICTIONARY" in e
                    for c in ("t", "vy") for e in encodings[c])
     assert any("DICTIONARY" in e for e in encodings["stop_reason"])
+
+
+COLUMNS_WRITER = """
+import sys
+import numpy as np
+from velheal.models import logio
+
+columns = {"t": np.arange(5) * 0.025, "vy": np.array([0.1, np.nan, 0.3, 0.4, 0.5]), "ok": np.arange(5) % 2 == 0,
+           "k": np.arange(5, dtype=np.int32), "stop_reason": "end"}
+data = logio.parquet_bytes(columns)
+print("pandas" in sys.modules, data.hex())
+"""
+
+
+def test_columns_are_written_without_pandas_once_their_schema_is_on_disk(tmp_path):
+    """pandas' schema for the columns is made once and kept (``models.diskcache``); a process that then writes
+    the same layout never imports pandas, and writes pandas' bytes; a damaged kept schema is made again."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "writer.py"
+    script.write_text(COLUMNS_WRITER)
+    env = {**__import__("os").environ, "PYTHONPATH": str(tmp_path)}
+    (tmp_path / "sitecustomize.py").write_text(  # the cache of this test only
+        "from pathlib import Path\nfrom velheal.models import diskcache\n"
+        f"diskcache.CACHE_ROOT = Path({str(tmp_path / 'cache')!r})\n")
+
+    def run():
+        done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=120)
+        assert done.returncode == 0, done.stderr
+        imported, data = done.stdout.split()
+        return imported == "True", bytes.fromhex(data)
+
+    first, second = run(), run()
+    frame = pd.DataFrame({"t": np.arange(5) * 0.025, "vy": [0.1, np.nan, 0.3, 0.4, 0.5],
+                          "ok": np.arange(5) % 2 == 0, "k": np.arange(5, dtype=np.int32), "stop_reason": "end"})
+    assert first == (True, _pandas_bytes(frame)) and second == (False, _pandas_bytes(frame))
+    (kept,) = (tmp_path / "cache" / "pandas-schema").iterdir()
+    kept.write_text("not a schema")
+    assert run() == (True, _pandas_bytes(frame))

@@ -77,3 +77,30 @@ def test_regen_simulates_in_a_worker_and_never_imports_the_simulator_itself(tmp_
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines()[-1] == "0|False|False|False"
     assert (tmp_path / "out" / "lat2_step_steer_70kph_mu0.5.parquet").is_file()
+
+
+SWEEP_SERVER = """
+import sys
+from velheal.healing.executor import SIMULATOR_PRELOAD, process_pool, start_fork_server
+
+
+def probe():
+    return ("velheal.healing.sweep" in sys.modules, "velheal.sim.simulator" in sys.modules,
+            "pyarrow.parquet" in sys.modules, "pandas" in sys.modules)
+
+
+if __name__ == "__main__":
+    start_fork_server(SIMULATOR_PRELOAD)
+    with process_pool(1) as pool:
+        print(*pool.submit(probe).result(), sep="|")
+"""
+
+
+def test_a_sweeps_workers_have_its_modules_and_no_pandas(tmp_path):
+    """They write their runs from the simulator's columns with pyarrow: the server never imports pandas (0.25 s
+    on the way to the first runs)."""
+    script = tmp_path / "server.py"
+    script.write_text(SWEEP_SERVER)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "True|True|True|False"
