@@ -126,6 +126,8 @@ def _imports():
 def cmd_regen(args: argparse.Namespace) -> int:
     _start_fork_server(REGEN_PRELOAD)
     with _imports():
+        import pandas  # noqa: F401 (to read the log)
+
         from velheal.healing.executor import START_METHOD, process_pool, worker_threads
         from velheal.models.logio import load_vehicle, read_sidecar, sidecar_path
         from velheal.pipelines.regen import regen_frictions, regen_name, regenerate
