@@ -94,16 +94,10 @@ def fiala_combined(kappa, alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE, co
     kappa: slip ratio (-); alpha: slip angle (rad); fz: normal load (N, clipped at 0); mu: road friction;
     shape: n of the brush curve (3: Fiala); coupling: c of the module text (1: the isotropic combination).
     """
+    cap, sx, sy = _normalised_slips(kappa, alpha, fz, mu, c_kappa, c_alpha, shape)
     if coupling != 1.0:
-        return _weakly_coupled(kappa, alpha, fz, mu, c_kappa, c_alpha, shape, coupling)
-    kappa, alpha, fz, mu, c_kappa, c_alpha = np.broadcast_arrays(
-        *(np.asarray(x, dtype=float) for x in (kappa, alpha, fz, mu, c_kappa, c_alpha)))
-    fz = np.maximum(fz, 0.0)
-    cap = mu * fz
+        return _coupled(cap, sx, sy, shape, coupling)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(cap > 0, 1.0 / (shape * cap), 0.0)
-        sx = c_kappa * kappa * inv
-        sy = c_alpha * np.tan(alpha) * inv
         s = np.hypot(sx, sy)
         sc = np.minimum(s, 1.0)
         if shape == FIALA_SHAPE:
@@ -117,17 +111,21 @@ def fiala_combined(kappa, alpha, fz, mu, c_kappa, c_alpha, shape=FIALA_SHAPE, co
     return fx, fy
 
 
-def _weakly_coupled(kappa, alpha, fz, mu, c_kappa, c_alpha, shape, coupling):
-    """:func:`fiala_combined` for coupling c < 1: F_x from the curve at s_lon = |(s_x, c s_y)|, F_y at
-    s_lat = |(c s_x, s_y)|, each along its own slip, the sum scaled back onto the friction circle."""
+def _normalised_slips(kappa, alpha, fz, mu, c_kappa, c_alpha, shape):
+    """The friction limit mu F_z (F_z clipped at 0) and the normalised slips s_x, s_y of the module text, each
+    of the inputs' broadcast shape (0 where the tire carries no load)."""
     kappa, alpha, fz, mu, c_kappa, c_alpha = np.broadcast_arrays(
         *(np.asarray(x, dtype=float) for x in (kappa, alpha, fz, mu, c_kappa, c_alpha)))
-    fz = np.maximum(fz, 0.0)
-    cap = mu * fz
+    cap = mu * np.maximum(fz, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(cap > 0, 1.0 / (shape * cap), 0.0)
-        sx = c_kappa * kappa * inv
-        sy = c_alpha * np.tan(alpha) * inv
+    return cap, c_kappa * kappa * inv, c_alpha * np.tan(alpha) * inv
+
+
+def _coupled(cap, sx, sy, shape, coupling):
+    """:func:`fiala_combined` for a coupling c other than 1: F_x from the curve at s_lon = |(s_x, c s_y)|, F_y at
+    s_lat = |(c s_x, s_y)|, each along its own slip, the pair scaled back onto the friction circle."""
+    with np.errstate(divide="ignore", invalid="ignore"):
         s_lon, s_lat = np.hypot(sx, coupling * sy), np.hypot(coupling * sx, sy)
         fx = np.where(s_lon > 0, cap * brush_magnitude(s_lon, shape) / s_lon * sx, 0.0)
         fy = np.where(s_lat > 0, -cap * brush_magnitude(s_lat, shape) / s_lat * sy, 0.0)

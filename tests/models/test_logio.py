@@ -375,7 +375,8 @@ def test_columns_are_written_without_pandas_once_their_schema_is_on_disk(tmp_pat
         f"diskcache.CACHE_ROOT = Path({str(tmp_path / 'cache')!r})\n")
 
     def run():
-        done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=120)
+        done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=120,
+                              check=False)
         assert done.returncode == 0, done.stderr
         imported, data = done.stdout.split()
         return imported == "True", bytes.fromhex(data)

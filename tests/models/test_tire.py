@@ -1,5 +1,6 @@
 """Properties of the Fiala tire (models.tire) and of its compiled twin in the simulator kernel."""
 
+import itertools
 import math
 
 import numpy as np
@@ -190,6 +191,6 @@ def test_the_isotropic_combination_takes_a_braking_tires_stiffness_by_its_fricti
 def test_weaker_coupling_leaves_a_braking_tire_more_lateral_force_up_to_the_friction_circle():
     lateral = [abs(float(fiala_combined(-0.03, 0.04, FZ, 0.8, C_KAPPA, C_ALPHA, 3.0, c)[1]))
                for c in (1.0, 0.75, 0.5, 0.25, 0.0)]
-    assert all(b > a for a, b in zip(lateral, lateral[1:]))
+    assert all(b > a for a, b in itertools.pairwise(lateral))
     fx, fy = fiala_combined(-0.3, 0.3, FZ, 0.8, C_KAPPA, C_ALPHA, 3.0, 0.0)  # both saturated: on the circle
     assert math.hypot(float(fx), float(fy)) == pytest.approx(0.8 * FZ, rel=1e-12)

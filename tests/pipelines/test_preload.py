@@ -22,12 +22,18 @@ if __name__ == "__main__":
 """
 
 
-def test_a_comparisons_workers_are_forked_with_its_modules_imported(tmp_path):
-    script = tmp_path / "server.py"
-    script.write_text(COMPARE_SERVER)
-    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
+def _run(tmp_path, script_text: str, *args: str) -> str:
+    """The last line a script prints, run as its own process (its fork server's workers re-import it)."""
+    script = tmp_path / "script.py"
+    script.write_text(script_text)
+    done = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=120,
+                          check=False)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip() == "True|True"
+    return done.stdout.splitlines()[-1]
+
+
+def test_a_comparisons_workers_are_forked_with_its_modules_imported(tmp_path):
+    assert _run(tmp_path, COMPARE_SERVER) == "True|True"
 
 
 REGEN_PARENT = """
@@ -59,23 +65,14 @@ if __name__ == "__main__":
 def test_a_regens_worker_has_the_simulator_and_no_pandas(tmp_path):
     """Its fork server imports the simulator while the command imports pandas to read the log: neither waits
     for the other's imports."""
-    script = tmp_path / "server.py"
-    script.write_text(REGEN_SERVER)
-    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
-    assert done.returncode == 0, done.stderr
-    assert done.stdout.strip() == "True|True|False"
+    assert _run(tmp_path, REGEN_SERVER) == "True|True|False"
 
 
 def test_regen_simulates_in_a_worker_and_never_imports_the_simulator_itself(tmp_path):
     from velheal.models.logio import data_root
 
-    script = tmp_path / "parent.py"
-    script.write_text(REGEN_PARENT)
     log = data_root() / "logs" / "lat2_step_steer_70kph.parquet"
-    done = subprocess.run([sys.executable, str(script), str(log), str(tmp_path / "out")], capture_output=True,
-                          text=True, timeout=120, check=False)
-    assert done.returncode == 0, done.stderr
-    assert done.stdout.splitlines()[-1] == "0|False|False|False"
+    assert _run(tmp_path, REGEN_PARENT, str(log), str(tmp_path / "out")) == "0|False|False|False"
     assert (tmp_path / "out" / "lat2_step_steer_70kph_mu0.5.parquet").is_file()
 
 
@@ -99,8 +96,4 @@ if __name__ == "__main__":
 def test_a_sweeps_workers_have_its_modules_and_no_pandas(tmp_path):
     """They write their runs from the simulator's columns with pyarrow: the server never imports pandas (0.25 s
     on the way to the first runs)."""
-    script = tmp_path / "server.py"
-    script.write_text(SWEEP_SERVER)
-    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
-    assert done.returncode == 0, done.stderr
-    assert done.stdout.strip() == "True|True|True|False"
+    assert _run(tmp_path, SWEEP_SERVER) == "True|True|True|False"
