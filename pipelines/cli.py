@@ -124,6 +124,7 @@ def _imports():
 # --- commands ------------------------------------------------------------------------------
 
 def cmd_regen(args: argparse.Namespace) -> int:
+    _one_blas_thread()
     _start_fork_server(REGEN_PRELOAD)
     with _imports():
         import pandas  # noqa: F401 (to read the log)
@@ -172,6 +173,18 @@ def _new_store_path(path: Path, flag: str = "--out") -> Path:
 
 COMPARISON_PRELOAD = ("velheal.pipelines.preload",)  # the comparison's modules, the estimators' kernels loaded
 REGEN_PRELOAD = ("velheal.sim.preload",)  # the simulator, not pandas: imported beside regen's own (pandas, pyarrow)
+
+
+BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")  # executor.THREAD_VARIABLES
+
+
+def _one_blas_thread() -> None:
+    """For a command that only simulates (regen, sweep: no BLAS anywhere), before numpy is imported and its
+    processes start: OpenBLAS gets one thread unless the user set any of these variables. Its others start with
+    numpy and spin 0.1 s of CPU each in every process, beside the imports on two cores (measured: regen
+    0.77-0.90 -> 0.70-0.75 s, the sweep 3.82-4.01 -> 3.66-3.76 s)."""
+    if not any(v in os.environ for v in BLAS_THREAD_VARIABLES):
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
 
 def _start_fork_server(preload: tuple[str, ...] | None = None) -> None:
@@ -330,6 +343,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    _one_blas_thread()
     if args.scheduler is None:
         _start_fork_server()
     with _imports():

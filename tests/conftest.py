@@ -23,3 +23,15 @@ def _collector_unfrozen():
     (``pipelines.compare.release_memory``, meant for a worker's lifetime): the next test starts unfrozen."""
     yield
     gc.unfreeze()
+
+
+@pytest.fixture(autouse=True)
+def _blas_threads_restored():
+    """A simulation command run in this process gives OpenBLAS one thread for its processes
+    (``cli._one_blas_thread``): the next test sees the environment as it was."""
+    before = os.environ.get("OPENBLAS_NUM_THREADS")
+    yield
+    if before is None:
+        os.environ.pop("OPENBLAS_NUM_THREADS", None)
+    else:
+        os.environ["OPENBLAS_NUM_THREADS"] = before

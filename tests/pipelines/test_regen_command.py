@@ -214,3 +214,20 @@ def test_a_commands_imports_pause_the_collector_and_leave_it_as_found():
         assert not gc.isenabled()
     finally:
         gc.enable()
+
+
+def test_simulation_commands_give_openblas_one_thread_unless_the_user_set_the_threads(monkeypatch):
+    import os
+
+    from velheal.healing.executor import THREAD_VARIABLES
+    from velheal.pipelines import cli
+
+    assert cli.BLAS_THREAD_VARIABLES == THREAD_VARIABLES
+    for v in THREAD_VARIABLES:
+        monkeypatch.delenv(v, raising=False)
+    cli._one_blas_thread()
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "1"
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS")
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    cli._one_blas_thread()
+    assert "OPENBLAS_NUM_THREADS" not in os.environ
