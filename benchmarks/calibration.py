@@ -122,7 +122,12 @@ def main() -> None:
     ap.add_argument("--select", choices=SELECT, default="kinematic", help="how the fit kept is chosen "
                     "(as `velheal calibrate --select`)")
     ap.add_argument("--report", default=str(HERE / "results" / "calibration.md"), help="report to write")
+    ap.add_argument("--coupling", type=float, default=None,
+                    help="calibrate every car with its combined_slip_coupling held at this value (default: the "
+                         "sidecar's, 1); 'before' stays the sidecar's car")
     args = ap.parse_args()
+    with_coupling = (lambda v: v) if args.coupling is None else (
+        lambda v: v.replace(combined_slip_coupling=args.coupling))
     calibrate = partial(_calibrate, at_bound=args.at_bound,
                         restricted=() if args.select == "single" else RESTRICTED_FITS,
                         score=replay_kinematic_residual if args.select == "kinematic" else None)
@@ -135,7 +140,7 @@ def main() -> None:
     for name, test in tests.items():
         prior = test.vehicle
         t0 = time.perf_counter()
-        cal = calibrate([test], prior)
+        cal = calibrate([test], with_coupling(prior))
         wall = time.perf_counter() - t0
         per_log_car[name] = cal.vehicle
         truth = truths[name]
@@ -168,7 +173,7 @@ def main() -> None:
         names = [n for n in names if n in tests]
         if len(names) < 1:
             continue
-        cal = calibrate([tests[n] for n in names], tests[names[0]].vehicle)
+        cal = calibrate([tests[n] for n in names], with_coupling(tests[names[0]].vehicle))
         print(f"cross-log {car}: calibrated on {names}: {', '.join(cal.fitted)}", flush=True)
         for p in cal.parameters:
             if p.identifiable:
@@ -197,7 +202,7 @@ def main() -> None:
             continue
         blind = LoggedTest(test.frame, test.vehicle, {k: v for k, v in test.test.items() if k != "mu"},
                            test.metadata, test.path)
-        cal = calibrate([blind], test.vehicle)
+        cal = calibrate([blind], with_coupling(test.vehicle))
         mu = next(p for p in cal.parameters if p.key == "mu")
         friction_rows.append({"log": name, "true_mu": test.mu, "prior": mu.prior, "identifiable": mu.identifiable,
                               "value": mu.value, "sigma": mu.sigma, "lower_bound": mu.lower_bound,
@@ -206,7 +211,8 @@ def main() -> None:
     friction = pd.DataFrame(friction_rows)
     ptable = pd.DataFrame(params)
     total = time.perf_counter() - t_all
-    write_report(table, ptable, cross, friction, total, Path(args.report), args.at_bound, args.select)
+    write_report(table, ptable, cross, friction, total, Path(args.report), args.at_bound, args.select,
+                 args.coupling)
 
 
 def _met(table: pd.DataFrame, suffix: str) -> dict:
@@ -218,7 +224,8 @@ def _met(table: pd.DataFrame, suffix: str) -> dict:
 
 
 def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame, friction: pd.DataFrame,
-                 total_s: float, out: Path, at_bound: str = "keep", select: str = "kinematic") -> None:
+                 total_s: float, out: Path, at_bound: str = "keep", select: str = "kinematic",
+                 coupling: float | None = None) -> None:
     try:
         import tabulate  # noqa: F401  (pandas' to_markdown needs it)
 
@@ -230,6 +237,8 @@ def write_report(table: pd.DataFrame, ptable: pd.DataFrame, cross: pd.DataFrame,
     lines = [
         "# Calibration: fidelity before and after (`velheal calibrate`, issue 10)",
         "",
+        *([f"Every car calibrated with `combined_slip_coupling` held at {coupling:g} (`--coupling`); 'before' is "
+           "the sidecar's car (coupling 1).", ""] if coupling is not None else []),
         "Made by `benchmarks/calibration.py`. Each log's noisy variant is calibrated on itself from its measured "
         "channels (yaw rate, ay, ax, four wheel speeds; swa and vx as the replay's inputs; never vy), then "
         "replayed on the sidecar's car at the log's friction `mu` (before) and on the calibrated car at the "
