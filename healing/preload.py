@@ -1,5 +1,7 @@
 """What the local pools' fork server imports once for its workers (``executor.SIMULATOR_PRELOAD``): the
-simulator's and the sweep's modules and, when numba holds it on disk, the step loop's compiled build (0.03 s:
+simulator's and the sweep's modules and pyarrow, not pandas (the workers write their runs' logs from the
+simulator's columns; 0.25 s less before the first runs), and, when numba holds it on disk, the step loop's
+compiled build (0.03 s:
 its load skips numba's registries, ``velheal.jitcache``), so that every worker forked from
 the server starts with them. Never compiles: with no build on disk a worker compiles it, and says so
 (``executor.start_workers``)."""
