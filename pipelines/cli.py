@@ -156,7 +156,14 @@ def cmd_regen(args: argparse.Namespace) -> int:
     _not_an_input([out / regen_name(stem, float(m)) for m in mus], [log])
     # one worker forked from the server simulates, in a thread per core; this process, which imported no
     # simulator, writes the logs
-    with process_pool(1) if START_METHOD == "forkserver" else contextlib.nullcontext() as pool:
+    pool_or_none: contextlib.AbstractContextManager = contextlib.nullcontext()
+    if START_METHOD == "forkserver":
+        try:
+            pool_or_none = process_pool(1)
+        except (NotImplementedError, OSError) as exc:  # no process pools here (e.g. no POSIX semaphores)
+            warnings.warn(f"regen: no worker process ({exc}); simulating in this process", RuntimeWarning,
+                          stacklevel=1)
+    with pool_or_none as pool:
         paths = regenerate(log, mus=mus, out_dir=out, stops=not args.no_stop, progress=not args.quiet,
                            trust_log=args.trust_log, vehicle=vehicle, executor=pool, threads=worker_threads(1))
     for p in paths:

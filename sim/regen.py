@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING
 
@@ -53,11 +54,21 @@ def regenerate(test: LoggedTest, mus: Iterable[float], stops: StopConditions | N
     """Simulate the regenerations of ``test`` (one per friction value) in one batch; time as in the log.
 
     ``executor``: simulate them in a worker of this ``concurrent.futures`` executor (the command line's: a
-    process forked from a server that imported the simulator while this one read the log); ``threads``: in as
-    many threads (``simulate``). The same results either way."""
+    process forked from a server that imported the simulator while this one read the log; a worker that fails to
+    start or dies is warned of, and the runs simulated here); ``threads``: in as many threads (``simulate``). The
+    same results either way."""
     runs = regen_runs(test, mus, stops, driver)
-    results = (simulate_runs(runs, threads) if executor is None
-               else executor.submit(simulate_runs, runs, threads).result())
+    if executor is None:
+        results = simulate_runs(runs, threads)
+    else:
+        from concurrent.futures import BrokenExecutor
+
+        try:
+            results = executor.submit(simulate_runs, runs, threads).result()
+        except BrokenExecutor as exc:  # the worker could not start or died: simulated here, and said so
+            warnings.warn(f"regen of {test.name}: the simulator's worker process failed ({exc!r}); simulated in "
+                          "this process instead", RuntimeWarning, stacklevel=2)
+            results = simulate_runs(runs, threads)
     t0 = float(test.frame["t"].iloc[0])
     for r in results:
         r.frame["t"] = r.frame["t"] + t0

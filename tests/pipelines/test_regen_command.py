@@ -231,3 +231,23 @@ def test_simulation_commands_give_openblas_one_thread_unless_the_user_set_the_th
     monkeypatch.setenv("OMP_NUM_THREADS", "2")
     cli._one_blas_thread()
     assert "OPENBLAS_NUM_THREADS" not in os.environ
+
+
+def test_regen_whose_worker_breaks_simulates_here_and_says_so(logged, tmp_path):
+    import concurrent.futures as cf
+
+    from velheal.pipelines.regen import regenerate
+
+    class Broken:
+        def submit(self, *args, **kwargs):
+            future = cf.Future()
+            future.set_exception(cf.process.BrokenProcessPool("the worker died"))
+            return future
+
+    here, broken = tmp_path / "here", tmp_path / "broken"
+    here.mkdir()
+    broken.mkdir()
+    regenerate(logged, [0.6], here, progress=False)
+    with pytest.warns(RuntimeWarning, match="worker process failed.*simulated in this process"):
+        regenerate(logged, [0.6], broken, progress=False, executor=Broken())
+    assert _digest(here) == _digest(broken)
