@@ -63,8 +63,8 @@ def regenerate(log: Path, mus: Iterable[float], out_dir: Path, stops: bool = Tru
     """Write ``<stem>_mu<mu>.parquet`` (+ sidecar) per friction into ``out_dir``; returns the paths.
 
     ``vehicle`` (e.g. a calibrated car) replaces the log's own sidecar car. ``executor``: where the simulation
-    runs (``sim.regen.regenerate``; default: in this process), in ``threads`` threads. A regeneration that stops at its
-    start (fewer than 2 samples) is a ``LogError`` naming the friction and the stop reason, raised before any
+    runs (``sim.regen.regenerate``; default: in this process), in ``threads`` threads. A regeneration that stops
+    at its start (fewer than 2 samples) is a ``LogError`` naming the friction and the stop reason, raised before any
     file is written."""
     mus = list(dict.fromkeys(float(m) for m in mus))
     test = read_log(log, require=REGEN_COLUMNS, trust_log=trust_log)  # every check before anything is written
