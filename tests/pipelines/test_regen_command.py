@@ -251,3 +251,19 @@ def test_regen_whose_worker_breaks_simulates_here_and_says_so(logged, tmp_path):
     with pytest.warns(RuntimeWarning, match="worker process failed.*simulated in this process"):
         regenerate(logged, [0.6], broken, progress=False, executor=Broken())
     assert _digest(here) == _digest(broken)
+
+
+def test_regen_without_process_pools_simulates_here_and_says_so(logged, tmp_path, monkeypatch):
+    """A system without POSIX semaphores cannot make a process pool: regen warns and simulates in its own
+    process, writing the same bytes."""
+    from velheal.healing import executor
+
+    def no_pools(workers):
+        raise NotImplementedError("This Python has no sem_open")
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["regen", str(logged), "--mu", "0.5", "--out", str(a), "--quiet"]) == 0
+    monkeypatch.setattr(executor, "process_pool", no_pools)
+    with pytest.warns(RuntimeWarning, match="no worker process.*sem_open.*simulating in this process"):
+        assert main(["regen", str(logged), "--mu", "0.5", "--out", str(b), "--quiet"]) == 0
+    assert _digest(a) == _digest(b)
